@@ -1,0 +1,9 @@
+//! macflow: MAC-Flow (multi-agent coordination via flow matching) for offline-to-online
+//! multi-agent RL, and the environments, datasets and runtime it trains on.
+//!
+//! * [`env`]: one multi-agent environment trait (PettingZoo-parallel style) and its
+//!   implementations: MA-MuJoCo, MPE Spread, the paper's didactic games.
+//! * [`data`]: the one dataset format (safetensors + JSON metadata) and collection.
+//! * [`bench`]: measured benchmarks behind `macflow bench ...`.
+pub mod env;
+pub mod fsutil;
