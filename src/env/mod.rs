@@ -179,3 +179,41 @@ pub fn validate_actions(
     }
     Ok(())
 }
+
+/// A behaviour policy that writes datasets: uniform random actions for any env, or
+/// the scripted generators that come with the didactic games.
+pub trait BehaviourPolicy {
+    /// One line for the dataset's provenance metadata.
+    fn describe(&self) -> String;
+    /// The joint action for the env's current step.
+    fn act(&mut self, env: &dyn MultiAgentEnv, rng: &mut rand_chacha::ChaCha8Rng) -> Vec<Action>;
+}
+
+/// Uniform random actions over each agent's (legal) action space.
+pub struct RandomPolicy;
+
+impl BehaviourPolicy for RandomPolicy {
+    fn describe(&self) -> String {
+        "random: uniform over each agent's action space (legal actions only)".into()
+    }
+    fn act(&mut self, env: &dyn MultiAgentEnv, rng: &mut rand_chacha::ChaCha8Rng) -> Vec<Action> {
+        use rand::Rng;
+        env.spec()
+            .agents
+            .iter()
+            .enumerate()
+            .map(|(i, agent)| match agent.action {
+                ActionSpace::Continuous { dim, low, high } => {
+                    Action::Continuous((0..dim).map(|_| rng.random_range(low..=high)).collect())
+                }
+                ActionSpace::Discrete { n } => {
+                    let legal: Vec<usize> = match env.legal_actions(i) {
+                        Some(mask) => (0..n).filter(|&a| mask[a]).collect(),
+                        None => (0..n).collect(),
+                    };
+                    Action::Discrete(legal[rng.random_range(0..legal.len())])
+                }
+            })
+            .collect()
+    }
+}
