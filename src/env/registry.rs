@@ -20,6 +20,9 @@ impl Default for EnvOptions {
 pub const ENV_IDS: &[&str] = &["halfcheetah-6x1", "hopper-3x1", "ant-2x4"];
 
 pub fn make_env(id: &str, opts: &EnvOptions) -> Result<Box<dyn MultiAgentEnv>> {
-    let _ = opts;
-    bail!("unknown environment id '{id}'; known ids: {}", ENV_IDS.join(", "))
+    let robot = id.split('-').next().unwrap_or("");
+    Ok(match robot {
+        "halfcheetah" | "hopper" | "ant" => Box::new(super::mamujoco::MaMuJoCo::new(id, opts.agent_obsk)?),
+        _ => bail!("unknown environment id '{id}'; known ids: {}", ENV_IDS.join(", ")),
+    })
 }
