@@ -1,1 +1,169 @@
-fn main() {}
+//! `macflow`: the command-line front door. Argument parsing and wiring only; the
+//! work is done by the library (`macflow::env`, `macflow::data`, `macflow::bench`).
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use macflow::data::{Dataset, collect::collect};
+use macflow::env::{EnvOptions, make_env, registry};
+use std::path::{Path, PathBuf};
+
+#[derive(Parser)]
+#[command(name = "macflow", version, about = "MAC-Flow: multi-agent coordination via flow matching")]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Roll a behaviour policy out and write a dataset.
+    Collect {
+        #[arg(long)]
+        env: String,
+        /// `random`, or a scripted generator of the env (see `macflow env list`).
+        #[arg(long, default_value = "random")]
+        policy: String,
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        /// MA-MuJoCo observation depth k.
+        #[arg(long, default_value_t = 1)]
+        agent_obsk: usize,
+        /// Replace an existing file at --out.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Inspect datasets.
+    Dataset {
+        #[command(subcommand)]
+        command: DatasetCommand,
+    },
+    /// Environments: list them, replay a trajectory.
+    Env {
+        #[command(subcommand)]
+        command: EnvCommand,
+    },
+    /// Benchmarks (figures for the README).
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// Print a dataset's metadata and statistics.
+    Info { file: PathBuf },
+}
+
+#[derive(Subcommand)]
+enum EnvCommand {
+    /// List environment ids, their agents and behaviour policies.
+    List,
+    /// Set a state, step through actions, print what the env returns (JSON).
+    Replay {
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        agent_obsk: usize,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// In-process env steps/s against the raw mj_step rate of the same model.
+    Env {
+        #[arg(long, default_value = "halfcheetah-6x1")]
+        env: String,
+        #[arg(long, default_value_t = 20000)]
+        steps: usize,
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
+}
+
+fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(value)?;
+    macflow::fsutil::atomic_write(path, text.as_bytes())
+}
+
+fn run_collect(
+    env_id: &str,
+    policy: &str,
+    episodes: usize,
+    seed: u64,
+    out: &Path,
+    k: usize,
+    force: bool,
+) -> Result<()> {
+    if out.exists() && !force {
+        bail!("{} already exists; pass --force to replace it", out.display());
+    }
+    let mut env = make_env(env_id, &EnvOptions { agent_obsk: k })?;
+    let mut behaviour = registry::behaviour_policy(env_id, policy)?;
+    let bar = indicatif::ProgressBar::new(episodes as u64).with_style(
+        indicatif::ProgressStyle::with_template("collect {bar:30} {pos}/{len} episodes  {msg}")
+            .expect("template"),
+    );
+    let ds = collect(env.as_mut(), behaviour.as_mut(), episodes, seed, k, |_, ret| {
+        bar.inc(1);
+        bar.set_message(format!("last return {ret:.2}"));
+    })?;
+    bar.finish_and_clear();
+    ds.save(out)?;
+    println!("wrote {}\n{}", out.display(), ds.summary());
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        None => {
+            // The default job: a small random dataset on MA-HalfCheetah 6x1.
+            let out = PathBuf::from("data/quickstart/halfcheetah-6x1-random.safetensors");
+            if out.exists() {
+                let ds = Dataset::load(&out)?;
+                println!("dataset {} (already collected)\n{}", out.display(), ds.summary());
+                Ok(())
+            } else {
+                run_collect("halfcheetah-6x1", "random", 20, 0, &out, 1, false)
+            }
+        }
+        Some(Command::Collect { env, policy, episodes, seed, out, agent_obsk, force }) => {
+            run_collect(&env, &policy, episodes, seed, &out, agent_obsk, force)
+        }
+        Some(Command::Dataset { command: DatasetCommand::Info { file } }) => {
+            let ds = Dataset::load(&file)?;
+            println!("{}\n{}", file.display(), ds.summary());
+            Ok(())
+        }
+        Some(Command::Env { command: EnvCommand::List }) => {
+            print!("{}", registry::describe_all());
+            Ok(())
+        }
+        Some(Command::Env { command: EnvCommand::Replay { env, input, agent_obsk } }) => {
+            let text = std::fs::read_to_string(&input)
+                .with_context(|| format!("cannot read {}", input.display()))?;
+            let value: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("{} is not valid JSON", input.display()))?;
+            let out = macflow::env::replay::replay(&env, &EnvOptions { agent_obsk }, &value)
+                .with_context(|| format!("replaying {}", input.display()))?;
+            println!("{}", serde_json::to_string(&out)?);
+            Ok(())
+        }
+        Some(Command::Bench { command: BenchCommand::Env { env, steps, rounds, report } }) => {
+            let b = macflow::bench::bench_env(&env, steps, rounds)?;
+            println!("{}", serde_json::to_string_pretty(&b)?);
+            if let Some(path) = report {
+                write_json(&path, &b)?;
+            }
+            Ok(())
+        }
+    }
+}

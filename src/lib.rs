@@ -5,5 +5,7 @@
 //!   implementations: MA-MuJoCo, MPE Spread, the paper's didactic games.
 //! * [`data`]: the one dataset format (safetensors + JSON metadata) and collection.
 //! * [`bench`]: measured benchmarks behind `macflow bench ...`.
+pub mod bench;
+pub mod data;
 pub mod env;
 pub mod fsutil;

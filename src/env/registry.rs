@@ -26,3 +26,39 @@ pub fn make_env(id: &str, opts: &EnvOptions) -> Result<Box<dyn MultiAgentEnv>> {
         _ => bail!("unknown environment id '{id}'; known ids: {}", ENV_IDS.join(", ")),
     })
 }
+
+/// The behaviour policy named `name` for `env_id`: `random` works for every env.
+pub fn behaviour_policy(env_id: &str, name: &str) -> Result<Box<dyn super::BehaviourPolicy>> {
+    match name {
+        "random" => Ok(Box::new(super::RandomPolicy)),
+        _ => bail!(
+            "unknown behaviour policy '{name}' for {env_id}; valid: random (policies from checkpoints \
+             come with the trained algorithms)"
+        ),
+    }
+}
+
+/// What `macflow env list` prints: each id with its agents and dimensions.
+pub fn describe_all() -> String {
+    let mut out = String::new();
+    for id in ENV_IDS {
+        match make_env(id, &EnvOptions::default()) {
+            Ok(env) => {
+                let spec = env.spec();
+                let obs: Vec<usize> = spec.agents.iter().map(|a| a.obs_dim).collect();
+                let act: Vec<usize> = spec.agents.iter().map(|a| a.action.width()).collect();
+                out.push_str(&format!(
+                    "{id:<22} agents {}  obs {:?}  actions {:?}{}  state {}  max steps {}\n",
+                    spec.n_agents(),
+                    obs,
+                    act,
+                    if spec.is_discrete() { " (discrete)" } else { "" },
+                    spec.state_dim,
+                    spec.max_episode_steps
+                ));
+            }
+            Err(e) => out.push_str(&format!("{id:<22} unavailable: {e}\n")),
+        }
+    }
+    out
+}
