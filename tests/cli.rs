@@ -1,0 +1,96 @@
+//! The `macflow` executable end to end: what a user types, what they get back.
+use std::process::Command;
+
+fn macflow(args: &[&str], cwd: &std::path::Path) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_macflow")).args(args).current_dir(cwd).output().unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+#[test]
+fn collect_then_info() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, out, err) = macflow(
+        &["collect", "--env", "hopper-3x1", "--episodes", "2", "--seed", "4", "--out", "d.safetensors"],
+        dir.path(),
+    );
+    assert!(ok, "{err}");
+    assert!(out.contains("episodes          2") && out.contains("return            mean"), "{out}");
+    let (ok, info, _) = macflow(&["dataset", "info", "d.safetensors"], dir.path());
+    assert!(ok);
+    assert!(info.contains("hopper-3x1") && info.contains("seed              4"), "{info}");
+}
+
+#[test]
+fn collect_refuses_to_overwrite_and_bad_env_leaves_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("d.safetensors"), b"precious").unwrap();
+    let (ok, _, err) = macflow(&["collect", "--env", "hopper-3x1", "--out", "d.safetensors"], dir.path());
+    assert!(!ok && err.contains("d.safetensors already exists; pass --force"), "{err}");
+    assert_eq!(std::fs::read(dir.path().join("d.safetensors")).unwrap(), b"precious");
+    let (ok, _, err) = macflow(&["collect", "--env", "hopper-9x9", "--out", "x.safetensors"], dir.path());
+    assert!(!ok && err.contains("unknown Hopper partition '9x9'"), "{err}");
+    let (ok, _, err) = macflow(
+        &["collect", "--env", "hopper-3x1", "--policy", "expert", "--out", "x.safetensors"],
+        dir.path(),
+    );
+    assert!(!ok && err.contains("unknown behaviour policy 'expert'"), "{err}");
+    assert!(!dir.path().join("x.safetensors").exists());
+}
+
+#[test]
+fn replay_prints_the_reference_trajectory() {
+    let dir = tempfile::tempdir().unwrap();
+    let fixture: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/mamujoco_hopper-3x1.json"
+        ))
+        .unwrap(),
+    )
+    .unwrap();
+    let ep = &fixture["episodes"][0];
+    // Ask for more steps than the episode lasts: the replay stops at termination.
+    let mut actions = ep["actions"].as_array().unwrap().clone();
+    actions.extend(actions.clone());
+    let input = serde_json::json!({"qpos": ep["qpos"], "qvel": ep["qvel"], "actions": actions});
+    std::fs::write(dir.path().join("in.json"), input.to_string()).unwrap();
+    let (ok, out, err) = macflow(&["env", "replay", "--env", "hopper-3x1", "--input", "in.json"], dir.path());
+    assert!(ok, "{err}");
+    let got: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let steps = got["steps"].as_array().unwrap();
+    let want = ep["steps"].as_array().unwrap();
+    assert_eq!(steps.len(), want.len());
+    assert!(steps.last().unwrap()["terminated"].as_bool().unwrap());
+    assert_eq!(steps[3]["rewards"], want[3]["rewards"]);
+    assert_eq!(steps[3]["obs"], want[3]["obs"]);
+
+    std::fs::write(dir.path().join("bad.json"), r#"{"qpos": [0, 1], "qvel": [], "actions": []}"#).unwrap();
+    let (ok, _, err) = macflow(&["env", "replay", "--env", "hopper-3x1", "--input", "bad.json"], dir.path());
+    assert!(
+        !ok && err.contains("bad.json") && err.contains("qpos/qvel have lengths 2/0, expected 6/6"),
+        "{err}"
+    );
+    std::fs::write(
+        dir.path().join("nan.json"),
+        r#"{"qpos": [0,1.25,0,0,0,0], "qvel": [0,0,0,0,0,0], "actions": [[[0.1],[0.2]]]}"#,
+    )
+    .unwrap();
+    let (ok, _, err) = macflow(&["env", "replay", "--env", "hopper-3x1", "--input", "nan.json"], dir.path());
+    assert!(!ok && err.contains("actions[0] has 2 agent actions, hopper-3x1 expects 3"), "{err}");
+}
+
+#[test]
+fn bench_env_writes_its_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, _, err) =
+        macflow(&["bench", "env", "--steps", "200", "--rounds", "1", "--report", "b.json"], dir.path());
+    assert!(ok, "{err}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("b.json")).unwrap()).unwrap();
+    assert!(r["env_steps_per_s"].as_f64().unwrap() > 0.0);
+    assert!(r["raw_limit_steps_per_s"].as_f64().unwrap() > 0.0);
+}
