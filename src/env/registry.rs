@@ -17,9 +17,15 @@ impl Default for EnvOptions {
 }
 
 /// Every id `make_env` accepts (landmark takes any agent count, e.g. `landmark-40`).
-pub const ENV_IDS: &[&str] = &["halfcheetah-6x1", "hopper-3x1", "ant-2x4"];
+pub const ENV_IDS: &[&str] =
+    &["halfcheetah-6x1", "hopper-3x1", "ant-2x4", "mpe-spread", "mpe-spread-discrete"];
 
 pub fn make_env(id: &str, opts: &EnvOptions) -> Result<Box<dyn MultiAgentEnv>> {
     let _ = opts;
+    match id {
+        "mpe-spread" => return Ok(Box::new(super::mpe::Spread::new(true))),
+        "mpe-spread-discrete" => return Ok(Box::new(super::mpe::Spread::new(false))),
+        _ => {}
+    }
     bail!("unknown environment id '{id}'; known ids: {}", ENV_IDS.join(", "))
 }
