@@ -94,3 +94,27 @@ fn bench_env_writes_its_report() {
     assert!(r["env_steps_per_s"].as_f64().unwrap() > 0.0);
     assert!(r["raw_limit_steps_per_s"].as_f64().unwrap() > 0.0);
 }
+
+#[test]
+fn replay_mpe_spread_from_a_world_state() {
+    let dir = tempfile::tempdir().unwrap();
+    let fixture: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/mpe_spread.json"))
+            .unwrap(),
+    )
+    .unwrap();
+    for ep in fixture["episodes"].as_array().unwrap() {
+        let id = if ep["continuous"].as_bool().unwrap() { "mpe-spread" } else { "mpe-spread-discrete" };
+        let mut input = ep["initial"].clone();
+        input["actions"] = ep["actions"].clone();
+        std::fs::write(dir.path().join("in.json"), input.to_string()).unwrap();
+        let (ok, out, err) = macflow(&["env", "replay", "--env", id, "--input", "in.json"], dir.path());
+        assert!(ok, "{err}");
+        let got: serde_json::Value = serde_json::from_str(&out).unwrap();
+        let steps = got["steps"].as_array().unwrap();
+        assert_eq!(steps.len(), 25);
+        assert!(steps[24]["truncated"].as_bool().unwrap());
+        // Exact JSON float round trips make the replay bit-identical to mpe2's recording.
+        assert_eq!(got["steps"], ep["steps"], "{id}");
+    }
+}

@@ -4,6 +4,7 @@
 //! action length, a non-finite or out-of-range action is an [`EnvError`], never a
 //! silent clip or a panic.
 pub mod mamujoco;
+pub mod mpe;
 pub mod registry;
 pub mod replay;
 

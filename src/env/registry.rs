@@ -17,12 +17,17 @@ impl Default for EnvOptions {
 }
 
 /// Every id `make_env` accepts (landmark takes any agent count, e.g. `landmark-40`).
-pub const ENV_IDS: &[&str] = &["halfcheetah-6x1", "hopper-3x1", "ant-2x4"];
+pub const ENV_IDS: &[&str] =
+    &["halfcheetah-6x1", "hopper-3x1", "ant-2x4", "mpe-spread", "mpe-spread-discrete"];
 
 pub fn make_env(id: &str, opts: &EnvOptions) -> Result<Box<dyn MultiAgentEnv>> {
     let robot = id.split('-').next().unwrap_or("");
-    Ok(match robot {
-        "halfcheetah" | "hopper" | "ant" => Box::new(super::mamujoco::MaMuJoCo::new(id, opts.agent_obsk)?),
+    Ok(match id {
+        "mpe-spread" => Box::new(super::mpe::Spread::new(true)),
+        "mpe-spread-discrete" => Box::new(super::mpe::Spread::new(false)),
+        _ if ["halfcheetah", "hopper", "ant"].contains(&robot) => {
+            Box::new(super::mamujoco::MaMuJoCo::new(id, opts.agent_obsk)?)
+        }
         _ => bail!("unknown environment id '{id}'; known ids: {}", ENV_IDS.join(", ")),
     })
 }

@@ -79,7 +79,22 @@ pub fn replay(env_id: &str, opts: &EnvOptions, input: &Value) -> Result<ReplayOu
             e.set_state(&qpos, &qvel)?;
             Box::new(e)
         }
-        other => bail!("replay supports MA-MuJoCo and MPE Spread ids, not '{other}'"),
+        "mpe" => {
+            let mut e = match env_id {
+                "mpe-spread" => super::mpe::Spread::new(true),
+                "mpe-spread-discrete" => super::mpe::Spread::new(false),
+                _ => bail!("unknown MPE id '{env_id}' (known: mpe-spread, mpe-spread-discrete)"),
+            };
+            let state = super::mpe::SpreadState {
+                agent_pos: serde_json::from_value(field(input, "agent_pos")?.clone()).context("agent_pos")?,
+                agent_vel: serde_json::from_value(field(input, "agent_vel")?.clone()).context("agent_vel")?,
+                landmark_pos: serde_json::from_value(field(input, "landmark_pos")?.clone())
+                    .context("landmark_pos")?,
+            };
+            e.set_state(&state)?;
+            Box::new(e)
+        }
+        _ => bail!("replay supports MA-MuJoCo and MPE Spread ids, not '{env_id}'"),
     };
     run(env.as_mut(), field(input, "actions")?)
 }
