@@ -3,6 +3,7 @@
 //! Every environment validates what it is given: a wrong number of agents, a wrong
 //! action length, a non-finite or out-of-range action is an [`EnvError`], never a
 //! silent clip or a panic.
+pub mod didactic;
 pub mod registry;
 
 pub use registry::{EnvOptions, make_env};

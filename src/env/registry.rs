@@ -1,6 +1,6 @@
 //! Environment ids and construction: the one place that maps an id such as
 //! `halfcheetah-6x1` to an environment.
-use super::MultiAgentEnv;
+use super::{BehaviourPolicy, MultiAgentEnv, RandomPolicy, didactic};
 use anyhow::{Result, bail};
 
 /// Options that change an environment's shape.
@@ -17,9 +17,57 @@ impl Default for EnvOptions {
 }
 
 /// Every id `make_env` accepts (landmark takes any agent count, e.g. `landmark-40`).
-pub const ENV_IDS: &[&str] = &["halfcheetah-6x1", "hopper-3x1", "ant-2x4"];
+pub const ENV_IDS: &[&str] =
+    &["halfcheetah-6x1", "hopper-3x1", "ant-2x4", "landmark-3", "pure-coordination", "payoff", "xor"];
 
 pub fn make_env(id: &str, opts: &EnvOptions) -> Result<Box<dyn MultiAgentEnv>> {
     let _ = opts;
+    if let Some(env) = didactic::make(id)? {
+        return Ok(env);
+    }
     bail!("unknown environment id '{id}'; known ids: {}", ENV_IDS.join(", "))
+}
+
+/// The behaviour policy `name` for writing datasets of env `env_id`: `random`
+/// ([`RandomPolicy`]) for every env; `expert` (`landmark-<N>`), `biased`
+/// (pure-coordination), `zeta=<value in [0,1]>` (payoff) and `modes` (xor) for the
+/// didactic generators.
+pub fn behaviour_policy(env_id: &str, name: &str) -> Result<Box<dyn BehaviourPolicy>> {
+    if let Some(policy) = didactic::behaviour_policy(env_id, name)? {
+        return Ok(policy);
+    }
+    if !ENV_IDS.contains(&env_id) {
+        bail!("unknown environment id '{env_id}'; known ids: {}", ENV_IDS.join(", "));
+    }
+    match name {
+        "random" => Ok(Box::new(RandomPolicy)),
+        _ => bail!("unknown behaviour policy '{name}' for env '{env_id}'; valid names: random"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn didactic_ids_are_registered() {
+        for id in ["landmark-3", "landmark-17", "landmark-40", "pure-coordination", "payoff", "xor"] {
+            assert_eq!(make_env(id, &EnvOptions::default()).unwrap().spec().id, id);
+        }
+        for id in ["landmark-2", "landmark-41", "landmark-abc", "nope"] {
+            assert!(make_env(id, &EnvOptions::default()).is_err(), "{id}");
+        }
+    }
+
+    #[test]
+    fn behaviour_policies_by_name() {
+        assert!(behaviour_policy("landmark-7", "expert").unwrap().describe().starts_with("expert"));
+        assert!(behaviour_policy("payoff", "zeta=0.5").unwrap().describe().starts_with("zeta=0.5"));
+        assert!(behaviour_policy("halfcheetah-6x1", "random").unwrap().describe().starts_with("random"));
+        let err = behaviour_policy("payoff", "biased").err().unwrap().to_string();
+        assert!(err.contains("valid names: random, zeta=<value in [0,1]>"), "{err}");
+        let err = behaviour_policy("hopper-3x1", "expert").err().unwrap().to_string();
+        assert!(err.contains("valid names: random"), "{err}");
+        assert!(behaviour_policy("nope", "random").is_err());
+    }
 }
