@@ -37,7 +37,7 @@ fn collect_refuses_to_overwrite_and_bad_env_leaves_nothing() {
         &["collect", "--env", "hopper-3x1", "--policy", "expert", "--out", "x.safetensors"],
         dir.path(),
     );
-    assert!(!ok && err.contains("unknown behaviour policy 'expert'"), "{err}");
+    assert!(!ok && err.contains("unknown behaviour policy 'expert' for env 'hopper-3x1'"), "{err}");
     assert!(!dir.path().join("x.safetensors").exists());
 }
 
