@@ -43,37 +43,44 @@ pub fn machine() -> String {
 }
 
 /// In-process MA-MuJoCo steps/s against the raw `mj_step` rate of the same model.
+///
+/// The raw rounds replay exactly the physics of the env rounds (the same controls, the
+/// same resets at the same steps), so the two differ only by what the env adds:
+/// validation, action routing, `mj_rnePostConstraint`, observations, reward, flags.
 pub fn bench_env(env_id: &str, steps: usize, rounds: usize) -> Result<EnvBench> {
     let mut env = MaMuJoCo::new(env_id, 1)?;
     let mut raw = MaMuJoCo::new(env_id, 1)?;
     let frame_skip = env.robot().frame_skip();
-    // A pool of random joint actions, drawn before timing.
+    // Random joint actions, drawn before timing, and their control vectors.
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     env.reset(0);
-    let pool: Vec<Vec<Action>> = (0..1024).map(|_| RandomPolicy.act(&env, &mut rng)).collect();
+    let actions: Vec<Vec<Action>> = (0..steps).map(|_| RandomPolicy.act(&env, &mut rng)).collect();
+    let ctrls: Vec<Vec<f64>> = actions.iter().map(|a| env.joint_to_ctrl(a)).collect();
     let (mut env_rates, mut raw_step_s) = (Vec::new(), Vec::new());
-    let mut episode = 0;
     for _ in 0..rounds {
+        let mut resets = Vec::new();
+        env.reset(0);
         let t0 = Instant::now();
-        for i in 0..steps {
-            let s = env.step(&pool[i % pool.len()])?;
+        for (i, a) in actions.iter().enumerate() {
+            let s = env.step(a)?;
             if s.terminated || s.truncated {
-                episode += 1;
-                env.reset(episode);
+                env.reset(i as u64 + 1);
+                resets.push(i);
             }
         }
         env_rates.push(steps as f64 / t0.elapsed().as_secs_f64());
 
         raw.reset(0);
-        let n_raw = steps * frame_skip;
+        let mut next_reset = resets.iter().peekable();
         let t0 = Instant::now();
-        for i in 0..n_raw {
-            raw.raw_mj_step();
-            if i % 5000 == 4999 {
-                raw.reset(i as u64); // keep the state in the regime the env sees
+        for (i, c) in ctrls.iter().enumerate() {
+            raw.raw_physics_step(c);
+            if next_reset.peek() == Some(&&i) {
+                next_reset.next();
+                raw.reset(i as u64 + 1);
             }
         }
-        raw_step_s.push(t0.elapsed().as_secs_f64() / n_raw as f64);
+        raw_step_s.push(t0.elapsed().as_secs_f64() / (steps * frame_skip) as f64);
     }
     let mj_step_s = median(raw_step_s);
     let env_steps_per_s = median(env_rates);

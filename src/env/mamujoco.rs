@@ -450,9 +450,26 @@ impl MaMuJoCo {
         self.data.qvel()
     }
 
-    /// Raw physics rate reference: one `mj_step` with the current controls.
-    pub fn raw_mj_step(&mut self) {
-        self.data.step();
+    /// The global MuJoCo control vector for a (valid) joint action.
+    pub fn joint_to_ctrl(&self, actions: &[Action]) -> Vec<f64> {
+        let mut ctrl = vec![0.0; self.ctrl.len()];
+        for (acts, action) in self.act_map.iter().zip(actions) {
+            if let Action::Continuous(a) = action {
+                for (&global, &value) in acts.iter().zip(a) {
+                    ctrl[global] = value;
+                }
+            }
+        }
+        ctrl
+    }
+
+    /// The raw physics of one env step and nothing else: set `ctrl`, `frame_skip`
+    /// calls of `mj_step`. The env benchmark's reference.
+    pub fn raw_physics_step(&mut self, ctrl: &[f64]) {
+        self.data.ctrl_mut().copy_from_slice(ctrl);
+        for _ in 0..self.robot.frame_skip() {
+            self.data.step();
+        }
     }
 
     fn read(values: &[f64], r: Read, out: &mut Vec<f64>) {
