@@ -21,6 +21,7 @@
 //! build a TD target from it ([`Dataset::has_next`] says which rows do).
 //!
 //! The metadata (header key `macflow`, a JSON string) is [`DatasetMeta`].
+pub mod batch;
 pub mod collect;
 
 use crate::env::{ActionSpace, EnvSpec};
