@@ -45,6 +45,70 @@ enum Command {
         #[command(subcommand)]
         command: EnvCommand,
     },
+    /// Train an algorithm offline on a dataset.
+    Train {
+        #[arg(long, default_value = "macflow")]
+        algo: String,
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long, default_value_t = 10000)]
+        steps: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 64)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 1000)]
+        eval_every: usize,
+        #[arg(long, default_value_t = 10)]
+        eval_episodes: usize,
+        #[arg(long, default_value_t = 200)]
+        log_every: usize,
+        #[arg(long)]
+        out: PathBuf,
+        /// Tensor backend: flex (default) or ndarray.
+        #[arg(long, default_value = "flex")]
+        device: macflow::nn::DeviceKind,
+        /// Hidden sizes of every network, e.g. 512,512,512,512 (the paper's default).
+        #[arg(long, value_delimiter = ',')]
+        hidden: Option<Vec<usize>>,
+        /// Further config overrides as a JSON object, e.g. '{"alpha": 1.0, "td_actions": "one_step"}'.
+        #[arg(long)]
+        config: Option<String>,
+        #[arg(long, default_value_t = 1)]
+        agent_obsk: usize,
+    },
+    /// Evaluate a checkpoint in its environment.
+    Eval {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        env: String,
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value = "flex")]
+        device: macflow::nn::DeviceKind,
+        #[arg(long, default_value_t = 1)]
+        agent_obsk: usize,
+    },
+    /// Run one of the paper's didactic experiments and write its report.
+    Experiment {
+        /// pure-coordination
+        name: String,
+        #[arg(long)]
+        report: PathBuf,
+        #[arg(long, default_value_t = 3000)]
+        steps: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, value_delimiter = ',', default_value = "256,256")]
+        hidden: Vec<usize>,
+        #[arg(long, default_value = "flex")]
+        device: macflow::nn::DeviceKind,
+    },
     /// Benchmarks (figures for the README).
     Bench {
         #[command(subcommand)]
@@ -156,6 +220,79 @@ fn main() -> Result<()> {
                 .with_context(|| format!("replaying {}", input.display()))?;
             println!("{}", serde_json::to_string(&out)?);
             Ok(())
+        }
+        Some(Command::Train {
+            algo,
+            env,
+            dataset,
+            steps,
+            seed,
+            batch_size,
+            eval_every,
+            eval_episodes,
+            log_every,
+            out,
+            device,
+            hidden,
+            config,
+            agent_obsk,
+        }) => {
+            let mut overrides = match &config {
+                Some(text) => {
+                    serde_json::from_str::<serde_json::Value>(text).context("--config is not valid JSON")?
+                }
+                None => serde_json::json!({}),
+            };
+            if let Some(h) = hidden {
+                overrides["hidden"] = serde_json::json!(h);
+            }
+            let opts = macflow::train::TrainOptions {
+                algo,
+                env,
+                dataset,
+                steps,
+                seed,
+                batch_size,
+                eval_every,
+                eval_episodes,
+                log_every,
+                out: out.clone(),
+                device,
+                overrides: Some(overrides),
+                agent_obsk,
+                progress: true,
+            };
+            let r = macflow::train::train(&opts)?;
+            println!(
+                "{} on {}: {} steps in {:.1} s ({:.1} ms/update); final return {:.3} ± {:.3} (dataset {:.3}); run in {}",
+                r.algo,
+                r.env,
+                r.steps,
+                r.seconds,
+                r.ms_per_update,
+                r.final_eval.mean_return,
+                r.final_eval.std_return,
+                r.dataset_mean_return,
+                out.display()
+            );
+            Ok(())
+        }
+        Some(Command::Eval { checkpoint, env, episodes, seed, device, agent_obsk }) => {
+            let r = macflow::train::eval_checkpoint(&checkpoint, &env, episodes, seed, device, agent_obsk)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+            Ok(())
+        }
+        Some(Command::Experiment { name, report, steps, seed, hidden, device }) => {
+            let opts =
+                macflow::experiment::ExperimentOptions { steps, seed, hidden, device, ..Default::default() };
+            let value = match name.as_str() {
+                "pure-coordination" => {
+                    serde_json::to_value(macflow::experiment::pure_coordination::run(&opts)?)?
+                }
+                other => bail!("unknown experiment '{other}'; known: pure-coordination"),
+            };
+            println!("{}", serde_json::to_string_pretty(&value)?);
+            write_json(&report, &value)
         }
         Some(Command::Bench { command: BenchCommand::Env { env, steps, rounds, report } }) => {
             let b = macflow::bench::bench_env(&env, steps, rounds)?;

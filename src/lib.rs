@@ -5,7 +5,13 @@
 //!   implementations: MA-MuJoCo, MPE Spread, the paper's didactic games.
 //! * [`data`]: the one dataset format (safetensors + JSON metadata) and collection.
 //! * [`bench`]: measured benchmarks behind `macflow bench ...`.
+pub mod algo;
 pub mod bench;
 pub mod data;
 pub mod env;
+pub mod eval;
+pub mod experiment;
 pub mod fsutil;
+pub mod nn;
+pub mod plot;
+pub mod train;

@@ -1,0 +1,827 @@
+//! MAC-Flow (paper Algorithm 1): a joint flow-matching policy over all agents' actions
+//! (Stage I), individual critics trained under IGM with a mean mixer, and one-step
+//! per-agent policies distilled from the joint flow while maximizing Q_tot (Stage II).
+//! At deployment agent i acts with `μ_wi(o_i, z_i)` alone: one forward pass of its own
+//! observation.
+//!
+//! One [`MacFlow::update`] on a batch runs, in the order of Algorithm 1:
+//! 1. **flow BC** (eq. 8): `‖v_φ(t, o, x_t) − (a − x_0)‖²` on the joint observation and
+//!    joint action (`flow = individual`: per-agent flows, the ablation of appendix G);
+//! 2. **critic**: TD on `Q_tot = mean_i Q_θi(o_i, a_i)` with next joint actions sampled
+//!    from the joint flow by Euler integration (Algorithm 2; `td_actions = one_step` takes
+//!    them from the one-step policies instead, as the authors' released code does);
+//!    twin critics combined by their mean; Polyak-averaged targets;
+//! 3. **distillation** (eq. 12): `−Q_tot(o, μ_w(o, z)) / mean|Q_tot| + α Σ_i ‖μ_wi(o_i, z_i) − [μ_φ(o, z)]_i‖²`
+//!    with the *same* noise z in both terms, which is what makes the W2 bound of
+//!    Proposition 3.2 hold: `sqrt` of the distillation term bounds W2(π_w, π_φ) and is
+//!    logged as `w2_upper_bound`.
+//!
+//! Discrete actions (appendix E): the flow runs on one-hot actions; the one-step head
+//! outputs logits; distillation is the cross-entropy against the argmax of the
+//! Euler-integrated flow; Q guidance is the expected Q under the head's softmax (the
+//! critic gives Q for every action), with illegal actions masked before the softmax.
+//!
+//! Choices where the paper is silent, made as its users would expect:
+//! * TD is taken on the mixed value (`mean_i r_i + γ mean_i Q̄_i`), as value decomposition
+//!   with a mixer does (VDN); with MA-MuJoCo's shared reward it equals per-agent TD on
+//!   the mean.
+//! * Flow BC and distillation average over rows and sum over agents and action
+//!   dimensions as written in eqs. (8) and (12) respectively; the Q term is normalized by
+//!   `1 / mean|Q_tot|` (stop-gradient), as in FQL.
+//! * Actor networks have no LayerNorm by default (FQL's default); every critic has it.
+use super::nets::{
+    AgentMlp, Sharing, TwinCritic, TwinJoint, euler, flow_matching_loss, normal, tensor2, to_vec, uniform,
+};
+use super::{Algorithm, Metrics};
+use crate::data::batch::Batch;
+use crate::env::{Action, ActionSpace, EnvSpec};
+use crate::nn::{
+    Adam, AdamSettings, DeviceKind, Mlp, MlpConfig, module_from_bytes, module_to_bytes, polyak_update,
+};
+use anyhow::{Context, Result, bail, ensure};
+use burn::module::Module;
+use burn::tensor::activation::{log_softmax, softmax};
+use burn::tensor::{Device, Tensor};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::cell::RefCell;
+use std::path::Path;
+
+/// Where the flow BC of Stage I lives.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FlowKind {
+    /// `v(t, o, x)` over the joint observation and joint action (the paper).
+    #[default]
+    Joint,
+    /// One flow per agent on its own observation (ablation, appendix G).
+    Individual,
+}
+
+/// How the value is factorized.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CriticKind {
+    /// Individual critics Q_θi(o_i, a_i), Q_tot their mean (IGM with the mean mixer).
+    #[default]
+    Igm,
+    /// One centralized critic Q(o, a) on the joint observation and action (ablation).
+    Centralized,
+}
+
+/// Where the next actions of the TD target come from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TdActions {
+    /// Sampled from the joint flow by Euler integration (Algorithm 1, the paper).
+    #[default]
+    JointFlow,
+    /// From the one-step policies (the authors' released code; one rollout cheaper).
+    OneStep,
+}
+
+/// Every hyperparameter of MAC-Flow with the paper's defaults (appendix E, table of
+/// hyperparameters).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MacFlowConfig {
+    /// Hidden sizes of every network.
+    pub hidden: Vec<usize>,
+    pub actor_layer_norm: bool,
+    pub critic_layer_norm: bool,
+    pub adam: AdamSettings,
+    pub discount: f64,
+    /// Polyak coefficient of the target critics.
+    pub tau: f64,
+    /// BC distillation coefficient α of eq. (12).
+    pub alpha: f64,
+    /// Euler steps M of Algorithm 2.
+    pub flow_steps: usize,
+    /// Normalize the Q term by 1/mean|Q| (stop-gradient).
+    pub normalize_q: bool,
+    pub flow: FlowKind,
+    pub critic: CriticKind,
+    pub td_actions: TdActions,
+    /// Ablation switch: `false` drops the Q term of eq. (12) (pure distillation).
+    pub q_max: bool,
+    /// Ablation switch: `false` skips Stage II; the joint flow itself acts (centralized).
+    pub distill: bool,
+    pub sharing: Sharing,
+    /// Discrete deployment: 0 takes the argmax, > 0 samples softmax(logits / T).
+    pub temperature: f64,
+}
+
+impl Default for MacFlowConfig {
+    fn default() -> Self {
+        MacFlowConfig {
+            hidden: vec![512, 512, 512, 512],
+            actor_layer_norm: false,
+            critic_layer_norm: true,
+            adam: AdamSettings::default(),
+            discount: 0.995,
+            tau: 0.005,
+            alpha: 3.0,
+            flow_steps: 10,
+            normalize_q: true,
+            flow: FlowKind::Joint,
+            critic: CriticKind::Igm,
+            td_actions: TdActions::JointFlow,
+            q_max: true,
+            distill: true,
+            sharing: Sharing::Shared,
+            temperature: 0.0,
+        }
+    }
+}
+
+impl MacFlowConfig {
+    pub fn validate(&self) -> Result<()> {
+        ensure!(
+            !self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0),
+            "hidden sizes must be positive"
+        );
+        ensure!((0.0..=1.0).contains(&self.discount), "discount must be in [0, 1], got {}", self.discount);
+        ensure!((0.0..=1.0).contains(&self.tau), "tau must be in [0, 1], got {}", self.tau);
+        ensure!(self.alpha >= 0.0 && self.alpha.is_finite(), "alpha must be >= 0, got {}", self.alpha);
+        ensure!(self.flow_steps >= 1, "flow_steps must be at least 1");
+        ensure!(self.temperature >= 0.0, "temperature must be >= 0");
+        ensure!(
+            self.distill || self.td_actions == TdActions::JointFlow,
+            "td_actions = one_step needs distill = true"
+        );
+        Ok(())
+    }
+}
+
+/// All of MAC-Flow's networks: the checkpoint.
+#[derive(Module, Debug)]
+pub struct MacFlowNets {
+    /// Stage I, the joint flow v_φ(t, o, x) (`flow = joint`).
+    pub joint_flow: Option<Mlp>,
+    /// Stage I, per-agent flows (`flow = individual`).
+    pub individual_flow: Option<AgentMlp>,
+    /// Stage II, the one-step policies μ_wi(o_i, z_i).
+    pub one_step_policy: AgentMlp,
+    /// Individual critics Q_θi (twin), and their Polyak targets.
+    pub igm_critic: Option<TwinCritic>,
+    pub target_igm_critic: Option<TwinCritic>,
+    /// The centralized-critic ablation.
+    pub central_critic: Option<TwinJoint>,
+    pub target_central_critic: Option<TwinJoint>,
+}
+
+/// Problem sizes, fixed by the env spec.
+#[derive(Clone, Copy, Debug)]
+struct Shape {
+    n: usize,
+    o: usize,
+    /// Action width: the box dimension, or K one-hot entries.
+    a: usize,
+    discrete: bool,
+}
+
+pub struct MacFlow {
+    cfg: MacFlowConfig,
+    spec: EnvSpec,
+    shape: Shape,
+    device_kind: DeviceKind,
+    train_device: Device,
+    infer_device: Device,
+    nets: Option<MacFlowNets>,
+    flow_opt: Adam,
+    critic_opt: Adam,
+    actor_opt: Adam,
+    /// Inference copies (no autodiff), rebuilt after each update when first needed.
+    deploy: RefCell<Option<MacFlowNets>>,
+    updates: u64,
+}
+
+fn build_nets(cfg: &MacFlowConfig, s: Shape, seed: u64, device: &Device) -> Result<MacFlowNets> {
+    let h = &cfg.hidden;
+    let (n, o, a) = (s.n, s.o, s.a);
+    let (joint_flow, individual_flow) = match cfg.flow {
+        FlowKind::Joint => (
+            Some(MlpConfig::new(n * o + n * a + 1, h, n * a, cfg.actor_layer_norm).init(seed, device)?),
+            None,
+        ),
+        FlowKind::Individual => (
+            None,
+            Some(AgentMlp::new(
+                cfg.sharing,
+                n,
+                &MlpConfig::new(o + a + 1, h, a, cfg.actor_layer_norm),
+                seed,
+                device,
+            )?),
+        ),
+    };
+    let one_step_policy = AgentMlp::new(
+        cfg.sharing,
+        n,
+        &MlpConfig::new(o + a, h, a, cfg.actor_layer_norm),
+        seed + 100,
+        device,
+    )?;
+    // Discrete critics give Q for every action from the observation; continuous ones
+    // take the action as input.
+    let (cin, cout) = if s.discrete { (o, a) } else { (o + a, 1) };
+    let igm = |seed: u64| -> Result<TwinCritic> {
+        Ok(TwinCritic {
+            heads: (0..2)
+                .map(|k| {
+                    AgentMlp::new(
+                        cfg.sharing,
+                        n,
+                        &MlpConfig::new(cin, h, cout, cfg.critic_layer_norm),
+                        seed + k,
+                        device,
+                    )
+                })
+                .collect::<Result<_>>()?,
+        })
+    };
+    let central = |seed: u64| -> Result<TwinJoint> {
+        Ok(TwinJoint {
+            heads: (0..2)
+                .map(|k| MlpConfig::new(n * o + n * a, h, 1, cfg.critic_layer_norm).init(seed + k, device))
+                .collect::<Result<_>>()?,
+        })
+    };
+    let (igm_critic, target_igm_critic, central_critic, target_central_critic) = match cfg.critic {
+        // Targets start as copies of the online critics (same seed, same weights).
+        CriticKind::Igm => (Some(igm(seed + 200)?), Some(igm(seed + 200)?), None, None),
+        CriticKind::Centralized => (None, None, Some(central(seed + 200)?), Some(central(seed + 200)?)),
+    };
+    Ok(MacFlowNets {
+        joint_flow,
+        individual_flow,
+        one_step_policy,
+        igm_critic,
+        target_igm_critic,
+        central_critic,
+        target_central_critic,
+    })
+}
+
+impl MacFlow {
+    pub fn new(spec: &EnvSpec, cfg: MacFlowConfig, device_kind: DeviceKind, seed: u64) -> Result<Self> {
+        cfg.validate()?;
+        let discrete = spec.is_discrete();
+        if discrete && spec.agents.iter().any(|a| !a.action.is_discrete()) {
+            bail!("{}: mixed discrete and continuous agents are not supported", spec.id);
+        }
+        if !discrete
+            && spec.agents.iter().any(|a| !matches!(a.action, ActionSpace::Continuous { low, high, .. } if low == -1.0 && high == 1.0))
+        {
+            bail!(
+                "{}: MAC-Flow's continuous actions live in [-1, 1] (the flow and policies are clipped there); \
+                 this env's action bounds differ",
+                spec.id
+            );
+        }
+        if discrete && cfg.critic == CriticKind::Centralized {
+            bail!("the centralized-critic ablation is implemented for continuous actions only");
+        }
+        let shape = Shape { n: spec.n_agents(), o: spec.max_obs_dim(), a: spec.max_action_width(), discrete };
+        let train_device = device_kind.autodiff_device();
+        let nets = build_nets(&cfg, shape, seed, &train_device)?;
+        Ok(MacFlow {
+            flow_opt: Adam::new(&cfg.adam),
+            critic_opt: Adam::new(&cfg.adam),
+            actor_opt: Adam::new(&cfg.adam),
+            cfg,
+            spec: spec.clone(),
+            shape,
+            device_kind,
+            train_device,
+            infer_device: device_kind.device(),
+            nets: Some(nets),
+            deploy: RefCell::new(None),
+            updates: 0,
+        })
+    }
+
+    pub fn config(&self) -> &MacFlowConfig {
+        &self.cfg
+    }
+
+    fn nets(&self) -> &MacFlowNets {
+        self.nets.as_ref().expect("networks present outside update")
+    }
+
+    /// Runs `f` with the inference (no-autodiff) copy of the networks.
+    fn with_deploy<R>(&self, f: impl FnOnce(&MacFlowNets) -> R) -> R {
+        let mut cache = self.deploy.borrow_mut();
+        let nets = cache.get_or_insert_with(|| self.nets().valid());
+        f(nets)
+    }
+
+    /// μ_φ(o, z): joint actions from the flow by Euler integration, on the inference
+    /// device. `obs` is `[B, N, O]` flat, `z` `[B, N, A]` flat; returns `[B, N, A]` flat
+    /// (continuous: clipped to [-1, 1]; discrete: the raw integrated one-hot relaxation).
+    fn sample_flow(&self, nets: &MacFlowNets, obs: &[f32], z: Vec<f32>, b: usize) -> Vec<f32> {
+        let Shape { n, o, a, discrete } = self.shape;
+        let d = &self.infer_device;
+        let out = match (&nets.joint_flow, &nets.individual_flow) {
+            (Some(flow), _) => to_vec(euler(
+                flow,
+                tensor2(obs.to_vec(), b, n * o, d),
+                tensor2(z, b, n * a, d),
+                self.cfg.flow_steps,
+            )),
+            (None, Some(flow)) => to_vec(euler(
+                flow,
+                tensor2(obs.to_vec(), b * n, o, d),
+                tensor2(z, b * n, a, d),
+                self.cfg.flow_steps,
+            )),
+            (None, None) => unreachable!("one flow is always built"),
+        };
+        if discrete { out } else { out.into_iter().map(|x| x.clamp(-1.0, 1.0)).collect() }
+    }
+
+    /// One-step policy outputs (actions, or logits for discrete) on the inference device.
+    fn one_step_outputs(&self, nets: &MacFlowNets, obs: &[f32], z: &[f32], rows: usize) -> Vec<f32> {
+        let Shape { o, a, .. } = self.shape;
+        let d = &self.infer_device;
+        let input = Tensor::cat(vec![tensor2(obs.to_vec(), rows, o, d), tensor2(z.to_vec(), rows, a, d)], 1);
+        to_vec(nets.one_step_policy.forward(input))
+    }
+
+    /// Turns per-agent outputs `[rows, A]` into actions: clipped boxes, or the argmax over
+    /// legal actions (`masks` `[rows, A]` of 0/1) for discrete spaces.
+    fn to_actions(&self, out: &[f32], masks: Option<&[f32]>) -> Vec<f32> {
+        let a = self.shape.a;
+        if !self.shape.discrete {
+            return out.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
+        }
+        let mut onehot = vec![0.0f32; out.len()];
+        for (r, row) in out.chunks(a).enumerate() {
+            let best = (0..a)
+                .filter(|&k| masks.is_none_or(|m| m[r * a + k] > 0.5))
+                .max_by(|&i, &j| row[i].total_cmp(&row[j]))
+                .unwrap_or(0);
+            onehot[r * a + best] = 1.0;
+        }
+        onehot
+    }
+
+    /// Q̄_tot(o', a') from the target critics, on the inference device: `[B]`.
+    fn target_q_tot(&self, nets: &MacFlowNets, next_obs: &[f32], next_actions: &[f32], b: usize) -> Vec<f32> {
+        let Shape { n, o, a, discrete } = self.shape;
+        let d = &self.infer_device;
+        match (&nets.target_igm_critic, &nets.target_central_critic) {
+            (Some(critic), _) => {
+                let q = if discrete {
+                    let qall = to_vec(critic.forward_mean(tensor2(next_obs.to_vec(), b * n, o, d)));
+                    qall.chunks(a)
+                        .zip(next_actions.chunks(a))
+                        .map(|(q, oh)| q.iter().zip(oh).map(|(x, y)| x * y).sum())
+                        .collect()
+                } else {
+                    let input = Tensor::cat(
+                        vec![
+                            tensor2(next_obs.to_vec(), b * n, o, d),
+                            tensor2(next_actions.to_vec(), b * n, a, d),
+                        ],
+                        1,
+                    );
+                    to_vec(critic.forward_mean(input))
+                };
+                q.chunks(n).map(|qs: &[f32]| qs.iter().sum::<f32>() / n as f32).collect()
+            }
+            (None, Some(critic)) => {
+                let input = Tensor::cat(
+                    vec![
+                        tensor2(next_obs.to_vec(), b, n * o, d),
+                        tensor2(next_actions.to_vec(), b, n * a, d),
+                    ],
+                    1,
+                );
+                to_vec(critic.forward_mean(input))
+            }
+            (None, None) => unreachable!("one critic is always built"),
+        }
+    }
+
+    /// `samples` draws of the joint flow μ_φ(o, z) at the joint observation `obs`
+    /// (padded per agent): `[samples, N, A]` flat; discrete flows give the integrated
+    /// one-hot relaxation, whose per-agent argmax is the action.
+    pub fn sample_joint_flow(&self, obs: &[Vec<f64>], samples: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
+        let Shape { n, o, a, .. } = self.shape;
+        let mut flat = vec![0.0f32; samples * n * o];
+        for s in 0..samples {
+            for (i, oi) in obs.iter().enumerate() {
+                for (j, &x) in oi.iter().enumerate() {
+                    flat[(s * n + i) * o + j] = x as f32;
+                }
+            }
+        }
+        let z = normal(rng, samples * n * a);
+        self.with_deploy(|nets| self.sample_flow(nets, &flat, z, samples))
+    }
+
+    /// `samples` draws of agent `agent`'s one-step policy μ_wi(o_i, z_i): `[samples, A]`
+    /// flat (actions, or logits for discrete spaces).
+    pub fn sample_one_step(
+        &self,
+        agent: usize,
+        obs: &[f64],
+        samples: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<f32> {
+        let Shape { o, a, .. } = self.shape;
+        let d = &self.infer_device;
+        let mut x = vec![0.0f32; samples * o];
+        for s in 0..samples {
+            for (j, &v) in obs.iter().enumerate() {
+                x[s * o + j] = v as f32;
+            }
+        }
+        let z = normal(rng, samples * a);
+        self.with_deploy(|nets| {
+            let input = Tensor::cat(vec![tensor2(x, samples, o, d), tensor2(z, samples, a, d)], 1);
+            to_vec(nets.one_step_policy.forward_agent(agent, input))
+        })
+    }
+
+    fn check_batch(&self, batch: &Batch) -> Result<()> {
+        let Shape { n, o, a, discrete } = self.shape;
+        let d = batch.dims;
+        ensure!(
+            d.n == n && d.o == o && d.a == a,
+            "batch has [N, O, A] = [{}, {}, {}], the algorithm was built for [{n}, {o}, {a}] ({})",
+            d.n,
+            d.o,
+            d.a,
+            self.spec.id
+        );
+        ensure!(
+            discrete == (d.k > 0),
+            "batch is {} but {} is {}",
+            if d.k > 0 { "discrete" } else { "continuous" },
+            self.spec.id,
+            if discrete { "discrete" } else { "continuous" }
+        );
+        Ok(())
+    }
+}
+
+impl Algorithm for MacFlow {
+    fn name(&self) -> &str {
+        "macflow"
+    }
+
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn update(&mut self, batch: &Batch, rng: &mut ChaCha8Rng) -> Result<Metrics> {
+        self.check_batch(batch)?;
+        let Shape { n, o, a, discrete } = self.shape;
+        let b = batch.size;
+        let dev = self.train_device.clone();
+        let mut m = Metrics::new();
+        let cfg = self.cfg.clone();
+        let obs_agent = || tensor2(batch.obs.clone(), b * n, o, &dev);
+        let act_agent = || tensor2(batch.actions.clone(), b * n, a, &dev);
+
+        // Inference copies of the networks as they are before this update: the TD target
+        // uses them (the flow and target critics), as Algorithm 1 does.
+        let before = self.nets().valid();
+        let mut nets = self.nets.take().expect("networks present");
+
+        // 1. Flow BC (eq. 8).
+        let x0 = normal(rng, b * n * a);
+        let t = uniform(rng, b);
+        let flow_loss = match cfg.flow {
+            FlowKind::Joint => {
+                let flow = nets.joint_flow.take().expect("joint flow");
+                let loss = flow_matching_loss(
+                    &flow,
+                    tensor2(batch.obs.clone(), b, n * o, &dev),
+                    tensor2(batch.actions.clone(), b, n * a, &dev),
+                    tensor2(x0, b, n * a, &dev),
+                    tensor2(t, b, 1, &dev),
+                );
+                let value = loss.clone().into_scalar::<f32>() as f64;
+                nets.joint_flow = Some(self.flow_opt.step(flow, loss));
+                value
+            }
+            FlowKind::Individual => {
+                let flow = nets.individual_flow.take().expect("individual flow");
+                let t_agent: Vec<f32> = t.iter().flat_map(|&ti| std::iter::repeat_n(ti, n)).collect();
+                let loss = flow_matching_loss(
+                    &flow,
+                    obs_agent(),
+                    act_agent(),
+                    tensor2(x0, b * n, a, &dev),
+                    tensor2(t_agent, b * n, 1, &dev),
+                );
+                let value = loss.clone().into_scalar::<f32>() as f64;
+                nets.individual_flow = Some(self.flow_opt.step(flow, loss));
+                value
+            }
+        };
+        m.insert("flow_loss".into(), flow_loss);
+
+        // 2. Critic: TD on Q_tot with next actions from the flow (or the one-step policy).
+        let z_next = normal(rng, b * n * a);
+        let next_actions = match cfg.td_actions {
+            TdActions::JointFlow => {
+                let raw = self.sample_flow(&before, &batch.next_obs, z_next, b);
+                if discrete { self.to_actions(&raw, batch.next_legal.as_deref()) } else { raw }
+            }
+            TdActions::OneStep => {
+                let out = self.one_step_outputs(&before, &batch.next_obs, &z_next, b * n);
+                self.to_actions(&out, batch.next_legal.as_deref())
+            }
+        };
+        let q_next = self.target_q_tot(&before, &batch.next_obs, &next_actions, b);
+        let targets: Vec<f32> = (0..b)
+            .map(|i| {
+                let r = batch.rewards[i * n..(i + 1) * n].iter().sum::<f32>() / n as f32;
+                r + cfg.discount as f32 * (1.0 - batch.terminal[i]) * q_next[i]
+            })
+            .collect();
+        let y = tensor2(targets, b, 1, &dev);
+        let q_heads: Vec<Tensor<2>> = match (&nets.igm_critic, &nets.central_critic) {
+            (Some(critic), _) => {
+                let per_agent = if discrete {
+                    critic
+                        .forward_each(obs_agent())
+                        .into_iter()
+                        .map(|q| (q * act_agent()).sum_dim(1))
+                        .collect::<Vec<_>>()
+                } else {
+                    critic.forward_each(Tensor::cat(vec![obs_agent(), act_agent()], 1))
+                };
+                per_agent.into_iter().map(|q| q.reshape([b, n]).mean_dim(1)).collect()
+            }
+            (None, Some(critic)) => critic.forward_each(Tensor::cat(
+                vec![
+                    tensor2(batch.obs.clone(), b, n * o, &dev),
+                    tensor2(batch.actions.clone(), b, n * a, &dev),
+                ],
+                1,
+            )),
+            (None, None) => unreachable!(),
+        };
+        let q_data = to_vec(q_heads[0].clone().detach());
+        let critic_loss =
+            q_heads.into_iter().map(|q| (q - y.clone()).square().mean()).reduce(|x, z| x + z).expect("twin");
+        m.insert("critic_loss".into(), critic_loss.clone().into_scalar::<f32>() as f64);
+        m.insert("q_mean".into(), q_data.iter().map(|&q| q as f64).sum::<f64>() / b as f64);
+        m.insert("q_max".into(), q_data.iter().fold(f32::NEG_INFINITY, |x, &q| x.max(q)) as f64);
+        m.insert("q_min".into(), q_data.iter().fold(f32::INFINITY, |x, &q| x.min(q)) as f64);
+        match cfg.critic {
+            CriticKind::Igm => {
+                nets.igm_critic =
+                    Some(self.critic_opt.step(nets.igm_critic.take().expect("critic"), critic_loss))
+            }
+            CriticKind::Centralized => {
+                nets.central_critic =
+                    Some(self.critic_opt.step(nets.central_critic.take().expect("critic"), critic_loss))
+            }
+        }
+
+        // 3. Distillation with Q maximization (eq. 12), same noise z for both policies.
+        if cfg.distill {
+            let z = normal(rng, b * n * a);
+            let flow_out = self.sample_flow(&before, &batch.obs, z.clone(), b);
+            let target = if discrete { self.to_actions(&flow_out, batch.legal.as_deref()) } else { flow_out };
+            let target = tensor2(target, b * n, a, &dev);
+            let out =
+                nets.one_step_policy.forward(Tensor::cat(vec![obs_agent(), tensor2(z, b * n, a, &dev)], 1));
+            let (distill, q_tot) = if discrete {
+                let mask = batch.legal.clone().expect("discrete batches carry legal masks");
+                let penalty = tensor2(mask.iter().map(|&l| (l - 1.0) * 1e9).collect(), b * n, a, &dev);
+                let logits = out + penalty;
+                let distill = (log_softmax(logits.clone(), 1) * target).sum().neg() / b as f64;
+                let probs = softmax(logits, 1);
+                let critic = nets.igm_critic.as_ref().expect("discrete uses IGM critics");
+                let q_all = critic.forward_mean(obs_agent()).detach();
+                let q_i = (probs * q_all).sum_dim(1);
+                (distill, q_i.reshape([b, n]).mean_dim(1))
+            } else {
+                let distill = (out.clone() - target).square().sum() / b as f64;
+                let a_pi = out.clamp(-1.0, 1.0);
+                let q_tot = match (&nets.igm_critic, &nets.central_critic) {
+                    (Some(critic), _) => critic
+                        .forward_mean(Tensor::cat(vec![obs_agent(), a_pi], 1))
+                        .reshape([b, n])
+                        .mean_dim(1),
+                    (None, Some(critic)) => critic.forward_mean(Tensor::cat(
+                        vec![tensor2(batch.obs.clone(), b, n * o, &dev), a_pi.reshape([b, n * a])],
+                        1,
+                    )),
+                    (None, None) => unreachable!(),
+                };
+                (distill, q_tot)
+            };
+            let distill_value = distill.clone().into_scalar::<f32>() as f64;
+            let q_pi = q_tot.clone().mean();
+            let q_loss = if cfg.normalize_q {
+                let scale = q_tot.abs().mean().detach().into_scalar::<f32>() as f64;
+                q_pi.clone().neg() / scale.max(1e-6)
+            } else {
+                q_pi.clone().neg()
+            };
+            let actor_loss =
+                if cfg.q_max { q_loss.clone() + distill.clone() * cfg.alpha } else { distill * cfg.alpha };
+            m.insert("distill_loss".into(), distill_value);
+            m.insert("w2_upper_bound".into(), distill_value.max(0.0).sqrt());
+            m.insert("q_policy".into(), q_pi.into_scalar::<f32>() as f64);
+            m.insert("actor_loss".into(), actor_loss.clone().into_scalar::<f32>() as f64);
+            nets.one_step_policy = self.actor_opt.step(nets.one_step_policy, actor_loss);
+        }
+
+        // Polyak-averaged target critics.
+        match cfg.critic {
+            CriticKind::Igm => {
+                let online = nets.igm_critic.as_ref().expect("critic");
+                nets.target_igm_critic =
+                    Some(polyak_update(nets.target_igm_critic.take().expect("target"), online, cfg.tau)?);
+            }
+            CriticKind::Centralized => {
+                let online = nets.central_critic.as_ref().expect("critic");
+                nets.target_central_critic =
+                    Some(polyak_update(nets.target_central_critic.take().expect("target"), online, cfg.tau)?);
+            }
+        }
+        self.nets = Some(nets);
+        *self.deploy.borrow_mut() = None;
+        self.updates += 1;
+        Ok(m)
+    }
+
+    fn act(&self, agent: usize, obs: &[f32], noise: &[f32], legal: Option<&[bool]>) -> Result<Action> {
+        let Shape { n, o, a, discrete } = self.shape;
+        ensure!(agent < n, "agent {agent} out of range ({n} agents)");
+        ensure!(self.cfg.distill, "without distillation the joint flow acts (centralized): use act_all");
+        let true_o = self.spec.agents[agent].obs_dim;
+        ensure!(
+            obs.len() == true_o || obs.len() == o,
+            "agent {agent} observation has {} values, expected {true_o}",
+            obs.len()
+        );
+        ensure!(noise.len() == a, "agent {agent} noise has {} values, expected {a}", noise.len());
+        let mut padded = obs.to_vec();
+        padded.resize(o, 0.0);
+        let d = &self.infer_device;
+        let out = self.with_deploy(|nets| {
+            let x = Tensor::cat(vec![tensor2(padded, 1, o, d), tensor2(noise.to_vec(), 1, a, d)], 1);
+            to_vec(nets.one_step_policy.forward_agent(agent, x))
+        });
+        Ok(if discrete {
+            let best = (0..a)
+                .filter(|&k| legal.is_none_or(|m| m[k]))
+                .max_by(|&i, &j| out[i].total_cmp(&out[j]))
+                .context("no legal action")?;
+            Action::Discrete(best)
+        } else {
+            let dim = self.spec.agents[agent].action.width();
+            Action::Continuous(out[..dim].iter().map(|&x| x.clamp(-1.0, 1.0) as f64).collect())
+        })
+    }
+
+    fn act_all(
+        &self,
+        obs: &[Vec<f64>],
+        legal: &[Option<Vec<bool>>],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Action>> {
+        let Shape { n, o, a, discrete } = self.shape;
+        ensure!(obs.len() == n, "expected {n} observations, got {}", obs.len());
+        let mut flat = vec![0.0f32; n * o];
+        for (i, oi) in obs.iter().enumerate() {
+            for (j, &x) in oi.iter().enumerate() {
+                flat[i * o + j] = x as f32;
+            }
+        }
+        let z = normal(rng, n * a);
+        // Rows are independent: agent i's row depends only on o_i and z_i.
+        let out = self.with_deploy(|nets| {
+            if self.cfg.distill {
+                self.one_step_outputs(nets, &flat, &z, n)
+            } else {
+                self.sample_flow(nets, &flat, z.clone(), 1)
+            }
+        });
+        (0..n)
+            .map(|i| {
+                let row = &out[i * a..(i + 1) * a];
+                if discrete {
+                    let ok = |k: usize| legal.get(i).and_then(|l| l.as_ref()).is_none_or(|m| m[k]);
+                    let t = self.cfg.temperature;
+                    let best = if t > 0.0 && self.cfg.distill {
+                        // Sample softmax(logits / T) by the Gumbel-max trick.
+                        (0..a)
+                            .filter(|&k| ok(k))
+                            .map(|k| (k, row[k] as f64 / t - (-(rng.random::<f64>().max(1e-300)).ln()).ln()))
+                            .max_by(|x, y| x.1.total_cmp(&y.1))
+                            .map(|x| x.0)
+                    } else {
+                        (0..a).filter(|&k| ok(k)).max_by(|&x, &y| row[x].total_cmp(&row[y]))
+                    };
+                    Ok(Action::Discrete(best.context("no legal action")?))
+                } else {
+                    let dim = self.spec.agents[i].action.width();
+                    Ok(Action::Continuous(row[..dim].iter().map(|&x| x.clamp(-1.0, 1.0) as f64).collect()))
+                }
+            })
+            .collect()
+    }
+
+    fn noise_dim(&self, _agent: usize) -> usize {
+        self.shape.a
+    }
+
+    fn save(&self, path: &Path) -> Result<()> {
+        let meta = checkpoint_metadata("macflow", &self.spec, &self.cfg, self.device_kind)?;
+        let bytes = module_to_bytes(
+            self.nets(),
+            &meta.iter().map(|(k, v)| (k.as_str(), v.clone())).collect::<Vec<_>>(),
+        )?;
+        crate::fsutil::atomic_write(path, &bytes)
+    }
+
+    fn load(&mut self, path: &Path) -> Result<()> {
+        let bytes =
+            std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
+        let header =
+            read_checkpoint_header(&bytes).with_context(|| format!("checkpoint {}", path.display()))?;
+        header.check("macflow", &self.spec).with_context(|| format!("checkpoint {}", path.display()))?;
+        let nets = self.nets.take().expect("networks present");
+        let loaded = module_from_bytes(nets, bytes).with_context(|| format!("checkpoint {}", path.display()));
+        match loaded {
+            Ok(nets) => {
+                self.nets = Some(nets);
+                *self.deploy.borrow_mut() = None;
+                Ok(())
+            }
+            Err(e) => {
+                // module_from_bytes consumed the networks: rebuild fresh ones so the
+                // algorithm stays usable, and report the failure.
+                self.nets = Some(build_nets(&self.cfg, self.shape, 0, &self.train_device)?);
+                Err(e)
+            }
+        }
+    }
+}
+
+/// What a checkpoint's header says about itself.
+#[derive(Debug)]
+pub struct CheckpointHeader {
+    pub algo: String,
+    pub spec: EnvSpec,
+    pub config: serde_json::Value,
+    pub device: String,
+}
+
+pub const KEY_ALGO: &str = "macflow.algo";
+pub const KEY_SPEC: &str = "macflow.env_spec";
+pub const KEY_CONFIG: &str = "macflow.config";
+pub const KEY_DEVICE: &str = "macflow.device";
+
+pub fn checkpoint_metadata(
+    algo: &str,
+    spec: &EnvSpec,
+    cfg: &impl Serialize,
+    device: DeviceKind,
+) -> Result<Vec<(String, String)>> {
+    Ok(vec![
+        (KEY_ALGO.into(), algo.into()),
+        (KEY_SPEC.into(), serde_json::to_string(spec)?),
+        (KEY_CONFIG.into(), serde_json::to_string(cfg)?),
+        (KEY_DEVICE.into(), device.name().into()),
+    ])
+}
+
+pub fn read_checkpoint_header(bytes: &[u8]) -> Result<CheckpointHeader> {
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| anyhow::anyhow!("not a valid safetensors checkpoint: {e}"))?;
+    let m = meta.metadata().as_ref().context("no metadata: not a macflow checkpoint")?;
+    let get =
+        |k: &str| m.get(k).with_context(|| format!("metadata key '{k}' missing: not a macflow checkpoint"));
+    Ok(CheckpointHeader {
+        algo: get(KEY_ALGO)?.clone(),
+        spec: serde_json::from_str(get(KEY_SPEC)?).context("metadata 'macflow.env_spec'")?,
+        config: serde_json::from_str(get(KEY_CONFIG)?).context("metadata 'macflow.config'")?,
+        device: get(KEY_DEVICE)?.clone(),
+    })
+}
+
+impl CheckpointHeader {
+    pub fn check(&self, algo: &str, spec: &EnvSpec) -> Result<()> {
+        ensure!(self.algo == algo, "holds algorithm '{}', not '{algo}'", self.algo);
+        ensure!(
+            self.spec == *spec,
+            "was trained on env '{}' with a different spec than '{}'",
+            self.spec.id,
+            spec.id
+        );
+        Ok(())
+    }
+}

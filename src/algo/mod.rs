@@ -1,0 +1,95 @@
+//! Offline (and online) multi-agent learners behind one [`Algorithm`] trait: MAC-Flow
+//! ([`macflow`]) and its baselines and ablations.
+//!
+//! Every algorithm consumes a [`Batch`] per update (sampled from an offline dataset or,
+//! online, from the runtime's replay buffer), acts per agent from that agent's own
+//! observation, and saves and loads its weights as one safetensors checkpoint.
+pub mod macflow;
+pub mod nets;
+
+use crate::data::batch::Batch;
+use crate::env::{Action, EnvSpec};
+use anyhow::Result;
+use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Scalar training statistics of one update, by name (losses, Q statistics, ...).
+pub type Metrics = BTreeMap<String, f64>;
+
+/// A multi-agent learner.
+pub trait Algorithm {
+    /// Registry name, e.g. `macflow`.
+    fn name(&self) -> &str;
+    fn spec(&self) -> &EnvSpec;
+    /// One gradient update on `batch`.
+    fn update(&mut self, batch: &Batch, rng: &mut ChaCha8Rng) -> Result<Metrics>;
+    /// Agent `agent`'s action from its own observation and its own noise sample
+    /// (decentralized execution). `legal` is the legal-action mask for discrete spaces.
+    fn act(&self, agent: usize, obs: &[f32], noise: &[f32], legal: Option<&[bool]>) -> Result<Action>;
+    /// Every agent's action. Decentralized algorithms call [`Algorithm::act`] per agent
+    /// (batched, rows independent); centralized ablations override it.
+    fn act_all(
+        &self,
+        obs: &[Vec<f64>],
+        legal: &[Option<Vec<bool>>],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Action>>;
+    /// Length of one agent's noise vector.
+    fn noise_dim(&self, agent: usize) -> usize;
+    /// Writes a checkpoint (atomically) that [`Algorithm::load`] restores.
+    fn save(&self, path: &Path) -> Result<()>;
+    fn load(&mut self, path: &Path) -> Result<()>;
+}
+
+/// Every algorithm name `make` accepts, with what it is.
+pub const ALGORITHMS: &[(&str, &str)] = &[
+    ("macflow", "MAC-Flow: joint flow BC, IGM critics, one-step policies distilled with Q maximization"),
+    ("macflow-no-q", "ablation: distillation without Q maximization"),
+    ("macflow-no-distill", "ablation: no Stage II, the joint flow acts (centralized execution)"),
+    ("macflow-central-critic", "ablation: a centralized critic Q(o, a) instead of IGM critics"),
+    ("macflow-individual-flow", "ablation: per-agent flows instead of the joint flow"),
+];
+
+/// Builds algorithm `name` for `spec`. `overrides` (JSON object) replaces fields of the
+/// algorithm's config, e.g. `{"hidden": [64, 64]}`; unknown fields are an error.
+pub fn make(
+    name: &str,
+    spec: &EnvSpec,
+    device: crate::nn::DeviceKind,
+    seed: u64,
+    overrides: Option<&serde_json::Value>,
+) -> Result<Box<dyn Algorithm>> {
+    use macflow::{CriticKind, FlowKind, MacFlow, MacFlowConfig};
+    let mut cfg = MacFlowConfig::default();
+    match name {
+        "macflow" => {}
+        "macflow-no-q" => cfg.q_max = false,
+        "macflow-no-distill" => cfg.distill = false,
+        "macflow-central-critic" => cfg.critic = CriticKind::Centralized,
+        "macflow-individual-flow" => cfg.flow = FlowKind::Individual,
+        _ => anyhow::bail!(
+            "unknown algorithm '{name}'; known: {}",
+            ALGORITHMS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+        ),
+    }
+    if let Some(o) = overrides {
+        cfg = merge_config(cfg, o)?;
+    }
+    Ok(Box::new(MacFlow::new(spec, cfg, device, seed)?))
+}
+
+/// `base` with the fields of the JSON object `overrides` replaced (unknown fields rejected).
+pub fn merge_config<C: serde::Serialize + serde::de::DeserializeOwned>(
+    base: C,
+    overrides: &serde_json::Value,
+) -> Result<C> {
+    let mut v = serde_json::to_value(base)?;
+    let (Some(obj), Some(over)) = (v.as_object_mut(), overrides.as_object()) else {
+        anyhow::bail!("config overrides must be a JSON object, got {overrides}");
+    };
+    for (k, val) in over {
+        obj.insert(k.clone(), val.clone());
+    }
+    serde_json::from_value(v).map_err(|e| anyhow::anyhow!("config override: {e}"))
+}

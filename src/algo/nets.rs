@@ -1,0 +1,253 @@
+//! Network wrappers and tensor plumbing shared by the algorithms: per-agent networks
+//! (one set of weights with a one-hot agent id, or one network per agent), twin critics,
+//! the Euler sampler of a flow (paper Algorithm 2), and conversions from batches.
+use crate::nn::{Mlp, MlpConfig};
+use anyhow::Result;
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+/// `[rows, cols]` f32 tensor from row-major data.
+pub fn tensor2(data: Vec<f32>, rows: usize, cols: usize, device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(data, [rows, cols]), device)
+}
+
+pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_into_vec_as::<f32>().expect("f32 tensor data")
+}
+
+/// `n` standard-normal draws (the flow's source distribution p_0).
+pub fn normal(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
+}
+
+/// `n` draws from U[0, 1).
+pub fn uniform(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.random::<f32>()).collect()
+}
+
+/// How per-agent networks tell agents apart.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Sharing {
+    /// One network for all agents; a one-hot agent id is appended to its input
+    /// (parameter sharing, as the reference implementations do).
+    #[default]
+    Shared,
+    /// One network per agent.
+    PerAgent,
+}
+
+/// A network applied to each agent's own input. Rows of its input are ordered
+/// `b * n_agents + i` (batch-major, agent-minor).
+#[derive(Module, Debug)]
+pub struct AgentMlp {
+    pub nets: Vec<Mlp>,
+    #[module(skip)]
+    pub n_agents: usize,
+}
+
+impl AgentMlp {
+    /// `net` gives the per-agent input width (without the agent id), hidden sizes,
+    /// output and LayerNorm; shared networks get `n_agents` more inputs for the id.
+    pub fn new(
+        sharing: Sharing,
+        n_agents: usize,
+        net: &MlpConfig,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
+        let nets = match sharing {
+            Sharing::Shared => {
+                vec![MlpConfig { input: net.input + n_agents, ..net.clone() }.init(seed, device)?]
+            }
+            Sharing::PerAgent => {
+                (0..n_agents).map(|i| net.init(seed.wrapping_add(i as u64), device)).collect::<Result<_>>()?
+            }
+        };
+        Ok(AgentMlp { nets, n_agents })
+    }
+
+    pub fn shared(&self) -> bool {
+        self.nets.len() == 1
+    }
+
+    /// `x`: `[B * N, F]` → `[B * N, out]`.
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let [rows, f] = x.dims();
+        let n = self.n_agents;
+        let device = x.device();
+        if self.shared() {
+            let ids = tensor2(agent_ids(rows / n, n), rows, n, &device);
+            return self.nets[0].forward(Tensor::cat(vec![x, ids], 1));
+        }
+        let b = rows / n;
+        let x3 = x.reshape([b, n, f]);
+        let outs: Vec<Tensor<3>> = self
+            .nets
+            .iter()
+            .enumerate()
+            .map(|(i, net)| {
+                let xi = x3.clone().narrow(1, i, 1).reshape([b, f]);
+                let y = net.forward(xi);
+                let out = y.dims()[1];
+                y.reshape([b, 1, out])
+            })
+            .collect();
+        let y = Tensor::cat(outs, 1);
+        let out = y.dims()[2];
+        y.reshape([rows, out])
+    }
+
+    /// One agent's forward for a single row (deployment).
+    pub fn forward_agent(&self, agent: usize, x: Tensor<2>) -> Tensor<2> {
+        if self.shared() {
+            let device = x.device();
+            let rows = x.dims()[0];
+            let mut id = vec![0.0f32; rows * self.n_agents];
+            for r in 0..rows {
+                id[r * self.n_agents + agent] = 1.0;
+            }
+            self.nets[0].forward(Tensor::cat(vec![x, tensor2(id, rows, self.n_agents, &device)], 1))
+        } else {
+            self.nets[agent].forward(x)
+        }
+    }
+}
+
+/// One-hot agent ids for `b` batch rows of `n` agents: `[b * n, n]`.
+pub fn agent_ids(b: usize, n: usize) -> Vec<f32> {
+    let mut ids = vec![0.0f32; b * n * n];
+    for r in 0..b * n {
+        ids[r * n + r % n] = 1.0;
+    }
+    ids
+}
+
+/// Twin critics (an ensemble of two), combined by their mean as the paper does
+/// (appendix E: mean(Q1, Q2) rather than min, to avoid offline pessimism).
+#[derive(Module, Debug)]
+pub struct TwinCritic {
+    pub heads: Vec<AgentMlp>,
+}
+
+impl TwinCritic {
+    pub fn forward_each(&self, x: Tensor<2>) -> Vec<Tensor<2>> {
+        self.heads.iter().map(|h| h.forward(x.clone())).collect()
+    }
+
+    pub fn forward_mean(&self, x: Tensor<2>) -> Tensor<2> {
+        let each = self.forward_each(x);
+        let k = each.len() as f64;
+        each.into_iter().reduce(|a, b| a + b).expect("two heads") / k
+    }
+}
+
+/// A plain MLP that can also serve as a joint (centralized) network.
+#[derive(Module, Debug)]
+pub struct TwinJoint {
+    pub heads: Vec<Mlp>,
+}
+
+impl TwinJoint {
+    pub fn forward_each(&self, x: Tensor<2>) -> Vec<Tensor<2>> {
+        self.heads.iter().map(|h| h.forward(x.clone())).collect()
+    }
+    pub fn forward_mean(&self, x: Tensor<2>) -> Tensor<2> {
+        let each = self.forward_each(x);
+        let k = each.len() as f64;
+        each.into_iter().reduce(|a, b| a + b).expect("two heads") / k
+    }
+}
+
+/// The velocity field of a flow: `v(t, cond, x)`, input `[cond, x, t]`.
+pub trait VelocityField {
+    fn velocity(&self, cond: Tensor<2>, x: Tensor<2>, t: Tensor<2>) -> Tensor<2>;
+}
+
+impl VelocityField for Mlp {
+    fn velocity(&self, cond: Tensor<2>, x: Tensor<2>, t: Tensor<2>) -> Tensor<2> {
+        self.forward(Tensor::cat(vec![cond, x, t], 1))
+    }
+}
+
+impl VelocityField for AgentMlp {
+    fn velocity(&self, cond: Tensor<2>, x: Tensor<2>, t: Tensor<2>) -> Tensor<2> {
+        self.forward(Tensor::cat(vec![cond, x, t], 1))
+    }
+}
+
+/// Euler integration of `field` from `x0` at t = 0 to t = 1 in `steps` steps
+/// (paper Algorithm 2): `x <- x + v(t, o, x) / M`, `t <- t + 1/M`.
+pub fn euler(field: &impl VelocityField, cond: Tensor<2>, x0: Tensor<2>, steps: usize) -> Tensor<2> {
+    let rows = x0.dims()[0];
+    let device = x0.device();
+    let dt = 1.0 / steps as f32;
+    let mut x = x0;
+    for k in 0..steps {
+        let t = Tensor::<2>::full([rows, 1], k as f32 * dt, &device);
+        x = x.clone() + field.velocity(cond.clone(), x, t) * dt;
+    }
+    x
+}
+
+/// The flow-matching loss of paper eq. (8): `E || v(t, o, x_t) - (a - x_0) ||^2` with
+/// `x_t = (1 - t) x_0 + t a`, averaged over rows and dimensions (as FQL does).
+pub fn flow_matching_loss(
+    field: &impl VelocityField,
+    cond: Tensor<2>,
+    actions: Tensor<2>,
+    x0: Tensor<2>,
+    t: Tensor<2>,
+) -> Tensor<1> {
+    let xt = x0.clone() * (t.clone().neg() + 1.0) + actions.clone() * t.clone();
+    let v = field.velocity(cond, xt, t);
+    (v - (actions - x0)).square().mean()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::DeviceKind;
+
+    #[test]
+    fn agent_ids_are_one_hot_per_row() {
+        assert_eq!(agent_ids(2, 2), vec![1., 0., 0., 1., 1., 0., 0., 1.]);
+    }
+
+    #[test]
+    fn euler_integrates_a_constant_field_exactly() {
+        // A zero-weight MLP whose last bias is c: v = c everywhere, so x_1 = x_0 + c.
+        struct Const(f32);
+        impl VelocityField for Const {
+            fn velocity(&self, _c: Tensor<2>, x: Tensor<2>, t: Tensor<2>) -> Tensor<2> {
+                // v(t, x) = c + t: integrates (left Riemann, 4 steps) to c + (0+1+2+3)/16.
+                x.zeros_like() + t + self.0
+            }
+        }
+        let d = DeviceKind::Flex.device();
+        let x0 = tensor2(vec![1.0, -2.0], 2, 1, &d);
+        let cond = tensor2(vec![0.0, 0.0], 2, 1, &d);
+        let x1 = to_vec(euler(&Const(0.5), cond, x0, 4));
+        let want = 0.5 + 6.0 / 16.0;
+        assert!((x1[0] - (1.0 + want)).abs() < 1e-6 && (x1[1] - (-2.0 + want)).abs() < 1e-6, "{x1:?}");
+    }
+
+    #[test]
+    fn per_agent_networks_route_rows_to_their_agent() {
+        let d = DeviceKind::Flex.device();
+        let nets = AgentMlp::new(Sharing::PerAgent, 2, &MlpConfig::new(3, &[4], 1, false), 1, &d).unwrap();
+        let x = tensor2((0..12).map(|v| v as f32 * 0.1).collect(), 4, 3, &d);
+        let all = to_vec(nets.forward(x.clone()));
+        for (row, y) in all.iter().enumerate() {
+            let yi = to_vec(nets.forward_agent(row % 2, x.clone().narrow(0, row, 1)));
+            assert!((y - yi[0]).abs() < 1e-6);
+        }
+        let shared = AgentMlp::new(Sharing::Shared, 2, &MlpConfig::new(3, &[4], 1, false), 1, &d).unwrap();
+        let all = to_vec(shared.forward(x.clone()));
+        let y1 = to_vec(shared.forward_agent(1, x.narrow(0, 1, 1)));
+        assert!((all[1] - y1[0]).abs() < 1e-6);
+    }
+}

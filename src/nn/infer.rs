@@ -1,0 +1,503 @@
+//! Lean batch-1 inference for deployment: an [`Mlp`]'s weights in plain `Vec<f32>`s,
+//! preallocated activations, no allocation or dispatch per call.
+//!
+//! Same arithmetic as the burn model ([`Mlp::forward`]): `Dense -> GELU -> LayerNorm` per
+//! hidden layer with the config's GELU form and LayerNorm epsilon. GELU and LayerNorm are
+//! written so they vectorize (the exponential and erf are polynomial/rational
+//! approximations accurate to a few f32 ulps; libm's scalar `tanhf`/`erff` would cost more
+//! than the matrix products at this size). The whole forward pass is compiled three times,
+//! for AVX-512, AVX2+FMA and baseline x86-64, and picked at run time.
+use crate::nn::{GeluKind, LayerWeights, Mlp};
+use anyhow::{Result, ensure};
+
+/// How the lean path multiplies a vector by a weight matrix.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MatVec {
+    /// Hand-written row-axpy loop (`y += x_i W_i`, four rows at a time), vectorized over
+    /// the outputs. The default: faster than gemm at batch 1 (see `bench_forward`).
+    Loop,
+    /// The `gemm` crate (what burn-flex uses) with `m = 1`.
+    Gemm,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Isa {
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    Portable,
+}
+
+impl Isa {
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
+                return Isa::Avx512;
+            }
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Portable
+    }
+}
+
+#[derive(Clone, Debug)]
+struct Layer {
+    input: usize,
+    output: usize,
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    norm: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+/// A batch-1 MLP evaluator built from an [`Mlp`]'s exported weights.
+#[derive(Clone, Debug)]
+pub struct InferenceMlp {
+    layers: Vec<Layer>,
+    gelu: GeluKind,
+    eps: f32,
+    a: Vec<f32>,
+    b: Vec<f32>,
+    kernel: MatVec,
+    isa: Isa,
+}
+
+impl InferenceMlp {
+    /// Copies `mlp`'s current weights.
+    pub fn from_mlp(mlp: &Mlp) -> Self {
+        let cfg = mlp.config();
+        Self::from_weights(mlp.export_weights(), cfg.gelu, cfg.layer_norm_eps)
+            .expect("an Mlp's weights are consistent")
+    }
+
+    /// Builds from per-layer weights (input layer first; row-major `[input, output]`
+    /// kernels), the GELU form and LayerNorm epsilon.
+    pub fn from_weights(weights: Vec<LayerWeights>, gelu: GeluKind, layer_norm_eps: f64) -> Result<Self> {
+        ensure!(!weights.is_empty(), "an MLP needs at least one layer");
+        let last = weights.len() - 1;
+        let mut widest = 0;
+        let mut layers = Vec::with_capacity(weights.len());
+        for (i, w) in weights.into_iter().enumerate() {
+            ensure!(
+                w.weight.len() == w.input * w.output,
+                "layer {i}: kernel has {} values, not {}x{}",
+                w.weight.len(),
+                w.input,
+                w.output
+            );
+            ensure!(
+                w.bias.len() == w.output,
+                "layer {i}: bias has {} values, not {}",
+                w.bias.len(),
+                w.output
+            );
+            if let Some(prev) = layers.last().map(|l: &Layer| l.output) {
+                ensure!(
+                    prev == w.input,
+                    "layer {i} takes {} inputs but layer {} gives {prev}",
+                    w.input,
+                    i - 1
+                );
+            }
+            if let Some((g, b)) = &w.norm {
+                ensure!(i < last, "the output layer has no LayerNorm");
+                ensure!(
+                    g.len() == w.output && b.len() == w.output,
+                    "layer {i}: LayerNorm size differs from {}",
+                    w.output
+                );
+            }
+            widest = widest.max(w.output).max(w.input);
+            layers.push(Layer {
+                input: w.input,
+                output: w.output,
+                weight: w.weight,
+                bias: w.bias,
+                norm: w.norm,
+            });
+        }
+        Ok(Self {
+            layers,
+            gelu,
+            eps: layer_norm_eps as f32,
+            a: vec![0.0; widest],
+            b: vec![0.0; widest],
+            kernel: MatVec::Loop,
+            isa: Isa::detect(),
+        })
+    }
+
+    /// Chooses the matrix-vector kernel.
+    pub fn with_kernel(mut self, kernel: MatVec) -> Self {
+        self.kernel = kernel;
+        self
+    }
+
+    /// Input features.
+    pub fn input_len(&self) -> usize {
+        self.layers[0].input
+    }
+
+    /// Output features.
+    pub fn output_len(&self) -> usize {
+        self.layers[self.layers.len() - 1].output
+    }
+
+    /// Evaluates the network on one input vector; the result lives until the next call.
+    pub fn forward(&mut self, x: &[f32]) -> &[f32] {
+        assert_eq!(x.len(), self.input_len(), "InferenceMlp input length");
+        let n_out = self.output_len();
+        let Self { layers, gelu, eps, a, b, kernel, isa } = self;
+        let args = Args { layers, gelu: *gelu, eps: *eps, kernel: *kernel, x, a, b };
+        let in_a = match isa {
+            // SAFETY: the features these functions are compiled for were detected at run time.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { forward_avx512(args) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { forward_avx2(args) },
+            Isa::Portable => forward_body::<false>(args),
+        };
+        if in_a { &self.a[..n_out] } else { &self.b[..n_out] }
+    }
+
+    /// Like [`forward`](Self::forward), copying the result into `out`.
+    pub fn forward_into(&mut self, x: &[f32], out: &mut [f32]) {
+        out.copy_from_slice(self.forward(x));
+    }
+}
+
+struct Args<'a> {
+    layers: &'a [Layer],
+    gelu: GeluKind,
+    eps: f32,
+    kernel: MatVec,
+    x: &'a [f32],
+    a: &'a mut [f32],
+    b: &'a mut [f32],
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+fn forward_avx512(args: Args<'_>) -> bool {
+    forward_body::<true>(args)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn forward_avx2(args: Args<'_>) -> bool {
+    forward_body::<true>(args)
+}
+
+/// Runs every layer, ping-ponging between `a` and `b`; returns whether the output is in `a`.
+#[inline(always)]
+fn forward_body<const FMA: bool>(args: Args<'_>) -> bool {
+    let Args { layers, gelu, eps, kernel, x, a, b } = args;
+    let last = layers.len() - 1;
+    let mut in_a = false; // where the current input lives (initially `x`)
+    for (i, layer) in layers.iter().enumerate() {
+        let (src, dst): (&[f32], &mut [f32]) = if i == 0 {
+            (x, &mut a[..layer.output])
+        } else if in_a {
+            (&a[..layer.input], &mut b[..layer.output])
+        } else {
+            (&b[..layer.input], &mut a[..layer.output])
+        };
+        match kernel {
+            MatVec::Loop => matvec::<FMA>(src, &layer.weight, &layer.bias, dst),
+            MatVec::Gemm => matvec_gemm(src, &layer.weight, &layer.bias, dst),
+        }
+        if i < last {
+            match gelu {
+                GeluKind::Tanh => dst.iter_mut().for_each(|v| *v = gelu_tanh::<FMA>(*v)),
+                GeluKind::Erf => dst.iter_mut().for_each(|v| *v = gelu_erf::<FMA>(*v)),
+            }
+            if let Some((gamma, beta)) = &layer.norm {
+                layer_norm::<FMA>(dst, gamma, beta, eps);
+            }
+        }
+        in_a = if i == 0 { true } else { !in_a };
+    }
+    in_a
+}
+
+#[inline(always)]
+fn fma<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA { a.mul_add(b, c) } else { a * b + c }
+}
+
+/// `y = x W + bias`, `W` row-major `[x.len(), y.len()]`.
+#[inline(always)]
+fn matvec<const FMA: bool>(x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
+    let n = y.len();
+    y.copy_from_slice(bias);
+    let full = x.len() / 4 * 4;
+    for (xs, w4) in x[..full].chunks_exact(4).zip(w.chunks_exact(4 * n)) {
+        let (w0, rest) = w4.split_at(n);
+        let (w1, rest) = rest.split_at(n);
+        let (w2, w3) = rest.split_at(n);
+        let (x0, x1, x2, x3) = (xs[0], xs[1], xs[2], xs[3]);
+        for ((((yj, &a), &b), &c), &d) in y.iter_mut().zip(w0).zip(w1).zip(w2).zip(w3) {
+            *yj = fma::<FMA>(x3, d, fma::<FMA>(x2, c, fma::<FMA>(x1, b, fma::<FMA>(x0, a, *yj))));
+        }
+    }
+    for (&xi, wi) in x[full..].iter().zip(w[full * n..].chunks_exact(n)) {
+        for (yj, &wj) in y.iter_mut().zip(wi) {
+            *yj = fma::<FMA>(xi, wj, *yj);
+        }
+    }
+}
+
+fn matvec_gemm(x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
+    let (k, n) = (x.len(), y.len());
+    assert_eq!(w.len(), k * n);
+    y.copy_from_slice(bias);
+    // SAFETY: dst is 1 x n (row stride n, column stride 1), lhs 1 x k, rhs k x n row-major;
+    // the slices have exactly those lengths (checked above and by the caller).
+    unsafe {
+        gemm::gemm(
+            1,
+            n,
+            k,
+            y.as_mut_ptr(),
+            1,
+            n as isize,
+            true,
+            x.as_ptr(),
+            1,
+            k as isize,
+            w.as_ptr(),
+            1,
+            n as isize,
+            1.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// `exp(x)` for f32 without libm: Cody-Waite reduction by ln 2, degree-7 Taylor polynomial
+/// on `|r| <= ln2/2` (truncation error < 1e-8 relative), exponent by bit assembly. Inputs
+/// are clamped to [-87, 88] so the result stays a normal float.
+#[inline(always)]
+fn exp_f32<const FMA: bool>(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0; // round to nearest
+    let r = fma::<FMA>(-n, LN2_LO, fma::<FMA>(-n, LN2_HI, x));
+    let mut p = 1.0 / 5040.0;
+    p = fma::<FMA>(p, r, 1.0 / 720.0);
+    p = fma::<FMA>(p, r, 1.0 / 120.0);
+    p = fma::<FMA>(p, r, 1.0 / 24.0);
+    p = fma::<FMA>(p, r, 1.0 / 6.0);
+    p = fma::<FMA>(p, r, 0.5);
+    p = fma::<FMA>(p, r, 1.0);
+    p = fma::<FMA>(p, r, 1.0);
+    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// Tanh-approximate GELU, `0.5 x (1 + tanh(u)) = x / (1 + exp(-2u))`,
+/// `u = sqrt(2/pi) (x + 0.044715 x^3)`.
+#[inline(always)]
+fn gelu_tanh<const FMA: bool>(x: f32) -> f32 {
+    const K: f32 = 0.797_884_6; // sqrt(2/pi)
+    let u = K * fma::<FMA>(0.044_715 * x * x, x, x);
+    x / (1.0 + exp_f32::<FMA>(-2.0 * u))
+}
+
+/// `erf(x)` for f32: the rational approximation Eigen and XLA use for float erf
+/// (odd degree-13 numerator over even degree-8 denominator on [-4, 4]; erf(±4) rounds to ±1
+/// in f32), accurate to a few ulps.
+#[inline(always)]
+fn erf_f32<const FMA: bool>(x: f32) -> f32 {
+    let x = x.clamp(-4.0, 4.0);
+    let x2 = x * x;
+    let mut p = -2.726_142_3e-10;
+    p = fma::<FMA>(p, x2, 2.770_681_4e-8);
+    p = fma::<FMA>(p, x2, -2.101_024e-6);
+    p = fma::<FMA>(p, x2, -5.692_506_4e-5);
+    p = fma::<FMA>(p, x2, -7.349_906_3e-4);
+    p = fma::<FMA>(p, x2, -2.954_600_5e-3);
+    p = fma::<FMA>(p, x2, -1.609_603_3e-2);
+    let mut q = -1.456_607_2e-5;
+    q = fma::<FMA>(q, x2, -2.133_740_6e-4);
+    q = fma::<FMA>(q, x2, -1.682_827e-3);
+    q = fma::<FMA>(q, x2, -7.373_329_5e-3);
+    q = fma::<FMA>(q, x2, -1.426_474e-2);
+    x * p / q
+}
+
+/// Exact GELU, `0.5 x (1 + erf(x / sqrt 2))`.
+#[inline(always)]
+fn gelu_erf<const FMA: bool>(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf_f32::<FMA>(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+/// In-place LayerNorm over the whole vector (biased variance, as burn and Flax).
+#[inline(always)]
+fn layer_norm<const FMA: bool>(v: &mut [f32], gamma: &[f32], beta: &[f32], eps: f32) {
+    let n = v.len() as f32;
+    let mean = sum8(v.iter().copied()) / n;
+    let var = sum8(v.iter().map(|&x| (x - mean) * (x - mean))) / n;
+    let inv = 1.0 / (var + eps).sqrt();
+    for ((x, &g), &b) in v.iter_mut().zip(gamma).zip(beta) {
+        *x = fma::<FMA>((*x - mean) * inv, g, b);
+    }
+}
+
+/// Sum with 16 independent lanes, so the loop vectorizes without reassociation licence.
+#[inline(always)]
+fn sum8(it: impl Iterator<Item = f32>) -> f32 {
+    let mut acc = [0.0f32; 16];
+    for (i, x) in it.enumerate() {
+        acc[i % 16] += x;
+    }
+    acc.iter().sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::{DeviceKind, MlpConfig};
+    use burn::tensor::{Tensor, TensorData};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// Randomizes biases and LayerNorm parameters too (they start at 0 and 1).
+    fn perturbed(cfg: &MlpConfig, seed: u64) -> Mlp {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let device = DeviceKind::Flex.device();
+        let mut w = cfg.init(seed, &device).unwrap().export_weights();
+        for l in &mut w {
+            l.bias.iter_mut().for_each(|b| *b = rng.random_range(-0.2..0.2));
+            if let Some((g, b)) = &mut l.norm {
+                g.iter_mut().for_each(|v| *v = rng.random_range(0.5..1.5));
+                b.iter_mut().for_each(|v| *v = rng.random_range(-0.3..0.3));
+            }
+        }
+        let mut mlp = cfg.init(seed, &device).unwrap();
+        for (layer, lw) in mlp.layers.iter_mut().zip(&w) {
+            let bias = Tensor::<1>::from_data(TensorData::new(lw.bias.clone(), [lw.output]), &device);
+            layer.bias = layer.bias.take().map(|p| p.map(|_| bias));
+        }
+        for (norm, lw) in mlp.norms.iter_mut().zip(&w) {
+            let (g, b) = lw.norm.clone().unwrap();
+            let g = Tensor::<1>::from_data(TensorData::new(g, [lw.output]), &device);
+            let b = Tensor::<1>::from_data(TensorData::new(b, [lw.output]), &device);
+            norm.gamma = norm.gamma.clone().map(|_| g);
+            norm.beta = norm.beta.take().map(|p| p.map(|_| b));
+        }
+        assert_eq!(mlp.export_weights(), w);
+        mlp
+    }
+
+    fn check(cfg: &MlpConfig, seed: u64) {
+        let mlp = perturbed(cfg, seed);
+        let device = DeviceKind::Flex.device();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
+        for kernel in [MatVec::Loop, MatVec::Gemm] {
+            let mut lean = InferenceMlp::from_mlp(&mlp).with_kernel(kernel);
+            for _ in 0..5 {
+                let x: Vec<f32> = (0..cfg.input).map(|_| rng.random_range(-3.0..3.0)).collect();
+                let want: Vec<f32> = mlp
+                    .forward(Tensor::<2>::from_data(TensorData::new(x.clone(), [1, cfg.input]), &device))
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .unwrap();
+                let got = lean.forward(&x).to_vec();
+                assert_eq!(got.len(), cfg.output);
+                let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                assert!(scale > 1e-3, "degenerate test output {want:?}");
+                for (g, w) in got.iter().zip(&want) {
+                    assert!(
+                        (g - w).abs() <= 1e-5 * w.abs().max(scale),
+                        "{cfg:?} {kernel:?}: {g} vs {w} (scale {scale})"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn matches_burn_on_the_deployment_net() {
+        for layer_norm in [true, false] {
+            for gelu in [GeluKind::Tanh, GeluKind::Erf] {
+                let mut cfg = MlpConfig::new(20, &[512, 512, 512, 512], 6, layer_norm);
+                cfg.gelu = gelu;
+                check(&cfg, 1);
+            }
+        }
+    }
+
+    #[test]
+    fn matches_burn_on_small_nets() {
+        for layer_norm in [true, false] {
+            for gelu in [GeluKind::Tanh, GeluKind::Erf] {
+                let mut cfg = MlpConfig::new(5, &[7, 3], 2, layer_norm);
+                cfg.gelu = gelu;
+                check(&cfg, 2);
+                cfg.hidden = vec![];
+                check(&cfg, 3);
+            }
+        }
+    }
+
+    #[test]
+    fn elementwise_functions_are_accurate() {
+        // Reference values in f64.
+        let erf_ref = |x: f64| {
+            // Abramowitz-Stegun 7.1.28-free: use the series for |x| < 3 and 1 beyond 6.
+            let mut term = x;
+            let mut sum = x;
+            for n in 1..200 {
+                term *= -x * x / n as f64;
+                sum += term / (2 * n + 1) as f64;
+            }
+            sum * 2.0 / std::f64::consts::PI.sqrt()
+        };
+        let mut max_exp = 0.0f64;
+        let mut max_erf = 0.0f64;
+        let mut max_gelu = 0.0f64;
+        for i in -4000..=4000 {
+            let x = i as f32 / 1000.0;
+            for fma in [false, true] {
+                let (e, r, g) = if fma {
+                    (exp_f32::<true>(x * 20.0), erf_f32::<true>(x), gelu_tanh::<true>(x * 2.0))
+                } else {
+                    (exp_f32::<false>(x * 20.0), erf_f32::<false>(x), gelu_tanh::<false>(x * 2.0))
+                };
+                let ex = ((x * 20.0) as f64).exp();
+                max_exp = max_exp.max(((e as f64) - ex).abs() / ex);
+                if x.abs() < 3.0 {
+                    max_erf = max_erf.max((r as f64 - erf_ref(x as f64)).abs());
+                }
+                let z = (x * 2.0) as f64;
+                let gr = 0.5
+                    * z
+                    * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (z + 0.044715 * z * z * z)).tanh());
+                max_gelu = max_gelu.max((g as f64 - gr).abs() / gr.abs().max(1.0));
+            }
+        }
+        assert!(max_exp < 5e-7, "exp rel err {max_exp}");
+        assert!(max_erf < 5e-7, "erf abs err {max_erf}");
+        assert!(max_gelu < 5e-7, "gelu err {max_gelu}");
+        assert_eq!(erf_f32::<false>(10.0), 1.0);
+        assert!(gelu_tanh::<false>(-50.0).abs() < 1e-30);
+        assert_eq!(gelu_tanh::<false>(50.0), 50.0);
+    }
+
+    #[test]
+    fn rejects_inconsistent_weights() {
+        let cfg = MlpConfig::new(3, &[4], 2, true);
+        let mut w = cfg.init(0, &DeviceKind::Flex.device()).unwrap().export_weights();
+        w[1].input = 5;
+        assert!(InferenceMlp::from_weights(w, GeluKind::Tanh, 1e-6).is_err());
+        assert!(InferenceMlp::from_weights(vec![], GeluKind::Tanh, 1e-6).is_err());
+    }
+}

@@ -1,0 +1,25 @@
+//! Neural networks for MAC-Flow on burn 0.22 (runtime-selected device; flex by default).
+//!
+//! * [`device`]: which backend ([`DeviceKind`]).
+//! * [`mlp`]: the [`Mlp`] all networks are built from, with JAX-matching init and layers.
+//! * [`train`]: [`Adam`] with the paper's defaults, gradient steps, [`polyak_update`].
+//! * [`store`]: safetensors save/load, atomic.
+//! * [`infer`]: the lean batch-1 deployment path ([`InferenceMlp`]).
+//! * [`bench`]: [`bench_forward`], latency of all of the above.
+pub mod bench;
+pub mod device;
+pub mod infer;
+pub mod mlp;
+pub mod store;
+pub mod train;
+
+pub use bench::{ForwardBench, Latency, bench_forward};
+pub use device::{DeviceKind, UnknownDevice};
+pub use infer::{InferenceMlp, MatVec};
+pub use mlp::{
+    FLAX_LAYER_NORM_EPS, GeluKind, LayerWeights, Mlp, MlpConfig, variance_scaling_fan_avg_uniform,
+};
+pub use store::{
+    MLP_CONFIG_KEY, load_mlp, load_module, module_from_bytes, module_to_bytes, save_mlp, save_module,
+};
+pub use train::{Adam, AdamSettings, polyak_update};

@@ -1,0 +1,270 @@
+//! Training helpers: Adam with the paper's defaults, one gradient step, Polyak averaging.
+use anyhow::{Result, ensure};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Gradients, Tensor};
+use serde::{Deserialize, Serialize};
+
+/// Adam hyperparameters. Defaults are the paper's (appendix E, "Hyperparameters"):
+/// learning rate 3e-4, epsilon 1e-5, no weight decay; betas are Adam's usual 0.9/0.999.
+/// burn's Adam computes `m_hat / (sqrt(v_hat) + eps)`, the same update as optax's `adam`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct AdamSettings {
+    /// Learning rate.
+    pub lr: f64,
+    /// First-moment decay.
+    pub beta_1: f32,
+    /// Second-moment decay.
+    pub beta_2: f32,
+    /// Denominator epsilon.
+    pub eps: f32,
+}
+
+impl Default for AdamSettings {
+    fn default() -> Self {
+        Self { lr: 3e-4, beta_1: 0.9, beta_2: 0.999, eps: 1e-5 }
+    }
+}
+
+/// An Adam optimizer for one module (its per-parameter moments live inside).
+#[derive(Clone)]
+pub struct Adam {
+    optim: ModuleOptimizer,
+    /// Learning rate used by [`Adam::step`].
+    pub lr: f64,
+}
+
+impl Adam {
+    /// A fresh optimizer (moments start at zero on the first step).
+    pub fn new(settings: &AdamSettings) -> Self {
+        let optim = AdamConfig::new()
+            .with_beta_1(settings.beta_1)
+            .with_beta_2(settings.beta_2)
+            .with_epsilon(settings.eps)
+            .init();
+        Self { optim, lr: settings.lr }
+    }
+
+    /// One gradient step: `loss.backward()`, then update `module` with the gradients of its
+    /// own parameters only. `loss` must be a one-element tensor on an autodiff device.
+    pub fn step<M: Module>(&mut self, module: M, loss: Tensor<1>) -> M {
+        let mut grads = loss.backward();
+        self.step_with(module, &mut grads)
+    }
+
+    /// Updates `module` with its parameters' gradients taken out of `grads` (computed once
+    /// by `loss.backward()`); gradients of other modules stay in `grads` for their own
+    /// optimizers. A module with no gradient in `grads` is returned unchanged.
+    pub fn step_with<M: Module>(&mut self, module: M, grads: &mut Gradients) -> M {
+        let params = GradientsParams::from_module(grads, &module);
+        self.optim.step(self.lr, module, params)
+    }
+}
+
+/// Polyak averaging for target networks: every parameter becomes
+/// `tau * online + (1 - tau) * target` (the paper uses `tau = 0.005`). The two modules must
+/// have the same structure; the result carries no autodiff history.
+///
+/// Build the target as its own module (e.g. `config.init(..)` then `polyak_update(t, &online,
+/// 1.0)`), not `online.clone()`: a clone shares the online module's `ParamId`s, so gradients
+/// and optimizer state keyed by id would be attributed to both.
+pub fn polyak_update<M: Module>(target: M, online: &M, tau: f64) -> Result<M> {
+    ensure!((0.0..=1.0).contains(&tau), "Polyak tau must be in [0, 1], got {tau}");
+    let mut collect = Collect::default();
+    online.visit(&mut collect);
+    let mut shapes = Shapes::default();
+    target.visit(&mut shapes);
+    let online_shapes: Vec<Vec<usize>> = collect.tensors.iter().map(|(s, _)| s.clone()).collect();
+    ensure!(
+        shapes.0 == online_shapes,
+        "polyak_update: target and online modules differ in structure (parameter shapes {:?} vs {:?})",
+        shapes.0,
+        online_shapes
+    );
+    let mut mapper = Blend { online: collect.tensors.into_iter(), tau };
+    Ok(target.map(&mut mapper))
+}
+
+#[derive(Default)]
+struct Collect {
+    tensors: Vec<(Vec<usize>, Tensor<1>)>,
+}
+
+impl ModuleVisitor for Collect {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let t = param.val().detach();
+        let shape = t.dims().to_vec();
+        let n: usize = shape.iter().product();
+        self.tensors.push((shape, t.reshape([n])));
+    }
+}
+
+#[derive(Default)]
+struct Shapes(Vec<Vec<usize>>);
+
+impl ModuleVisitor for Shapes {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0.push(param.lazy_shape().to_vec());
+    }
+}
+
+struct Blend {
+    online: std::vec::IntoIter<(Vec<usize>, Tensor<1>)>,
+    tau: f64,
+}
+
+impl ModuleMapper for Blend {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (shape, online) = self.online.next().expect("shapes were checked");
+        let tau = self.tau;
+        param.map(|target| {
+            let require_grad = target.is_require_grad();
+            let dims: [usize; D] = shape.try_into().expect("ranks were checked");
+            let online: Tensor<D> = online.reshape(dims);
+            let blended = target.detach().mul_scalar(1.0 - tau) + online.mul_scalar(tau);
+            // `detach` makes the result a leaf again, which `require_grad` needs.
+            let blended = blended.detach();
+            if require_grad { blended.require_grad() } else { blended }
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::{DeviceKind, MlpConfig};
+    use burn::tensor::{Distribution, TensorData};
+
+    fn flat(m: &crate::nn::Mlp) -> Vec<f32> {
+        m.export_weights().into_iter().flat_map(|l| l.weight.into_iter().chain(l.bias)).collect()
+    }
+
+    #[test]
+    fn adam_defaults_are_the_papers() {
+        let s = AdamSettings::default();
+        assert_eq!((s.lr, s.eps), (3e-4, 1e-5));
+        let s: AdamSettings = serde_json::from_str(r#"{"lr": 1e-3}"#).unwrap();
+        assert_eq!((s.lr, s.eps, s.beta_2), (1e-3, 1e-5, 0.999));
+    }
+
+    #[test]
+    fn adam_first_step_moves_each_weight_by_lr() {
+        // Adam's first step is lr * g / (|g| + eps) per weight: ~lr * sign(g).
+        for kind in DeviceKind::ALL {
+            let device = kind.autodiff_device();
+            let cfg = MlpConfig::new(3, &[8], 2, false);
+            let mlp = cfg.init(1, &device).unwrap();
+            let before = flat(&mlp);
+            let x = Tensor::<2>::from_data(
+                TensorData::new(vec![0.5f32, -1.0, 2.0, 1.5, 0.25, -0.75], [2, 3]),
+                &device,
+            );
+            let loss = mlp.forward(x).powf_scalar(2.0).mean();
+            let mut adam = Adam::new(&AdamSettings { lr: 1e-2, ..Default::default() });
+            let mlp = adam.step(mlp, loss);
+            let after = flat(&mlp);
+            let moved: Vec<f32> = before.iter().zip(&after).map(|(b, a)| (a - b).abs()).collect();
+            let big = moved.iter().filter(|&&d| (d - 1e-2).abs() < 1e-4).count();
+            // Every parameter with a non-negligible gradient moves by ~lr; zero-gradient ones
+            // (e.g. weights into a unit whose pre-activation gradient vanishes) may not.
+            assert!(big as f64 > 0.9 * moved.len() as f64, "{kind}: {big}/{} moved by lr", moved.len());
+            assert!(moved.iter().all(|&d| d <= 1e-2 + 1e-5), "{kind}: a weight moved more than lr");
+        }
+    }
+
+    #[test]
+    fn training_reduces_a_regression_loss() {
+        let device = DeviceKind::Flex.autodiff_device();
+        device.seed(5);
+        let cfg = MlpConfig::new(4, &[32, 32], 1, true);
+        let mut mlp = cfg.init(2, &device).unwrap();
+        let x = Tensor::<2>::random([64, 4], Distribution::Normal(0.0, 1.0), &device);
+        let y = (x.clone().slice([0..64, 0..1]) * x.clone().slice([0..64, 1..2])).detach();
+        let mut adam = Adam::new(&AdamSettings { lr: 3e-3, ..Default::default() });
+        let loss_of = |m: &crate::nn::Mlp| (m.forward(x.clone()) - y.clone()).powf_scalar(2.0).mean();
+        let first: f32 = loss_of(&mlp).into_scalar::<f32>();
+        for _ in 0..200 {
+            let loss = loss_of(&mlp);
+            mlp = adam.step(mlp, loss);
+        }
+        let last: f32 = loss_of(&mlp).into_scalar::<f32>();
+        assert!(last < 0.2 * first, "loss {first} -> {last}");
+    }
+
+    #[test]
+    fn detached_outputs_stop_gradients() {
+        // Actor/critic shapes: critic Q(x, a), actor a = pi(x), target critic Q'.
+        let device = DeviceKind::Flex.autodiff_device();
+        let actor = MlpConfig::new(3, &[16], 2, true).init(1, &device).unwrap();
+        let critic = MlpConfig::new(5, &[16], 1, true).init(2, &device).unwrap();
+        // A separate module, not `critic.clone()`: a clone shares the critic's ParamIds, so
+        // gradients (and optimizer state) keyed by id would be attributed to both.
+        let target = MlpConfig::new(5, &[16], 1, true).init(3, &device).unwrap();
+        let target = polyak_update(target, &critic, 1.0).unwrap();
+        assert_eq!(flat(&target), flat(&critic));
+        let x = Tensor::<2>::from_data(
+            TensorData::new((0..12).map(|i| i as f32 / 6.0 - 1.0).collect(), [4, 3]),
+            &device,
+        );
+        let q_in = |a: Tensor<2>| Tensor::cat(vec![x.clone(), a], 1);
+
+        // Critic loss on a detached actor output: the actor gets no gradient at all.
+        let a = actor.forward(x.clone()).detach();
+        let td_target = target.forward(q_in(a.clone())).detach() + 1.0;
+        let loss = (critic.forward(q_in(a)) - td_target).powf_scalar(2.0).mean();
+        let mut grads = loss.backward();
+        assert_eq!(GradientsParams::from_module(&mut grads, &actor).len(), 0);
+        assert_eq!(GradientsParams::from_module(&mut grads, &target).len(), 0);
+        let actor_before = flat(&actor);
+        let mut actor_opt = Adam::new(&AdamSettings::default());
+        let actor_after = actor_opt.step_with(actor.clone(), &mut grads);
+        assert_eq!(flat(&actor_after), actor_before, "actor moved on a critic-only loss");
+        // The critic does get gradients: every parameter (weights, biases, LayerNorm).
+        let mut grads = {
+            let a = actor.forward(x.clone()).detach();
+            (critic.forward(q_in(a)) - 1.0).powf_scalar(2.0).mean().backward()
+        };
+        assert_eq!(GradientsParams::from_module(&mut grads, &critic).len(), 6); // 2 x (weight, bias) + (gamma, beta)
+
+        // Actor loss through the critic: gradients reach the actor; stepping only the actor
+        // leaves the critic untouched even though the gradient flowed through it.
+        let loss = -critic.forward(q_in(actor.forward(x.clone()))).mean();
+        let mut grads = loss.backward();
+        let critic_before = flat(&critic);
+        let actor_after = actor_opt.step_with(actor.clone(), &mut grads);
+        assert_ne!(flat(&actor_after), actor_before);
+        assert_eq!(flat(&critic), critic_before);
+        assert!(!GradientsParams::from_module(&mut grads, &critic).is_empty());
+    }
+
+    #[test]
+    fn polyak_blends_parameters() {
+        let device = DeviceKind::Flex.autodiff_device();
+        let cfg = MlpConfig::new(3, &[8, 8], 2, true);
+        let online = cfg.init(1, &device).unwrap();
+        let target = cfg.init(2, &device).unwrap();
+        let (o, t) = (flat(&online), flat(&target));
+        let blended = polyak_update(target.clone(), &online, 0.25).unwrap();
+        for ((b, o), t) in flat(&blended).iter().zip(&o).zip(&t) {
+            assert!((b - (0.25 * o + 0.75 * t)).abs() < 1e-7, "{b} vs {o} {t}");
+        }
+        assert_eq!(flat(&polyak_update(target.clone(), &online, 1.0).unwrap()), o);
+        assert_eq!(flat(&polyak_update(target.clone(), &online, 0.0).unwrap()), t);
+        // Repeated tau-updates converge geometrically: distance shrinks by (1 - tau)^n.
+        let mut tgt = target.clone();
+        for _ in 0..100 {
+            tgt = polyak_update(tgt, &online, 0.05).unwrap();
+        }
+        let d0: f32 = o.iter().zip(&t).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        let d: f32 = o.iter().zip(flat(&tgt)).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        assert!((d / d0 - 0.95f32.powi(100)).abs() < 1e-3, "{d} / {d0}");
+        // The blended target has the same structure and still runs.
+        let y = tgt.forward(Tensor::<2>::zeros([1, 3], &device));
+        assert_eq!(y.dims(), [1, 2]);
+        // Mismatched structures are refused.
+        let other = MlpConfig::new(3, &[8], 2, true).init(1, &device).unwrap();
+        assert!(polyak_update(other, &online, 0.5).is_err());
+        assert!(polyak_update(target, &online, 1.5).is_err());
+    }
+}

@@ -1,0 +1,86 @@
+//! PNG plots (plotters, bitmap backend). Text is drawn with DejaVu Sans when the system
+//! has it (Debian's fonts-dejavu-core); without it the plot keeps its lines and axes.
+use crate::train::EvalPoint;
+use anyhow::{Result, anyhow};
+use plotters::prelude::*;
+use std::path::Path;
+use std::sync::OnceLock;
+
+fn font_ready() -> bool {
+    static READY: OnceLock<bool> = OnceLock::new();
+    *READY.get_or_init(|| {
+        for path in ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf"]
+        {
+            if let Ok(bytes) = std::fs::read(path) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                    return true;
+                }
+            }
+        }
+        false
+    })
+}
+
+/// Evaluation return (mean ± std) against training step, written atomically.
+pub fn learning_curve(path: &Path, title: &str, evals: &[EvalPoint]) -> Result<()> {
+    let (w, h) = (800u32, 500u32);
+    let mut pixels = vec![0u8; (w * h * 3) as usize];
+    {
+        let text = font_ready();
+        let root = BitMapBackend::with_buffer(&mut pixels, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow!("plot: {e}"))?;
+        let x_max = evals.iter().map(|e| e.step).max().unwrap_or(1).max(1) as f64;
+        let lo = evals.iter().map(|e| e.mean_return - e.std_return).fold(f64::INFINITY, f64::min);
+        let hi = evals.iter().map(|e| e.mean_return + e.std_return).fold(f64::NEG_INFINITY, f64::max);
+        let (lo, hi) =
+            if lo.is_finite() && hi > lo { (lo, hi) } else { (lo.min(0.0) - 1.0, hi.max(0.0) + 1.0) };
+        let pad = 0.05 * (hi - lo);
+        let mut builder = ChartBuilder::on(&root);
+        builder.margin(20).x_label_area_size(if text { 40 } else { 5 }).y_label_area_size(if text {
+            60
+        } else {
+            5
+        });
+        if text {
+            builder.caption(title, ("sans-serif", 22));
+        }
+        let mut chart = builder
+            .build_cartesian_2d(0f64..x_max, (lo - pad)..(hi + pad))
+            .map_err(|e| anyhow!("plot: {e}"))?;
+        let mut mesh = chart.configure_mesh();
+        if text {
+            mesh.x_desc("gradient step").y_desc("evaluation return");
+        } else {
+            mesh.disable_x_axis().disable_y_axis();
+        }
+        mesh.draw().map_err(|e| anyhow!("plot: {e}"))?;
+        let band: Vec<(f64, f64)> = evals
+            .iter()
+            .map(|e| (e.step as f64, e.mean_return + e.std_return))
+            .chain(evals.iter().rev().map(|e| (e.step as f64, e.mean_return - e.std_return)))
+            .collect();
+        chart
+            .draw_series(std::iter::once(Polygon::new(band, BLUE.mix(0.2))))
+            .map_err(|e| anyhow!("plot: {e}"))?;
+        chart
+            .draw_series(LineSeries::new(
+                evals.iter().map(|e| (e.step as f64, e.mean_return)),
+                BLUE.stroke_width(2),
+            ))
+            .map_err(|e| anyhow!("plot: {e}"))?;
+        chart
+            .draw_series(evals.iter().map(|e| Circle::new((e.step as f64, e.mean_return), 3, BLUE.filled())))
+            .map_err(|e| anyhow!("plot: {e}"))?;
+        root.present().map_err(|e| anyhow!("plot: {e}"))?;
+    }
+    let mut png = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut png, w, h);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut writer = enc.write_header()?;
+        writer.write_image_data(&pixels)?;
+    }
+    crate::fsutil::atomic_write(path, &png)
+}

@@ -1,0 +1,185 @@
+//! Offline training runs: `macflow train`. A run directory holds `metrics.csv` (update
+//! statistics every `log_every` updates), `evals.csv` (evaluation returns),
+//! `learning_curve.png`, `checkpoint.safetensors` (the latest weights) and `report.json`
+//! (the final figures); every file is written atomically.
+use crate::algo::{self, Algorithm, Metrics};
+use crate::data::Dataset;
+use crate::data::batch::DatasetSampler;
+use crate::env::{EnvOptions, make_env};
+use crate::eval::{EvalResult, evaluate};
+use crate::fsutil::atomic_write;
+use crate::nn::DeviceKind;
+use anyhow::{Context, Result, bail, ensure};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub algo: String,
+    pub env: String,
+    pub dataset: PathBuf,
+    pub steps: usize,
+    pub seed: u64,
+    pub batch_size: usize,
+    pub eval_every: usize,
+    pub eval_episodes: usize,
+    pub log_every: usize,
+    pub out: PathBuf,
+    pub device: DeviceKind,
+    /// JSON object of algorithm config overrides.
+    pub overrides: Option<serde_json::Value>,
+    pub agent_obsk: usize,
+    pub progress: bool,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalPoint {
+    pub step: usize,
+    pub mean_return: f64,
+    pub std_return: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainReport {
+    pub algo: String,
+    pub env: String,
+    pub dataset: String,
+    pub dataset_mean_return: f64,
+    pub steps: usize,
+    pub seed: u64,
+    pub device: String,
+    pub final_eval: EvalResult,
+    pub evals: Vec<EvalPoint>,
+    pub final_metrics: Metrics,
+    pub seconds: f64,
+    pub ms_per_update: f64,
+}
+
+/// Refuses to reuse a run directory that already holds a run.
+fn prepare_out(out: &Path) -> Result<()> {
+    if out.join("report.json").exists() || out.join("checkpoint.safetensors").exists() {
+        bail!(
+            "{} already holds a run (report.json or checkpoint.safetensors); choose another --out",
+            out.display()
+        );
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create run directory {}", out.display()))
+}
+
+fn csv(rows: &[Metrics], step_of: &[usize]) -> String {
+    let mut keys: Vec<&String> = rows.iter().flat_map(|r| r.keys()).collect();
+    keys.sort();
+    keys.dedup();
+    let mut s = format!("step,{}\n", keys.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(","));
+    for (row, step) in rows.iter().zip(step_of) {
+        let vals: Vec<String> =
+            keys.iter().map(|k| row.get(*k).map(|v| format!("{v}")).unwrap_or_default()).collect();
+        s.push_str(&format!("{step},{}\n", vals.join(",")));
+    }
+    s
+}
+
+pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
+    ensure!(opts.steps > 0, "--steps must be at least 1");
+    ensure!(opts.batch_size > 0, "--batch-size must be at least 1");
+    ensure!(opts.eval_episodes > 0, "--eval-episodes must be at least 1");
+    let mut env = make_env(&opts.env, &EnvOptions { agent_obsk: opts.agent_obsk })?;
+    let ds = Dataset::load_for(&opts.dataset, env.spec())?;
+    let mut algo = algo::make(&opts.algo, env.spec(), opts.device, opts.seed, opts.overrides.as_ref())?;
+    let sampler = DatasetSampler::new(&ds).with_context(|| format!("dataset {}", opts.dataset.display()))?;
+    prepare_out(&opts.out)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    let eval_every = if opts.eval_every == 0 { opts.steps } else { opts.eval_every };
+    let log_every = opts.log_every.max(1);
+    let bar = if opts.progress {
+        indicatif::ProgressBar::new(opts.steps as u64).with_style(
+            indicatif::ProgressStyle::with_template("train {bar:30} {pos}/{len} {per_sec} eta {eta} {msg}")
+                .expect("template"),
+        )
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let (mut rows, mut row_steps, mut evals) = (Vec::new(), Vec::new(), Vec::new());
+    let mut last = Metrics::new();
+    let start = std::time::Instant::now();
+    let mut update_seconds = 0.0;
+    let mut final_eval = None;
+    for step in 1..=opts.steps {
+        let batch = sampler.sample(opts.batch_size, &mut rng);
+        let t0 = std::time::Instant::now();
+        last = algo.update(&batch, &mut rng)?;
+        update_seconds += t0.elapsed().as_secs_f64();
+        if let Some((k, v)) = last.iter().find(|(_, v)| !v.is_finite()) {
+            bail!("training diverged at step {step}: {k} = {v}");
+        }
+        if step % log_every == 0 || step == opts.steps {
+            rows.push(last.clone());
+            row_steps.push(step);
+            atomic_write(&opts.out.join("metrics.csv"), csv(&rows, &row_steps).as_bytes())?;
+        }
+        if step % eval_every == 0 || step == opts.steps {
+            let r =
+                evaluate(algo.as_ref(), env.as_mut(), opts.eval_episodes, opts.seed.wrapping_add(1_000_000))?;
+            bar.set_message(format!("return {:.2} ± {:.2}", r.mean_return, r.std_return));
+            evals.push(EvalPoint { step, mean_return: r.mean_return, std_return: r.std_return });
+            let text: String = std::iter::once("step,mean_return,std_return\n".to_string())
+                .chain(evals.iter().map(|e| format!("{},{},{}\n", e.step, e.mean_return, e.std_return)))
+                .collect();
+            atomic_write(&opts.out.join("evals.csv"), text.as_bytes())?;
+            algo.save(&opts.out.join("checkpoint.safetensors"))?;
+            crate::plot::learning_curve(
+                &opts.out.join("learning_curve.png"),
+                &format!("{} on {}", opts.algo, opts.env),
+                &evals,
+            )?;
+            final_eval = Some(r);
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let report = TrainReport {
+        algo: opts.algo.clone(),
+        env: opts.env.clone(),
+        dataset: opts.dataset.display().to_string(),
+        dataset_mean_return: ds.meta.mean_return,
+        steps: opts.steps,
+        seed: opts.seed,
+        device: opts.device.name().into(),
+        final_eval: final_eval.expect("the last step evaluates"),
+        evals,
+        final_metrics: last,
+        seconds: start.elapsed().as_secs_f64(),
+        ms_per_update: update_seconds * 1e3 / opts.steps as f64,
+    };
+    atomic_write(&opts.out.join("report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    Ok(report)
+}
+
+/// `macflow eval`: loads a checkpoint (its header says which algorithm and env spec) and
+/// evaluates it.
+pub fn eval_checkpoint(
+    path: &Path,
+    env_id: &str,
+    episodes: usize,
+    seed: u64,
+    device: DeviceKind,
+    agent_obsk: usize,
+) -> Result<EvalResult> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
+    let header = algo::macflow::read_checkpoint_header(&bytes)
+        .with_context(|| format!("checkpoint {}", path.display()))?;
+    let mut env = make_env(env_id, &EnvOptions { agent_obsk })?;
+    if header.spec != *env.spec() {
+        bail!(
+            "checkpoint {} was trained on '{}', not on '{}' (or with another observation layout)",
+            path.display(),
+            header.spec.id,
+            env_id
+        );
+    }
+    let mut algo: Box<dyn Algorithm> = algo::make(&header.algo, env.spec(), device, 0, Some(&header.config))?;
+    algo.load(path)?;
+    evaluate(algo.as_ref(), env.as_mut(), episodes, seed)
+}

@@ -1,0 +1,259 @@
+//! MAC-Flow: update mechanics on small networks, what each loss may touch, checkpoints,
+//! and the pure-coordination outcome of appendix H.2 at small size.
+use macflow::algo::macflow::{MacFlow, MacFlowConfig, TdActions};
+use macflow::algo::{Algorithm, make};
+use macflow::data::batch::DatasetSampler;
+use macflow::data::collect::collect;
+use macflow::env::{EnvOptions, RandomPolicy, make_env};
+use macflow::nn::DeviceKind;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+fn small() -> MacFlowConfig {
+    MacFlowConfig { hidden: vec![32, 32], ..MacFlowConfig::default() }
+}
+
+fn hopper_data(episodes: usize) -> macflow::data::Dataset {
+    let mut env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
+    collect(env.as_mut(), &mut RandomPolicy, episodes, 0, 1, |_, _| {}).unwrap()
+}
+
+/// Parameters of one of the networks, flattened, for before/after comparisons.
+fn weights(algo: &MacFlow, which: &str) -> Vec<f32> {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("c.safetensors");
+    algo.save(&p).unwrap();
+    let bytes = std::fs::read(&p).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut names: Vec<String> =
+        st.names().into_iter().filter(|n| n.starts_with(which)).map(String::from).collect();
+    names.sort();
+    assert!(!names.is_empty(), "no tensors under {which}");
+    names
+        .iter()
+        .flat_map(|n| {
+            st.tensor(n)
+                .unwrap()
+                .data()
+                .chunks(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+#[test]
+fn one_update_reports_every_loss_and_finite_values() {
+    let ds = hopper_data(2);
+    let sampler = DatasetSampler::new(&ds).unwrap();
+    let env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
+    let mut algo = MacFlow::new(env.spec(), small(), DeviceKind::Flex, 0).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let m = algo.update(&sampler.sample(16, &mut rng), &mut rng).unwrap();
+    for k in ["flow_loss", "critic_loss", "distill_loss", "w2_upper_bound", "q_mean", "actor_loss"] {
+        assert!(m[k].is_finite(), "{k} = {:?}", m.get(k));
+    }
+    assert!((m["w2_upper_bound"] - m["distill_loss"].sqrt()).abs() < 1e-9);
+}
+
+#[test]
+fn each_loss_updates_only_its_own_network() {
+    let ds = hopper_data(2);
+    let sampler = DatasetSampler::new(&ds).unwrap();
+    let env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
+    let run = |cfg: MacFlowConfig| {
+        let mut algo = MacFlow::new(env.spec(), cfg, DeviceKind::Flex, 3).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let before =
+            (weights(&algo, "joint_flow"), weights(&algo, "igm_critic"), weights(&algo, "one_step_policy"));
+        algo.update(&sampler.sample(16, &mut rng), &mut rng).unwrap();
+        let after =
+            (weights(&algo, "joint_flow"), weights(&algo, "igm_critic"), weights(&algo, "one_step_policy"));
+        (before, after)
+    };
+    let (b, with_q) = run(small());
+    let (_, without_q) = run(MacFlowConfig { q_max: false, ..small() });
+    let (_, no_distill) = run(MacFlowConfig { distill: false, ..small() });
+    // Every network moves in a full update.
+    assert_ne!(b.0, with_q.0);
+    assert_ne!(b.1, with_q.1);
+    assert_ne!(b.2, with_q.2);
+    // The Q term of eq. (12) back-propagates through the critic, but must change neither
+    // the critic nor the flow: both are identical with and without it.
+    assert_eq!(with_q.0, without_q.0, "the actor loss leaked into the flow");
+    assert_eq!(with_q.1, without_q.1, "the actor loss leaked into the critic");
+    assert_ne!(with_q.2, without_q.2);
+    // Without Stage II the one-step policies are untouched.
+    assert_eq!(b.2, no_distill.2);
+    assert_eq!(with_q.0, no_distill.0);
+}
+
+#[test]
+fn distillation_shrinks_the_w2_bound() {
+    // q_max off: Stage II is pure distillation of the (training) flow; the W2 upper bound
+    // sqrt(E ||mu_w - mu_phi||^2) must come down as the one-step policies catch up.
+    let ds = hopper_data(3);
+    let sampler = DatasetSampler::new(&ds).unwrap();
+    let env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
+    let cfg = MacFlowConfig {
+        q_max: false,
+        adam: macflow::nn::AdamSettings { lr: 1e-3, ..Default::default() },
+        ..small()
+    };
+    let mut algo = MacFlow::new(env.spec(), cfg, DeviceKind::Flex, 1).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut w2 = Vec::new();
+    for _ in 0..300 {
+        w2.push(algo.update(&sampler.sample(64, &mut rng), &mut rng).unwrap()["w2_upper_bound"]);
+    }
+    let early = w2[..20].iter().sum::<f64>() / 20.0;
+    let late = w2[280..].iter().sum::<f64>() / 20.0;
+    assert!(late < 0.6 * early, "W2 bound {early:.3} -> {late:.3}");
+}
+
+#[test]
+fn checkpoint_round_trip_reproduces_actions() {
+    let ds = hopper_data(2);
+    let sampler = DatasetSampler::new(&ds).unwrap();
+    let mut env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
+    let mut algo =
+        make("macflow", env.spec(), DeviceKind::Flex, 0, Some(&serde_json::json!({"hidden": [16, 16]})))
+            .unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    for _ in 0..3 {
+        algo.update(&sampler.sample(8, &mut rng), &mut rng).unwrap();
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("ckpt.safetensors");
+    algo.save(&p).unwrap();
+    let obs = env.reset(4);
+    let noise = vec![0.3f32];
+    let want: Vec<_> = (0..3)
+        .map(|i| algo.act(i, &obs[i].iter().map(|&x| x as f32).collect::<Vec<_>>(), &noise, None).unwrap())
+        .collect();
+    let mut fresh =
+        make("macflow", env.spec(), DeviceKind::Flex, 99, Some(&serde_json::json!({"hidden": [16, 16]})))
+            .unwrap();
+    fresh.load(&p).unwrap();
+    let got: Vec<_> = (0..3)
+        .map(|i| fresh.act(i, &obs[i].iter().map(|&x| x as f32).collect::<Vec<_>>(), &noise, None).unwrap())
+        .collect();
+    assert_eq!(want, got);
+    // Wrong network size, wrong env, not a checkpoint: clear errors naming the file.
+    let mut other =
+        make("macflow", env.spec(), DeviceKind::Flex, 0, Some(&serde_json::json!({"hidden": [8]}))).unwrap();
+    let e = format!("{:#}", other.load(&p).unwrap_err());
+    assert!(e.contains("ckpt.safetensors"), "{e}");
+    let cheetah = make_env("halfcheetah-6x1", &EnvOptions::default()).unwrap();
+    let mut wrong_env =
+        make("macflow", cheetah.spec(), DeviceKind::Flex, 0, Some(&serde_json::json!({"hidden": [16, 16]})))
+            .unwrap();
+    let e = format!("{:#}", wrong_env.load(&p).unwrap_err());
+    assert!(e.contains("trained on env 'hopper-3x1'"), "{e}");
+    std::fs::write(&p, b"nope").unwrap();
+    assert!(format!("{:#}", fresh.load(&p).unwrap_err()).contains("not a valid safetensors checkpoint"));
+}
+
+#[test]
+fn both_devices_train_and_agree_at_initialization() {
+    let ds = hopper_data(1);
+    let sampler = DatasetSampler::new(&ds).unwrap();
+    let env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
+    let obs: Vec<f32> = vec![0.1; 8];
+    let mut acts = Vec::new();
+    for device in [DeviceKind::Flex, DeviceKind::Ndarray] {
+        let mut algo = MacFlow::new(env.spec(), small(), device, 7).unwrap();
+        acts.push(algo.act(0, &obs, &[0.5], None).unwrap());
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let m = algo.update(&sampler.sample(8, &mut rng), &mut rng).unwrap();
+        assert!(m["critic_loss"].is_finite(), "{device}");
+    }
+    match (&acts[0], &acts[1]) {
+        (macflow::env::Action::Continuous(a), macflow::env::Action::Continuous(b)) => {
+            assert!((a[0] - b[0]).abs() < 1e-5)
+        }
+        _ => panic!("continuous actions expected"),
+    }
+}
+
+#[test]
+fn td_actions_from_the_one_step_policy_and_ablations_run() {
+    let ds = hopper_data(1);
+    let sampler = DatasetSampler::new(&ds).unwrap();
+    let env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
+    for name in ["macflow-central-critic", "macflow-individual-flow", "macflow-no-distill"] {
+        let mut algo =
+            make(name, env.spec(), DeviceKind::Flex, 0, Some(&serde_json::json!({"hidden": [16]}))).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let m = algo.update(&sampler.sample(8, &mut rng), &mut rng).unwrap();
+        assert!(m["flow_loss"].is_finite(), "{name}");
+        let obs = vec![vec![0.0; 8], vec![0.0; 9], vec![0.0; 8]];
+        assert_eq!(algo.act_all(&obs, &[None, None, None], &mut rng).unwrap().len(), 3);
+    }
+    let mut algo = MacFlow::new(
+        env.spec(),
+        MacFlowConfig { td_actions: TdActions::OneStep, ..small() },
+        DeviceKind::Flex,
+        0,
+    )
+    .unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    assert!(algo.update(&sampler.sample(8, &mut rng), &mut rng).unwrap()["critic_loss"].is_finite());
+    assert!(
+        make("macflow-nope", env.spec(), DeviceKind::Flex, 0, None)
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("unknown algorithm")
+    );
+    let e = make("macflow", env.spec(), DeviceKind::Flex, 0, Some(&serde_json::json!({"alpah": 1.0})))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("unknown field `alpah`"), "{e}");
+}
+
+#[test]
+fn discrete_macflow_trains_on_mpe_spread_discrete() {
+    let mut env = make_env("mpe-spread-discrete", &EnvOptions::default()).unwrap();
+    let ds = collect(env.as_mut(), &mut RandomPolicy, 2, 0, 1, |_, _| {}).unwrap();
+    let sampler = DatasetSampler::new(&ds).unwrap();
+    let mut algo = MacFlow::new(env.spec(), small(), DeviceKind::Flex, 0).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let m = algo.update(&sampler.sample(16, &mut rng), &mut rng).unwrap();
+    assert!(m["distill_loss"].is_finite() && m["distill_loss"] > 0.0);
+    let r = macflow::eval::evaluate(&algo, env.as_mut(), 1, 0).unwrap();
+    assert!(r.mean_return.is_finite());
+}
+
+#[test]
+fn pure_coordination_outcome_at_small_size() {
+    let opts = macflow::experiment::ExperimentOptions {
+        steps: 800,
+        hidden: vec![64, 64],
+        dataset_episodes: 2000,
+        samples: 2000,
+        ..Default::default()
+    };
+    let r = macflow::experiment::pure_coordination::run(&opts).unwrap();
+    // The joint flow reproduces the dataset's frequencies ...
+    for a in 0..2 {
+        for b in 0..2 {
+            assert!(
+                (r.joint_flow[a][b] - r.dataset[a][b]).abs() < 0.1,
+                "joint flow {:?} vs dataset {:?}",
+                r.joint_flow,
+                r.dataset
+            );
+        }
+    }
+    // ... MAC-Flow's factorized policies put the largest share on (1, 1) ...
+    let best = r.macflow.iter().flatten().cloned().fold(0.0, f64::max);
+    assert_eq!(r.macflow[1][1], best, "macflow table {:?}", r.macflow);
+    assert!(r.macflow[1][1] > r.no_igm[1][1] + 0.02, "macflow {:?} vs no-IGM {:?}", r.macflow, r.no_igm);
+    // ... and without IGM guidance they come out near the uniform product.
+    for p in r.no_igm.iter().flatten() {
+        assert!((p - 0.25).abs() < 0.12, "no-IGM table {:?}", r.no_igm);
+    }
+    assert!(r.returns.macflow > r.returns.joint_flow);
+}
