@@ -139,6 +139,34 @@ enum EnvCommand {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Per-agent action latency at batch 1: one-step policy (burn and lean path) vs a 10-step flow.
+    Inference {
+        #[arg(long, default_value = "halfcheetah-6x1")]
+        env: String,
+        #[arg(long, value_delimiter = ',', default_value = "512,512,512,512")]
+        hidden: Vec<usize>,
+        #[arg(long, default_value_t = 2000)]
+        calls: usize,
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
+    /// Milliseconds per full MAC-Flow update (paper configuration by default).
+    Train {
+        #[arg(long, default_value = "macflow")]
+        algo: String,
+        #[arg(long, default_value = "halfcheetah-6x1")]
+        env: String,
+        #[arg(long, value_delimiter = ',', default_value = "512,512,512,512")]
+        hidden: Vec<usize>,
+        #[arg(long, default_value_t = 64)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 10)]
+        updates: usize,
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
     /// In-process env steps/s against the raw mj_step rate of the same model.
     Env {
         #[arg(long, default_value = "halfcheetah-6x1")]
@@ -293,6 +321,27 @@ fn main() -> Result<()> {
             };
             println!("{}", serde_json::to_string_pretty(&value)?);
             write_json(&report, &value)
+        }
+        Some(Command::Bench { command: BenchCommand::Inference { env, hidden, calls, report } }) => {
+            let b = macflow::bench::bench_inference(&env, &hidden, calls)?;
+            println!("{}", serde_json::to_string_pretty(&b)?);
+            if let Some(path) = report {
+                write_json(&path, &b)?;
+            }
+            Ok(())
+        }
+        Some(Command::Bench {
+            command: BenchCommand::Train { algo, env, hidden, batch_size, updates, rounds, report },
+        }) => {
+            if algo != "macflow" {
+                bail!("bench train measures the MAC-Flow update; --algo must be macflow (got '{algo}')");
+            }
+            let b = macflow::bench::bench_train(&env, &hidden, batch_size, updates, rounds)?;
+            println!("{}", serde_json::to_string_pretty(&b)?);
+            if let Some(path) = report {
+                write_json(&path, &b)?;
+            }
+            Ok(())
         }
         Some(Command::Bench { command: BenchCommand::Env { env, steps, rounds, report } }) => {
             let b = macflow::bench::bench_env(&env, steps, rounds)?;

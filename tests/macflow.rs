@@ -257,3 +257,41 @@ fn pure_coordination_outcome_at_small_size() {
     }
     assert!(r.returns.macflow > r.returns.joint_flow);
 }
+
+#[test]
+fn lean_deployment_path_matches_act() {
+    let env = make_env("halfcheetah-6x1", &EnvOptions::default()).unwrap();
+    for sharing in ["shared", "per_agent"] {
+        let cfg = serde_json::json!({"hidden": [64, 64], "sharing": sharing});
+        let concrete = MacFlow::new(
+            env.spec(),
+            macflow::algo::merge_config(MacFlowConfig::default(), &cfg).unwrap(),
+            DeviceKind::Flex,
+            3,
+        )
+        .unwrap();
+        for agent in [0, 2, 5] {
+            let o = env.spec().agents[agent].obs_dim;
+            let obs: Vec<f32> = (0..o).map(|j| (j as f32 * 0.7 + agent as f32).sin()).collect();
+            let noise = [-0.4f32];
+            let burn = match concrete.act(agent, &obs, &noise, None).unwrap() {
+                macflow::env::Action::Continuous(v) => v[0],
+                _ => unreachable!(),
+            };
+            let mut lean = concrete.deployed_policy(agent).unwrap();
+            let out = lean.forward(&obs, &noise)[0].clamp(-1.0, 1.0) as f64;
+            assert!(
+                (burn - out).abs() < 1e-5 * (1.0 + burn.abs()),
+                "{sharing} agent {agent}: burn {burn} lean {out}"
+            );
+        }
+    }
+}
+
+#[test]
+fn benchmarks_run_at_tiny_size() {
+    let b = macflow::bench::bench_train("hopper-3x1", &[16], 8, 2, 1).unwrap();
+    assert!(b.ms_per_update > 0.0 && b.ms_per_update_td_one_step > 0.0 && b.ms_per_flow_rollout > 0.0);
+    let i = macflow::bench::bench_inference("hopper-3x1", &[16], 5).unwrap();
+    assert!(i.one_step_us_p50 > 0.0 && i.flow10_us_p50 > 0.0);
+}

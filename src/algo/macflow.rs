@@ -446,6 +446,41 @@ impl MacFlow {
         })
     }
 
+    /// Agent `agent`'s deployed one-step policy on the lean batch-1 inference path
+    /// ([`crate::nn::InferenceMlp`]), numerically the same network as [`Algorithm::act`].
+    pub fn deployed_policy(&self, agent: usize) -> Result<DeployedPolicy> {
+        let Shape { n, o, a, discrete } = self.shape;
+        ensure!(agent < n, "agent {agent} out of range ({n} agents)");
+        let nets = &self.nets().one_step_policy;
+        let shared = nets.shared();
+        let net = crate::nn::InferenceMlp::from_mlp(&nets.nets[if shared { 0 } else { agent }]);
+        let id_width = if shared { n } else { 0 };
+        let mut input = vec![0.0f32; o + a + id_width];
+        if shared {
+            input[o + a + agent] = 1.0;
+        }
+        Ok(DeployedPolicy { net, input, o, a, discrete })
+    }
+
+    /// One Euler rollout of the joint flow (Algorithm 2) for a batch of `b` joint
+    /// observations: the unit of work the TD target and the distillation target cost.
+    pub fn time_flow_rollout(&self, b: usize, rng: &mut ChaCha8Rng) -> std::time::Duration {
+        let Shape { n, o, a, .. } = self.shape;
+        let obs = vec![0.1f32; b * n * o];
+        let z = normal(rng, b * n * a);
+        let nets = self.nets().valid();
+        let t0 = std::time::Instant::now();
+        let out = self.sample_flow(&nets, &obs, z, b);
+        let elapsed = t0.elapsed();
+        assert_eq!(out.len(), b * n * a);
+        elapsed
+    }
+
+    /// The per-agent flow (`flow = individual`) as an inference copy, for benchmarks.
+    pub fn individual_flow_inference(&self) -> AgentMlp {
+        self.nets().individual_flow.as_ref().expect("flow = individual").valid()
+    }
+
     fn check_batch(&self, batch: &Batch) -> Result<()> {
         let Shape { n, o, a, discrete } = self.shape;
         let d = batch.dims;
@@ -768,6 +803,33 @@ impl Algorithm for MacFlow {
                 Err(e)
             }
         }
+    }
+}
+
+/// One agent's one-step policy μ_wi(o_i, z_i) on the lean inference path, with its input
+/// buffer (observation, noise, and the one-hot agent id of shared networks) preallocated.
+pub struct DeployedPolicy {
+    net: crate::nn::InferenceMlp,
+    input: Vec<f32>,
+    o: usize,
+    a: usize,
+    discrete: bool,
+}
+
+impl DeployedPolicy {
+    /// The raw network output for `obs` (padded with zeros to the common width) and
+    /// `noise`: the action before its clip to [-1, 1] (which [`Algorithm::act`] applies),
+    /// or the logits of a discrete head.
+    pub fn forward(&mut self, obs: &[f32], noise: &[f32]) -> &[f32] {
+        let (o, a) = (self.o, self.a);
+        self.input[..obs.len()].copy_from_slice(obs);
+        self.input[obs.len()..o].fill(0.0);
+        self.input[o..o + a].copy_from_slice(noise);
+        self.net.forward(&self.input)
+    }
+
+    pub fn is_discrete(&self) -> bool {
+        self.discrete
     }
 }
 

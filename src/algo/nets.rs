@@ -173,6 +173,13 @@ impl VelocityField for Mlp {
     }
 }
 
+impl AgentMlp {
+    /// Agent `agent`'s velocity `v(t, o_i, x_i)` for single rows (deployment).
+    pub fn velocity_agent(&self, agent: usize, cond: Tensor<2>, x: Tensor<2>, t: Tensor<2>) -> Tensor<2> {
+        self.forward_agent(agent, Tensor::cat(vec![cond, x, t], 1))
+    }
+}
+
 impl VelocityField for AgentMlp {
     fn velocity(&self, cond: Tensor<2>, x: Tensor<2>, t: Tensor<2>) -> Tensor<2> {
         self.forward(Tensor::cat(vec![cond, x, t], 1))
