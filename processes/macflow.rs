@@ -19,7 +19,8 @@ enum Command {
     Collect {
         #[arg(long)]
         env: String,
-        /// `random`, or a scripted generator of the env (see `macflow env list`).
+        /// `random`, a scripted generator of the env (`expert`, `biased`, `zeta=<z>`, `modes`),
+        /// or the path of a checkpoint written by `macflow train`.
         #[arg(long, default_value = "random")]
         policy: String,
         #[arg(long, default_value_t = 10)]
@@ -198,7 +199,16 @@ fn run_collect(
         bail!("{} already exists; pass --force to replace it", out.display());
     }
     let mut env = make_env(env_id, &EnvOptions { agent_obsk: k })?;
-    let mut behaviour = registry::behaviour_policy(env_id, policy)?;
+    // An existing file is a checkpoint; anything else names a behaviour policy.
+    let mut behaviour: Box<dyn macflow::env::BehaviourPolicy> = if Path::new(policy).is_file() {
+        Box::new(macflow::train::CheckpointPolicy::load(
+            Path::new(policy),
+            env.spec(),
+            macflow::nn::DeviceKind::Flex,
+        )?)
+    } else {
+        registry::behaviour_policy(env_id, policy)?
+    };
     let bar = indicatif::ProgressBar::new(episodes as u64).with_style(
         indicatif::ProgressStyle::with_template("collect {bar:30} {pos}/{len} episodes  {msg}")
             .expect("template"),

@@ -183,3 +183,35 @@ pub fn eval_checkpoint(
     algo.load(path)?;
     evaluate(algo.as_ref(), env.as_mut(), episodes, seed)
 }
+
+/// A trained checkpoint acting as a dataset's behaviour policy (`macflow collect --policy <checkpoint>`).
+pub struct CheckpointPolicy {
+    algo: Box<dyn Algorithm>,
+    source: String,
+}
+
+impl CheckpointPolicy {
+    pub fn load(path: &Path, spec: &crate::env::EnvSpec, device: DeviceKind) -> Result<Self> {
+        let bytes =
+            std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
+        let header = algo::macflow::read_checkpoint_header(&bytes)
+            .with_context(|| format!("checkpoint {}", path.display()))?;
+        header.check(&header.algo, spec).with_context(|| format!("checkpoint {}", path.display()))?;
+        let mut algo = algo::make(&header.algo, spec, device, 0, Some(&header.config))?;
+        algo.load(path)?;
+        Ok(CheckpointPolicy { algo, source: format!("checkpoint {} ({})", path.display(), header.algo) })
+    }
+}
+
+impl crate::env::BehaviourPolicy for CheckpointPolicy {
+    fn describe(&self) -> String {
+        self.source.clone()
+    }
+    fn act(&mut self, env: &dyn crate::env::MultiAgentEnv, rng: &mut ChaCha8Rng) -> Vec<crate::env::Action> {
+        let n = env.spec().n_agents();
+        let legal: Vec<Option<Vec<bool>>> = (0..n).map(|i| env.legal_actions(i)).collect();
+        // The checkpoint was checked against this env's spec when loaded, so acting on its
+        // observations cannot fail on shapes.
+        self.algo.act_all(&env.observations(), &legal, rng).expect("checkpoint policy acts on its own env")
+    }
+}

@@ -118,3 +118,83 @@ fn replay_mpe_spread_from_a_world_state() {
         assert_eq!(got["steps"], ep["steps"], "{id}");
     }
 }
+
+#[test]
+fn train_eval_and_collect_with_the_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, _, err) =
+        macflow(&["collect", "--env", "hopper-3x1", "--episodes", "3", "--out", "d.safetensors"], dir.path());
+    assert!(ok, "{err}");
+    let train = [
+        "train",
+        "--env",
+        "hopper-3x1",
+        "--dataset",
+        "d.safetensors",
+        "--steps",
+        "20",
+        "--eval-every",
+        "10",
+        "--eval-episodes",
+        "1",
+        "--log-every",
+        "5",
+        "--hidden",
+        "16,16",
+        "--out",
+        "run",
+    ];
+    let (ok, out, err) = macflow(&train, dir.path());
+    assert!(ok, "{err}");
+    assert!(out.contains("macflow on hopper-3x1: 20 steps"), "{out}");
+    for f in ["metrics.csv", "evals.csv", "learning_curve.png", "checkpoint.safetensors", "report.json"] {
+        assert!(dir.path().join("run").join(f).is_file(), "{f} missing");
+    }
+    let metrics = std::fs::read_to_string(dir.path().join("run/metrics.csv")).unwrap();
+    assert_eq!(metrics.lines().count(), 5, "{metrics}");
+    assert!(metrics.starts_with("step,") && metrics.contains("w2_upper_bound"));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("run/report.json")).unwrap()).unwrap();
+    assert_eq!(report["evals"].as_array().unwrap().len(), 2);
+    // A second run into the same directory is refused and leaves the first intact.
+    let before = std::fs::read(dir.path().join("run/report.json")).unwrap();
+    let (ok, _, err) = macflow(&train, dir.path());
+    assert!(!ok && err.contains("already holds a run"), "{err}");
+    assert_eq!(std::fs::read(dir.path().join("run/report.json")).unwrap(), before);
+    // A dataset of another env is refused before training starts.
+    let mut other = train.to_vec();
+    other[2] = "halfcheetah-6x1";
+    let last = other.len() - 1;
+    other[last] = "run2";
+    let (ok, _, err) = macflow(&other, dir.path());
+    assert!(!ok && err.contains("does not fit halfcheetah-6x1") && err.contains("d.safetensors"), "{err}");
+    assert!(!dir.path().join("run2").exists());
+
+    let (ok, out, err) = macflow(
+        &["eval", "--checkpoint", "run/checkpoint.safetensors", "--env", "hopper-3x1", "--episodes", "2"],
+        dir.path(),
+    );
+    assert!(ok, "{err}");
+    let r: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(r["episodes"], 2);
+    let (ok, _, err) =
+        macflow(&["eval", "--checkpoint", "run/checkpoint.safetensors", "--env", "ant-2x4"], dir.path());
+    assert!(!ok && err.contains("trained on 'hopper-3x1'"), "{err}");
+
+    let (ok, out, err) = macflow(
+        &[
+            "collect",
+            "--env",
+            "hopper-3x1",
+            "--policy",
+            "run/checkpoint.safetensors",
+            "--episodes",
+            "2",
+            "--out",
+            "p.safetensors",
+        ],
+        dir.path(),
+    );
+    assert!(ok, "{err}");
+    assert!(out.contains("behaviour policy  checkpoint run/checkpoint.safetensors (macflow)"), "{out}");
+}

@@ -55,7 +55,9 @@ pub fn behaviour_policy(env_id: &str, name: &str) -> Result<Box<dyn BehaviourPol
     make_env(env_id, &EnvOptions::default())?;
     match name {
         "random" => Ok(Box::new(RandomPolicy)),
-        _ => bail!("unknown behaviour policy '{name}' for env '{env_id}'; valid names: random"),
+        _ => bail!(
+            "unknown behaviour policy '{name}' for env '{env_id}'; valid names: random (or the path of an existing checkpoint)"
+        ),
     }
 }
 
