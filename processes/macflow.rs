@@ -186,6 +186,15 @@ fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
     macflow::fsutil::atomic_write(path, text.as_bytes())
 }
 
+/// Prints a benchmark's figures and writes them to `--report` when given.
+fn report(value: &impl serde::Serialize, path: Option<PathBuf>) -> Result<()> {
+    println!("{}", serde_json::to_string_pretty(value)?);
+    match path {
+        Some(p) => write_json(&p, value),
+        None => Ok(()),
+    }
+}
+
 fn run_collect(
     env_id: &str,
     policy: &str,
@@ -332,34 +341,20 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&value)?);
             write_json(&report, &value)
         }
-        Some(Command::Bench { command: BenchCommand::Inference { env, hidden, calls, report } }) => {
-            let b = macflow::bench::bench_inference(&env, &hidden, calls)?;
-            println!("{}", serde_json::to_string_pretty(&b)?);
-            if let Some(path) = report {
-                write_json(&path, &b)?;
-            }
-            Ok(())
-        }
         Some(Command::Bench {
-            command: BenchCommand::Train { algo, env, hidden, batch_size, updates, rounds, report },
+            command: BenchCommand::Inference { env, hidden, calls, report: report_path },
+        }) => report(&macflow::bench::bench_inference(&env, &hidden, calls)?, report_path),
+        Some(Command::Bench {
+            command:
+                BenchCommand::Train { algo, env, hidden, batch_size, updates, rounds, report: report_path },
         }) => {
             if algo != "macflow" {
                 bail!("bench train measures the MAC-Flow update; --algo must be macflow (got '{algo}')");
             }
-            let b = macflow::bench::bench_train(&env, &hidden, batch_size, updates, rounds)?;
-            println!("{}", serde_json::to_string_pretty(&b)?);
-            if let Some(path) = report {
-                write_json(&path, &b)?;
-            }
-            Ok(())
+            report(&macflow::bench::bench_train(&env, &hidden, batch_size, updates, rounds)?, report_path)
         }
-        Some(Command::Bench { command: BenchCommand::Env { env, steps, rounds, report } }) => {
-            let b = macflow::bench::bench_env(&env, steps, rounds)?;
-            println!("{}", serde_json::to_string_pretty(&b)?);
-            if let Some(path) = report {
-                write_json(&path, &b)?;
-            }
-            Ok(())
+        Some(Command::Bench { command: BenchCommand::Env { env, steps, rounds, report: report_path } }) => {
+            report(&macflow::bench::bench_env(&env, steps, rounds)?, report_path)
         }
     }
 }

@@ -126,8 +126,14 @@ pub fn agent_ids(b: usize, n: usize) -> Vec<f32> {
     ids
 }
 
-/// Twin critics (an ensemble of two), combined by their mean as the paper does
-/// (appendix E: mean(Q1, Q2) rather than min, to avoid offline pessimism).
+/// The mean of an ensemble's outputs: how twin critics are combined (appendix E:
+/// mean(Q1, Q2) rather than min, to avoid pessimism offline).
+pub fn ensemble_mean(each: Vec<Tensor<2>>) -> Tensor<2> {
+    let k = each.len() as f64;
+    each.into_iter().reduce(|a, b| a + b).expect("a non-empty ensemble") / k
+}
+
+/// Twin individual critics: each head is a per-agent network.
 #[derive(Module, Debug)]
 pub struct TwinCritic {
     pub heads: Vec<AgentMlp>,
@@ -139,13 +145,11 @@ impl TwinCritic {
     }
 
     pub fn forward_mean(&self, x: Tensor<2>) -> Tensor<2> {
-        let each = self.forward_each(x);
-        let k = each.len() as f64;
-        each.into_iter().reduce(|a, b| a + b).expect("two heads") / k
+        ensemble_mean(self.forward_each(x))
     }
 }
 
-/// A plain MLP that can also serve as a joint (centralized) network.
+/// Twin centralized critics on the joint observation and action (ablation).
 #[derive(Module, Debug)]
 pub struct TwinJoint {
     pub heads: Vec<Mlp>,
@@ -155,10 +159,9 @@ impl TwinJoint {
     pub fn forward_each(&self, x: Tensor<2>) -> Vec<Tensor<2>> {
         self.heads.iter().map(|h| h.forward(x.clone())).collect()
     }
+
     pub fn forward_mean(&self, x: Tensor<2>) -> Tensor<2> {
-        let each = self.forward_each(x);
-        let k = each.len() as f64;
-        each.into_iter().reduce(|a, b| a + b).expect("two heads") / k
+        ensemble_mean(self.forward_each(x))
     }
 }
 
