@@ -97,7 +97,7 @@ enum Command {
     },
     /// Run one of the paper's didactic experiments and write its report.
     Experiment {
-        /// pure-coordination
+        /// pure-coordination or xor
         name: String,
         #[arg(long)]
         report: PathBuf,
@@ -336,7 +336,8 @@ fn main() -> Result<()> {
                 "pure-coordination" => {
                     serde_json::to_value(macflow::experiment::pure_coordination::run(&opts)?)?
                 }
-                other => bail!("unknown experiment '{other}'; known: pure-coordination"),
+                "xor" => serde_json::to_value(macflow::experiment::xor::run(&opts)?)?,
+                other => bail!("unknown experiment '{other}'; known: pure-coordination, xor"),
             };
             println!("{}", serde_json::to_string_pretty(&value)?);
             write_json(&report, &value)

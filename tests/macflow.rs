@@ -295,3 +295,33 @@ fn benchmarks_run_at_tiny_size() {
     let i = macflow::bench::bench_inference("hopper-3x1", &[16], 5).unwrap();
     assert!(i.one_step_us_p50 > 0.0 && i.flow10_us_p50 > 0.0);
 }
+
+#[test]
+fn xor_joint_flow_keeps_both_modes_and_factorized_policies_collapse() {
+    let opts = macflow::experiment::ExperimentOptions {
+        steps: 1500,
+        hidden: vec![64, 64],
+        dataset_episodes: 2000,
+        samples: 2000,
+        ..Default::default()
+    };
+    let r = macflow::experiment::xor::run(&opts).unwrap();
+    assert!(r.dataset.mode_neg_pos > 0.45 && r.dataset.mode_pos_neg > 0.45, "{:?}", r.dataset);
+    // The joint flow keeps both anti-aligned modes ...
+    assert!(
+        r.joint_flow.mode_neg_pos > 0.3 && r.joint_flow.mode_pos_neg > 0.3,
+        "joint flow {:?}",
+        r.joint_flow
+    );
+    // ... the factorized policies cannot: most of their joint mass leaves the modes and
+    // their actions move toward the centre.
+    let joint = r.joint_flow.mode_neg_pos + r.joint_flow.mode_pos_neg;
+    let factorized = r.macflow.mode_neg_pos + r.macflow.mode_pos_neg;
+    assert!(factorized < 0.5 * joint, "factorized {:?} vs joint {:?}", r.macflow, r.joint_flow);
+    assert!(
+        r.macflow.mean_abs_action < r.joint_flow.mean_abs_action - 0.05,
+        "{:?} vs {:?}",
+        r.macflow,
+        r.joint_flow
+    );
+}

@@ -1,6 +1,7 @@
 //! The paper's didactic results as experiments with asserted outcomes
 //! (`macflow experiment <name>`); each also runs as a test at small size.
 pub mod pure_coordination;
+pub mod xor;
 
 use crate::nn::DeviceKind;
 use serde::Serialize;
