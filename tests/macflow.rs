@@ -325,3 +325,41 @@ fn xor_joint_flow_keeps_both_modes_and_factorized_policies_collapse() {
         r.joint_flow
     );
 }
+
+#[test]
+fn bc_fits_the_unit_gaussian_optimum_and_round_trips() {
+    // XOR data: a constant observation, each agent's action ±1 (two modes). The unit-variance
+    // Gaussian's NLL is minimised by the per-agent mean, where the loss per row is
+    // ½ Σ_i Var(a_i), both computable from the dataset by hand.
+    let mut env = make_env("xor", &EnvOptions::default()).unwrap();
+    let mut modes = macflow::env::registry::behaviour_policy("xor", "modes").unwrap();
+    let ds = collect(env.as_mut(), modes.as_mut(), 2000, 0, 1, |_, _| {}).unwrap();
+    let sampler = DatasetSampler::new(&ds).unwrap();
+    let (mut mean, mut var) = ([0.0f64; 2], 0.0f64);
+    for (i, m) in mean.iter_mut().enumerate() {
+        let xs: Vec<f64> = (0..2000).map(|t| ds.actions[t * 2 + i] as f64).collect();
+        *m = xs.iter().sum::<f64>() / 2000.0;
+        var += xs.iter().map(|x| (x - *m).powi(2)).sum::<f64>() / 2000.0;
+    }
+    let optimum = 0.5 * var;
+    let cfg = serde_json::json!({"hidden": [32, 32], "adam": {"lr": 1e-3}});
+    let mut bc = make("bc", env.spec(), DeviceKind::Flex, 0, Some(&cfg)).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let losses: Vec<f64> =
+        (0..300).map(|_| bc.update(&sampler.sample(256, &mut rng), &mut rng).unwrap()["bc_loss"]).collect();
+    let late = losses[280..].iter().sum::<f64>() / 20.0;
+    assert!((late - optimum).abs() < 0.05 * optimum, "BC loss {late:.4} vs optimum {optimum:.4}");
+    let obs = env.reset(1);
+    let none = vec![None; 2];
+    let mut r = ChaCha8Rng::seed_from_u64(0);
+    for (i, a) in bc.act_all(&obs, &none, &mut r).unwrap().iter().enumerate() {
+        let macflow::env::Action::Continuous(v) = a else { panic!("continuous") };
+        assert!((v[0] - mean[i]).abs() < 0.1, "agent {i}: BC acts {} vs data mean {}", v[0], mean[i]);
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("bc.safetensors");
+    bc.save(&p).unwrap();
+    let mut back = make("bc", env.spec(), DeviceKind::Flex, 5, Some(&cfg)).unwrap();
+    back.load(&p).unwrap();
+    assert_eq!(bc.act_all(&obs, &none, &mut r).unwrap(), back.act_all(&obs, &none, &mut r).unwrap());
+}

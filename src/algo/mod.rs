@@ -4,6 +4,7 @@
 //! Every algorithm consumes a [`Batch`] per update (sampled from an offline dataset or,
 //! online, from the runtime's replay buffer), acts per agent from that agent's own
 //! observation, and saves and loads its weights as one safetensors checkpoint.
+pub mod bc;
 pub mod macflow;
 pub mod nets;
 
@@ -49,6 +50,7 @@ pub const ALGORITHMS: &[(&str, &str)] = &[
     ("macflow-no-distill", "ablation: no Stage II, the joint flow acts (centralized execution)"),
     ("macflow-central-critic", "ablation: a centralized critic Q(o, a) instead of IGM critics"),
     ("macflow-individual-flow", "ablation: per-agent flows instead of the joint flow"),
+    ("bc", "behaviour cloning: unit-variance Gaussian (continuous) or categorical (discrete) per agent"),
 ];
 
 /// Builds algorithm `name` for `spec`. `overrides` (JSON object) replaces fields of the
@@ -61,6 +63,13 @@ pub fn make(
     overrides: Option<&serde_json::Value>,
 ) -> Result<Box<dyn Algorithm>> {
     use macflow::{CriticKind, FlowKind, MacFlow, MacFlowConfig};
+    if name == "bc" {
+        let cfg = match overrides {
+            Some(o) => merge_config(bc::BcConfig::default(), o)?,
+            None => bc::BcConfig::default(),
+        };
+        return Ok(Box::new(bc::Bc::new(spec, cfg, device, seed)?));
+    }
     let mut cfg = MacFlowConfig::default();
     match name {
         "macflow" => {}

@@ -1,0 +1,192 @@
+//! Behaviour cloning (appendix F, "BC"): per-agent policies regressed on the dataset's
+//! actions. Continuous: a Gaussian with unit standard deviation, whose negative
+//! log-likelihood is `½‖a − μ(o_i)‖²` up to a constant; it acts with its mean. Discrete: a
+//! categorical over the (legal-masked) logits, trained by cross-entropy; it acts with the
+//! argmax.
+use super::macflow::{checkpoint_metadata, read_checkpoint_header};
+use super::nets::{AgentMlp, Sharing, tensor2, to_vec};
+use super::{Algorithm, Metrics};
+use crate::data::batch::Batch;
+use crate::env::{Action, EnvSpec};
+use crate::nn::{Adam, AdamSettings, DeviceKind, MlpConfig, module_from_bytes, module_to_bytes};
+use anyhow::{Context, Result, ensure};
+use burn::module::Module;
+use burn::tensor::Device;
+use burn::tensor::activation::log_softmax;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BcConfig {
+    pub hidden: Vec<usize>,
+    pub layer_norm: bool,
+    pub adam: AdamSettings,
+    pub sharing: Sharing,
+}
+
+impl Default for BcConfig {
+    fn default() -> Self {
+        BcConfig {
+            hidden: vec![512, 512, 512, 512],
+            layer_norm: false,
+            adam: AdamSettings::default(),
+            sharing: Sharing::Shared,
+        }
+    }
+}
+
+pub struct Bc {
+    cfg: BcConfig,
+    spec: EnvSpec,
+    device_kind: DeviceKind,
+    train_device: Device,
+    infer_device: Device,
+    /// μ(o_i): the action mean, or the logits.
+    policy: Option<AgentMlp>,
+    opt: Adam,
+    n: usize,
+    o: usize,
+    a: usize,
+    discrete: bool,
+}
+
+impl Bc {
+    pub fn new(spec: &EnvSpec, cfg: BcConfig, device_kind: DeviceKind, seed: u64) -> Result<Self> {
+        ensure!(!cfg.hidden.is_empty(), "hidden sizes must not be empty");
+        let (n, o, a) = (spec.n_agents(), spec.max_obs_dim(), spec.max_action_width());
+        let train_device = device_kind.autodiff_device();
+        let policy = AgentMlp::new(
+            cfg.sharing,
+            n,
+            &MlpConfig::new(o, &cfg.hidden, a, cfg.layer_norm),
+            seed,
+            &train_device,
+        )?;
+        Ok(Bc {
+            opt: Adam::new(&cfg.adam),
+            cfg,
+            spec: spec.clone(),
+            device_kind,
+            train_device,
+            infer_device: device_kind.device(),
+            policy: Some(policy),
+            n,
+            o,
+            a,
+            discrete: spec.is_discrete(),
+        })
+    }
+
+    fn policy(&self) -> &AgentMlp {
+        self.policy.as_ref().expect("policy present outside update")
+    }
+
+    fn choose(&self, agent: usize, row: &[f32], legal: Option<&[bool]>) -> Result<Action> {
+        Ok(if self.discrete {
+            let best = (0..self.a)
+                .filter(|&k| legal.is_none_or(|m| m[k]))
+                .max_by(|&i, &j| row[i].total_cmp(&row[j]))
+                .context("no legal action")?;
+            Action::Discrete(best)
+        } else {
+            let dim = self.spec.agents[agent].action.width();
+            Action::Continuous(row[..dim].iter().map(|&x| x.clamp(-1.0, 1.0) as f64).collect())
+        })
+    }
+}
+
+impl Algorithm for Bc {
+    fn name(&self) -> &str {
+        "bc"
+    }
+
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn update(&mut self, batch: &Batch, _rng: &mut ChaCha8Rng) -> Result<Metrics> {
+        let (n, o, a, b) = (self.n, self.o, self.a, batch.size);
+        ensure!(
+            batch.dims.n == n && batch.dims.o == o && batch.dims.a == a,
+            "batch does not fit {}",
+            self.spec.id
+        );
+        let dev = &self.train_device;
+        let policy = self.policy.take().expect("policy present");
+        let out = policy.forward(tensor2(batch.obs.clone(), b * n, o, dev));
+        let target = tensor2(batch.actions.clone(), b * n, a, dev);
+        let loss = if self.discrete {
+            let mask = batch.legal.clone().context("discrete batches carry legal masks")?;
+            let penalty = tensor2(mask.iter().map(|&l| (l - 1.0) * 1e9).collect(), b * n, a, dev);
+            (log_softmax(out + penalty, 1) * target).sum().neg() / b as f64
+        } else {
+            (out - target).square().sum() * 0.5 / b as f64
+        };
+        let value = loss.clone().into_scalar::<f32>() as f64;
+        self.policy = Some(self.opt.step(policy, loss));
+        Ok(Metrics::from([("bc_loss".to_string(), value)]))
+    }
+
+    fn act(&self, agent: usize, obs: &[f32], _noise: &[f32], legal: Option<&[bool]>) -> Result<Action> {
+        ensure!(agent < self.n, "agent {agent} out of range");
+        let mut padded = obs.to_vec();
+        padded.resize(self.o, 0.0);
+        let policy = self.policy().valid();
+        let row = to_vec(policy.forward_agent(agent, tensor2(padded, 1, self.o, &self.infer_device)));
+        self.choose(agent, &row, legal)
+    }
+
+    fn act_all(
+        &self,
+        obs: &[Vec<f64>],
+        legal: &[Option<Vec<bool>>],
+        _rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Action>> {
+        ensure!(obs.len() == self.n, "expected {} observations, got {}", self.n, obs.len());
+        let mut flat = vec![0.0f32; self.n * self.o];
+        for (i, oi) in obs.iter().enumerate() {
+            for (j, &x) in oi.iter().enumerate() {
+                flat[i * self.o + j] = x as f32;
+            }
+        }
+        let out = to_vec(self.policy().valid().forward(tensor2(flat, self.n, self.o, &self.infer_device)));
+        (0..self.n)
+            .map(|i| {
+                self.choose(i, &out[i * self.a..(i + 1) * self.a], legal.get(i).and_then(|l| l.as_deref()))
+            })
+            .collect()
+    }
+
+    fn noise_dim(&self, _agent: usize) -> usize {
+        0
+    }
+
+    fn save(&self, path: &Path) -> Result<()> {
+        let meta = checkpoint_metadata("bc", &self.spec, &self.cfg, self.device_kind)?;
+        let bytes = module_to_bytes(
+            self.policy(),
+            &meta.iter().map(|(k, v)| (k.as_str(), v.clone())).collect::<Vec<_>>(),
+        )?;
+        crate::fsutil::atomic_write(path, &bytes)
+    }
+
+    fn load(&mut self, path: &Path) -> Result<()> {
+        let bytes =
+            std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
+        let header =
+            read_checkpoint_header(&bytes).with_context(|| format!("checkpoint {}", path.display()))?;
+        header.check("bc", &self.spec).with_context(|| format!("checkpoint {}", path.display()))?;
+        let fresh = AgentMlp::new(
+            self.cfg.sharing,
+            self.n,
+            &MlpConfig::new(self.o, &self.cfg.hidden, self.a, self.cfg.layer_norm),
+            0,
+            &self.train_device,
+        )?;
+        self.policy =
+            Some(module_from_bytes(fresh, bytes).with_context(|| format!("checkpoint {}", path.display()))?);
+        Ok(())
+    }
+}
