@@ -168,8 +168,8 @@ pub fn eval_checkpoint(
     agent_obsk: usize,
 ) -> Result<EvalResult> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-    let header = algo::macflow::read_checkpoint_header(&bytes)
-        .with_context(|| format!("checkpoint {}", path.display()))?;
+    let header =
+        algo::checkpoint::read_header(&bytes).with_context(|| format!("checkpoint {}", path.display()))?;
     let mut env = make_env(env_id, &EnvOptions { agent_obsk })?;
     if header.spec != *env.spec() {
         bail!(
@@ -194,7 +194,7 @@ impl CheckpointPolicy {
     pub fn load(path: &Path, spec: &crate::env::EnvSpec, device: DeviceKind) -> Result<Self> {
         let bytes =
             std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-        let header = algo::macflow::read_checkpoint_header(&bytes)
+        let header = algo::checkpoint::read_header(&bytes)
             .with_context(|| format!("checkpoint {}", path.display()))?;
         header.check(&header.algo, spec).with_context(|| format!("checkpoint {}", path.display()))?;
         let mut algo = algo::make(&header.algo, spec, device, 0, Some(&header.config))?;

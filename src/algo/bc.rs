@@ -3,12 +3,11 @@
 //! log-likelihood is `½‖a − μ(o_i)‖²` up to a constant; it acts with its mean. Discrete: a
 //! categorical over the (legal-masked) logits, trained by cross-entropy; it acts with the
 //! argmax.
-use super::macflow::{checkpoint_metadata, read_checkpoint_header};
 use super::nets::{AgentMlp, Sharing, tensor2, to_vec};
-use super::{Algorithm, Metrics};
+use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
-use crate::nn::{Adam, AdamSettings, DeviceKind, MlpConfig, module_from_bytes, module_to_bytes};
+use crate::nn::{Adam, AdamSettings, DeviceKind, MlpConfig};
 use anyhow::{Context, Result, ensure};
 use burn::module::Module;
 use burn::tensor::Device;
@@ -164,29 +163,13 @@ impl Algorithm for Bc {
     }
 
     fn save(&self, path: &Path) -> Result<()> {
-        let meta = checkpoint_metadata("bc", &self.spec, &self.cfg, self.device_kind)?;
-        let bytes = module_to_bytes(
-            self.policy(),
-            &meta.iter().map(|(k, v)| (k.as_str(), v.clone())).collect::<Vec<_>>(),
-        )?;
-        crate::fsutil::atomic_write(path, &bytes)
+        checkpoint::save(self.policy(), "bc", &self.spec, &self.cfg, self.device_kind, path)
     }
 
     fn load(&mut self, path: &Path) -> Result<()> {
-        let bytes =
-            std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-        let header =
-            read_checkpoint_header(&bytes).with_context(|| format!("checkpoint {}", path.display()))?;
-        header.check("bc", &self.spec).with_context(|| format!("checkpoint {}", path.display()))?;
-        let fresh = AgentMlp::new(
-            self.cfg.sharing,
-            self.n,
-            &MlpConfig::new(self.o, &self.cfg.hidden, self.a, self.cfg.layer_norm),
-            0,
-            &self.train_device,
-        )?;
-        self.policy =
-            Some(module_from_bytes(fresh, bytes).with_context(|| format!("checkpoint {}", path.display()))?);
+        let net = MlpConfig::new(self.o, &self.cfg.hidden, self.a, self.cfg.layer_norm);
+        let fresh = AgentMlp::new(self.cfg.sharing, self.n, &net, 0, &self.train_device)?;
+        self.policy = Some(checkpoint::load(fresh, "bc", &self.spec, path)?);
         Ok(())
     }
 }

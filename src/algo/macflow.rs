@@ -32,12 +32,10 @@
 use super::nets::{
     AgentMlp, Sharing, TwinCritic, TwinJoint, euler, flow_matching_loss, normal, tensor2, to_vec, uniform,
 };
-use super::{Algorithm, Metrics};
+use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, ActionSpace, EnvSpec};
-use crate::nn::{
-    Adam, AdamSettings, DeviceKind, Mlp, MlpConfig, module_from_bytes, module_to_bytes, polyak_update,
-};
+use crate::nn::{Adam, AdamSettings, DeviceKind, Mlp, MlpConfig, polyak_update};
 use anyhow::{Context, Result, bail, ensure};
 use burn::module::Module;
 use burn::tensor::activation::{log_softmax, softmax};
@@ -774,35 +772,16 @@ impl Algorithm for MacFlow {
     }
 
     fn save(&self, path: &Path) -> Result<()> {
-        let meta = checkpoint_metadata("macflow", &self.spec, &self.cfg, self.device_kind)?;
-        let bytes = module_to_bytes(
-            self.nets(),
-            &meta.iter().map(|(k, v)| (k.as_str(), v.clone())).collect::<Vec<_>>(),
-        )?;
-        crate::fsutil::atomic_write(path, &bytes)
+        checkpoint::save(self.nets(), "macflow", &self.spec, &self.cfg, self.device_kind, path)
     }
 
     fn load(&mut self, path: &Path) -> Result<()> {
-        let bytes =
-            std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-        let header =
-            read_checkpoint_header(&bytes).with_context(|| format!("checkpoint {}", path.display()))?;
-        header.check("macflow", &self.spec).with_context(|| format!("checkpoint {}", path.display()))?;
-        let nets = self.nets.take().expect("networks present");
-        let loaded = module_from_bytes(nets, bytes).with_context(|| format!("checkpoint {}", path.display()));
-        match loaded {
-            Ok(nets) => {
-                self.nets = Some(nets);
-                *self.deploy.borrow_mut() = None;
-                Ok(())
-            }
-            Err(e) => {
-                // module_from_bytes consumed the networks: rebuild fresh ones so the
-                // algorithm stays usable, and report the failure.
-                self.nets = Some(build_nets(&self.cfg, self.shape, 0, &self.train_device)?);
-                Err(e)
-            }
-        }
+        // Loading fills a freshly built set of networks, so a failed load leaves the
+        // current ones in place.
+        let fresh = build_nets(&self.cfg, self.shape, 0, &self.train_device)?;
+        self.nets = Some(checkpoint::load(fresh, "macflow", &self.spec, path)?);
+        *self.deploy.borrow_mut() = None;
+        Ok(())
     }
 }
 
@@ -830,60 +809,5 @@ impl DeployedPolicy {
 
     pub fn is_discrete(&self) -> bool {
         self.discrete
-    }
-}
-
-/// What a checkpoint's header says about itself.
-#[derive(Debug)]
-pub struct CheckpointHeader {
-    pub algo: String,
-    pub spec: EnvSpec,
-    pub config: serde_json::Value,
-    pub device: String,
-}
-
-pub const KEY_ALGO: &str = "macflow.algo";
-pub const KEY_SPEC: &str = "macflow.env_spec";
-pub const KEY_CONFIG: &str = "macflow.config";
-pub const KEY_DEVICE: &str = "macflow.device";
-
-pub fn checkpoint_metadata(
-    algo: &str,
-    spec: &EnvSpec,
-    cfg: &impl Serialize,
-    device: DeviceKind,
-) -> Result<Vec<(String, String)>> {
-    Ok(vec![
-        (KEY_ALGO.into(), algo.into()),
-        (KEY_SPEC.into(), serde_json::to_string(spec)?),
-        (KEY_CONFIG.into(), serde_json::to_string(cfg)?),
-        (KEY_DEVICE.into(), device.name().into()),
-    ])
-}
-
-pub fn read_checkpoint_header(bytes: &[u8]) -> Result<CheckpointHeader> {
-    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
-        .map_err(|e| anyhow::anyhow!("not a valid safetensors checkpoint: {e}"))?;
-    let m = meta.metadata().as_ref().context("no metadata: not a macflow checkpoint")?;
-    let get =
-        |k: &str| m.get(k).with_context(|| format!("metadata key '{k}' missing: not a macflow checkpoint"));
-    Ok(CheckpointHeader {
-        algo: get(KEY_ALGO)?.clone(),
-        spec: serde_json::from_str(get(KEY_SPEC)?).context("metadata 'macflow.env_spec'")?,
-        config: serde_json::from_str(get(KEY_CONFIG)?).context("metadata 'macflow.config'")?,
-        device: get(KEY_DEVICE)?.clone(),
-    })
-}
-
-impl CheckpointHeader {
-    pub fn check(&self, algo: &str, spec: &EnvSpec) -> Result<()> {
-        ensure!(self.algo == algo, "holds algorithm '{}', not '{algo}'", self.algo);
-        ensure!(
-            self.spec == *spec,
-            "was trained on env '{}' with a different spec than '{}'",
-            self.spec.id,
-            spec.id
-        );
-        Ok(())
     }
 }

@@ -5,6 +5,7 @@
 //! online, from the runtime's replay buffer), acts per agent from that agent's own
 //! observation, and saves and loads its weights as one safetensors checkpoint.
 pub mod bc;
+pub mod checkpoint;
 pub mod macflow;
 pub mod nets;
 
