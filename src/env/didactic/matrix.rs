@@ -46,8 +46,7 @@ pub fn expected_payoff(p: &[[f64; 2]; 2]) -> Result<f64> {
 /// The pure-coordination / payoff game; see the module docs.
 pub struct MatrixGame {
     spec: EnvSpec,
-    started: bool,
-    done: bool,
+    episode: super::OneStepEpisode,
 }
 
 impl MatrixGame {
@@ -71,7 +70,7 @@ impl MatrixGame {
             state_dim: 1,
             max_episode_steps: 1,
         };
-        MatrixGame { spec, started: false, done: false }
+        MatrixGame { spec, episode: super::OneStepEpisode::default() }
     }
 }
 
@@ -82,27 +81,18 @@ impl MultiAgentEnv for MatrixGame {
 
     /// The game is deterministic: the seed is unused.
     fn reset(&mut self, _seed: u64) -> Vec<Vec<f64>> {
-        self.started = true;
-        self.done = false;
+        self.episode.begin();
         self.observations()
     }
 
     fn step(&mut self, actions: &[Action]) -> Result<Step, EnvError> {
-        if !self.started {
-            return Err(EnvError::NotReset { env: self.spec.id.clone() });
-        }
-        if self.done {
-            return Err(EnvError::InvalidState {
-                env: self.spec.id.clone(),
-                reason: "the one-step episode is over; call reset()".into(),
-            });
-        }
+        self.episode.check(&self.spec.id)?;
         validate_actions(&self.spec, actions, |a| self.legal_actions(a))?;
         let [Action::Discrete(a0), Action::Discrete(a1)] = actions else {
             unreachable!("validated as two discrete actions")
         };
         let r = payoff(*a0, *a1);
-        self.done = true;
+        self.episode.finish();
         Ok(Step { obs: self.observations(), rewards: vec![r, r], terminated: true, truncated: false })
     }
 

@@ -142,3 +142,35 @@ mod tests {
         assert!(d.contains("0.25"), "{d}");
     }
 }
+
+/// Episode bookkeeping shared by the one-step games (matrix game, XOR): `reset` starts
+/// the episode, its single step ends it, and stepping outside an episode is an error.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct OneStepEpisode {
+    started: bool,
+    done: bool,
+}
+
+impl OneStepEpisode {
+    pub(crate) fn begin(&mut self) {
+        self.started = true;
+        self.done = false;
+    }
+
+    pub(crate) fn check(&self, env: &str) -> Result<(), super::EnvError> {
+        if !self.started {
+            return Err(super::EnvError::NotReset { env: env.to_string() });
+        }
+        if self.done {
+            return Err(super::EnvError::InvalidState {
+                env: env.to_string(),
+                reason: "the one-step episode is over; call reset()".into(),
+            });
+        }
+        Ok(())
+    }
+
+    pub(crate) fn finish(&mut self) {
+        self.done = true;
+    }
+}

@@ -25,8 +25,7 @@ pub fn xor_reward(a0: f64, a1: f64) -> f64 {
 /// The XOR game; see the module docs.
 pub struct Xor {
     spec: EnvSpec,
-    started: bool,
-    done: bool,
+    episode: super::OneStepEpisode,
 }
 
 impl Default for Xor {
@@ -50,7 +49,7 @@ impl Xor {
             state_dim: 1,
             max_episode_steps: 1,
         };
-        Xor { spec, started: false, done: false }
+        Xor { spec, episode: super::OneStepEpisode::default() }
     }
 }
 
@@ -61,27 +60,18 @@ impl MultiAgentEnv for Xor {
 
     /// The game is deterministic: the seed is unused.
     fn reset(&mut self, _seed: u64) -> Vec<Vec<f64>> {
-        self.started = true;
-        self.done = false;
+        self.episode.begin();
         self.observations()
     }
 
     fn step(&mut self, actions: &[Action]) -> Result<Step, EnvError> {
-        if !self.started {
-            return Err(EnvError::NotReset { env: self.spec.id.clone() });
-        }
-        if self.done {
-            return Err(EnvError::InvalidState {
-                env: self.spec.id.clone(),
-                reason: "the one-step episode is over; call reset()".into(),
-            });
-        }
+        self.episode.check(&self.spec.id)?;
         validate_actions(&self.spec, actions, |_| None)?;
         let [Action::Continuous(a0), Action::Continuous(a1)] = actions else {
             unreachable!("validated as two continuous actions")
         };
         let r = xor_reward(a0[0], a1[0]);
-        self.done = true;
+        self.episode.finish();
         Ok(Step { obs: self.observations(), rewards: vec![r, r], terminated: true, truncated: false })
     }
 
