@@ -3,7 +3,7 @@
 //! log-likelihood is `½‖a − μ(o_i)‖²` up to a constant; it acts with its mean. Discrete: a
 //! categorical over the (legal-masked) logits, trained by cross-entropy; it acts with the
 //! argmax.
-use super::nets::{AgentMlp, Sharing, tensor2, to_vec};
+use super::nets::{AgentMlp, Sharing, pad_observations, tensor2, to_vec};
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
@@ -144,12 +144,7 @@ impl Algorithm for Bc {
         _rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Action>> {
         ensure!(obs.len() == self.n, "expected {} observations, got {}", self.n, obs.len());
-        let mut flat = vec![0.0f32; self.n * self.o];
-        for (i, oi) in obs.iter().enumerate() {
-            for (j, &x) in oi.iter().enumerate() {
-                flat[i * self.o + j] = x as f32;
-            }
-        }
+        let flat = pad_observations(obs, self.o);
         let out = to_vec(self.policy().valid().forward(tensor2(flat, self.n, self.o, &self.infer_device)));
         (0..self.n)
             .map(|i| {

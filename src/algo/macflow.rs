@@ -30,7 +30,8 @@
 //!   `1 / mean|Q_tot|` (stop-gradient), as in FQL.
 //! * Actor networks have no LayerNorm by default (FQL's default); every critic has it.
 use super::nets::{
-    AgentMlp, Sharing, TwinCritic, TwinJoint, euler, flow_matching_loss, normal, tensor2, to_vec, uniform,
+    AgentMlp, Sharing, TwinCritic, TwinJoint, euler, flow_matching_loss, normal, pad_observations, tensor2,
+    to_vec, uniform,
 };
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
@@ -408,14 +409,7 @@ impl MacFlow {
     /// one-hot relaxation, whose per-agent argmax is the action.
     pub fn sample_joint_flow(&self, obs: &[Vec<f64>], samples: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
         let Shape { n, o, a, .. } = self.shape;
-        let mut flat = vec![0.0f32; samples * n * o];
-        for s in 0..samples {
-            for (i, oi) in obs.iter().enumerate() {
-                for (j, &x) in oi.iter().enumerate() {
-                    flat[(s * n + i) * o + j] = x as f32;
-                }
-            }
-        }
+        let flat = pad_observations(obs, o).repeat(samples);
         let z = normal(rng, samples * n * a);
         self.with_deploy(|nets| self.sample_flow(nets, &flat, z, samples))
     }
@@ -727,12 +721,7 @@ impl Algorithm for MacFlow {
     ) -> Result<Vec<Action>> {
         let Shape { n, o, a, discrete } = self.shape;
         ensure!(obs.len() == n, "expected {n} observations, got {}", obs.len());
-        let mut flat = vec![0.0f32; n * o];
-        for (i, oi) in obs.iter().enumerate() {
-            for (j, &x) in oi.iter().enumerate() {
-                flat[i * o + j] = x as f32;
-            }
-        }
+        let flat = pad_observations(obs, o);
         let z = normal(rng, n * a);
         // Rows are independent: agent i's row depends only on o_i and z_i.
         let out = self.with_deploy(|nets| {

@@ -18,6 +18,18 @@ pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().try_into_vec_as::<f32>().expect("f32 tensor data")
 }
 
+/// Per-agent observations as one `[N, O]` f32 buffer, each zero-padded to width `o`
+/// (the dataset format's padding).
+pub fn pad_observations(obs: &[Vec<f64>], o: usize) -> Vec<f32> {
+    let mut flat = vec![0.0f32; obs.len() * o];
+    for (i, oi) in obs.iter().enumerate() {
+        for (j, &x) in oi.iter().enumerate() {
+            flat[i * o + j] = x as f32;
+        }
+    }
+    flat
+}
+
 /// `n` standard-normal draws (the flow's source distribution p_0).
 pub fn normal(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
     (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
