@@ -115,6 +115,17 @@ enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
+    /// Launch a process graph (env, one actor per agent, learner over iceoryx2) and
+    /// supervise it: offline training, then online fine-tuning.
+    Run {
+        /// The graph, e.g. configs/quickstart.toml.
+        graph: PathBuf,
+        /// No status line.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Per-agent latency of a run: prints p50/p90/p99/max, writes profile.json and latency.png.
+    Profile { run_dir: PathBuf },
 }
 
 #[derive(Subcommand)]
@@ -356,6 +367,34 @@ fn main() -> Result<()> {
         }
         Some(Command::Bench { command: BenchCommand::Env { env, steps, rounds, report: report_path } }) => {
             report(&macflow::bench::bench_env(&env, steps, rounds)?, report_path)
+        }
+        Some(Command::Run { graph, quiet }) => {
+            let r = macflow::runtime::supervisor::run(&graph, !quiet)?;
+            let prof = macflow::runtime::latency::Profile {
+                latency: r.latency.clone(),
+                learner: r.learner_latency.clone(),
+            };
+            println!("{}", macflow::runtime::latency::table(&prof));
+            let fmt = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{v:.2}"));
+            println!(
+                "eval return before fine-tuning {}, after {}; restarts {}; {:.0} s; report {}",
+                fmt(r.eval_return_before),
+                fmt(r.eval_return_after),
+                r.restarts.len(),
+                r.seconds,
+                r.run_dir.join("report.json").display()
+            );
+            Ok(())
+        }
+        Some(Command::Profile { run_dir }) => {
+            let prof = macflow::runtime::supervisor::write_profile(&run_dir)?;
+            println!("{}", macflow::runtime::latency::table(&prof));
+            println!(
+                "wrote {} and {}",
+                run_dir.join("profile.json").display(),
+                run_dir.join("latency.png").display()
+            );
+            Ok(())
         }
     }
 }

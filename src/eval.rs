@@ -5,9 +5,9 @@ use crate::env::MultiAgentEnv;
 use anyhow::{Context, Result, ensure};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct EvalResult {
     pub episodes: usize,
     /// Episode return: sum over steps of the mean reward over agents (as in datasets).

@@ -14,4 +14,5 @@ pub mod experiment;
 pub mod fsutil;
 pub mod nn;
 pub mod plot;
+pub mod runtime;
 pub mod train;

@@ -74,13 +74,67 @@ pub fn learning_curve(path: &Path, title: &str, evals: &[EvalPoint]) -> Result<(
             .map_err(|e| anyhow!("plot: {e}"))?;
         root.present().map_err(|e| anyhow!("plot: {e}"))?;
     }
+    write_png(path, &pixels, w, h)
+}
+
+/// Per-agent decision round trip (p50, p90, p99 in µs, log scale), written atomically.
+pub fn latency(path: &Path, title: &str, agents: &[(String, [f64; 3])]) -> Result<()> {
+    let (w, h) = (800u32, 500u32);
+    let mut pixels = vec![0u8; (w * h * 3) as usize];
+    {
+        let text = font_ready();
+        let root = BitMapBackend::with_buffer(&mut pixels, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow!("plot: {e}"))?;
+        let hi = agents.iter().flat_map(|(_, q)| q.iter().copied()).fold(1.0, f64::max) * 2.0;
+        let mut builder = ChartBuilder::on(&root);
+        builder.margin(20).x_label_area_size(if text { 40 } else { 5 }).y_label_area_size(if text {
+            60
+        } else {
+            5
+        });
+        if text {
+            builder.caption(title, ("sans-serif", 22));
+        }
+        let n = agents.len().max(1) as f64;
+        let mut chart = builder
+            .build_cartesian_2d(-0.5f64..(n - 0.5), (1.0f64..hi).log_scale())
+            .map_err(|e| anyhow!("plot: {e}"))?;
+        let mut mesh = chart.configure_mesh();
+        if text {
+            mesh.x_desc("agent").y_desc("decision round trip (µs)").x_labels(agents.len().max(1));
+        } else {
+            mesh.disable_x_axis().disable_y_axis();
+        }
+        mesh.draw().map_err(|e| anyhow!("plot: {e}"))?;
+        for (q, color) in [(0usize, BLUE), (1, GREEN), (2, RED)] {
+            chart
+                .draw_series(LineSeries::new(
+                    agents.iter().enumerate().map(|(i, (_, v))| (i as f64, v[q].max(1.0))),
+                    color.stroke_width(2),
+                ))
+                .map_err(|e| anyhow!("plot: {e}"))?;
+            chart
+                .draw_series(
+                    agents
+                        .iter()
+                        .enumerate()
+                        .map(|(i, (_, v))| Circle::new((i as f64, v[q].max(1.0)), 4, color.filled())),
+                )
+                .map_err(|e| anyhow!("plot: {e}"))?;
+        }
+        root.present().map_err(|e| anyhow!("plot: {e}"))?;
+    }
+    write_png(path, &pixels, w, h)
+}
+
+fn write_png(path: &Path, pixels: &[u8], w: u32, h: u32) -> Result<()> {
     let mut png = Vec::new();
     {
         let mut enc = png::Encoder::new(&mut png, w, h);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         let mut writer = enc.write_header()?;
-        writer.write_image_data(&pixels)?;
+        writer.write_image_data(pixels)?;
     }
     crate::fsutil::atomic_write(path, &png)
 }

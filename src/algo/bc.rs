@@ -161,6 +161,24 @@ impl Algorithm for Bc {
         checkpoint::save(self.policy(), "bc", &self.spec, &self.cfg, self.device_kind, path)
     }
 
+    fn deployed_weights(&self) -> Result<super::deploy::DeployedWeights> {
+        let nets = self.policy();
+        let spec = super::deploy::DeploySpec {
+            layout: crate::nn::MlpLayout { layers: vec![] },
+            gelu: Default::default(),
+            layer_norm_eps: 0.0,
+            n_nets: 0,
+            obs_width: self.o,
+            noise_width: 0,
+            id_width: if nets.shared() { self.n } else { 0 },
+            output_width: self.a,
+            discrete: self.discrete,
+            additive_noise_std: 0.0,
+            temperature: 0.0,
+        };
+        super::deploy::DeployedWeights::from_mlps(&nets.nets, spec)
+    }
+
     fn load(&mut self, path: &Path) -> Result<()> {
         let net = MlpConfig::new(self.o, &self.cfg.hidden, self.a, self.cfg.layer_norm);
         let fresh = AgentMlp::new(self.cfg.sharing, self.n, &net, 0, &self.train_device)?;

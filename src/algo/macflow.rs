@@ -764,6 +764,29 @@ impl Algorithm for MacFlow {
         checkpoint::save(self.nets(), "macflow", &self.spec, &self.cfg, self.device_kind, path)
     }
 
+    fn deployed_weights(&self) -> Result<super::deploy::DeployedWeights> {
+        ensure!(
+            self.cfg.distill,
+            "without distillation the joint flow acts (centralized): nothing to deploy per agent"
+        );
+        let Shape { n, o, a, discrete } = self.shape;
+        let nets = &self.nets().one_step_policy;
+        let spec = super::deploy::DeploySpec {
+            layout: crate::nn::MlpLayout { layers: vec![] },
+            gelu: Default::default(),
+            layer_norm_eps: 0.0,
+            n_nets: 0,
+            obs_width: o,
+            noise_width: a,
+            id_width: if nets.shared() { n } else { 0 },
+            output_width: a,
+            discrete,
+            additive_noise_std: 0.0,
+            temperature: self.cfg.temperature as f32,
+        };
+        super::deploy::DeployedWeights::from_mlps(&nets.nets, spec)
+    }
+
     fn load(&mut self, path: &Path) -> Result<()> {
         // Loading fills a freshly built set of networks, so a failed load leaves the
         // current ones in place.

@@ -6,6 +6,7 @@
 //! observation, and saves and loads its weights as one safetensors checkpoint.
 pub mod bc;
 pub mod checkpoint;
+pub mod deploy;
 pub mod macflow;
 pub mod nets;
 
@@ -42,6 +43,12 @@ pub trait Algorithm {
     /// Writes a checkpoint (atomically) that [`Algorithm::load`] restores.
     fn save(&self, path: &Path) -> Result<()>;
     fn load(&mut self, path: &Path) -> Result<()>;
+    /// Every agent's decentralized policy as plain weights, for the runtime's actor
+    /// processes (one forward pass per action). Algorithms whose action needs more than
+    /// one pass (flows, diffusion) or a joint view are not deployable this way.
+    fn deployed_weights(&self) -> Result<deploy::DeployedWeights> {
+        anyhow::bail!("{} has no one-pass decentralized policy to deploy to actor processes", self.name())
+    }
 }
 
 /// Every algorithm name `make` accepts, with what it is.

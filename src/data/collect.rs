@@ -1,6 +1,7 @@
-//! Rolls a behaviour policy out in an environment and records a [`Dataset`].
+//! Rolls a behaviour policy out in an environment and records a [`Dataset`]; the
+//! [`Recorder`] is also how the runtime's env process records its online rollouts.
 use super::{Dataset, DatasetMeta, FORMAT_VERSION, mean_std};
-use crate::env::{Action, ActionSpace, BehaviourPolicy, MultiAgentEnv};
+use crate::env::{Action, ActionSpace, BehaviourPolicy, EnvSpec, MultiAgentEnv, Step};
 use anyhow::{Context, Result, bail};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -19,83 +20,161 @@ pub fn collect(
     if episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    let spec = env.spec().clone();
-    let (n, o, a, s) = (spec.n_agents(), spec.max_obs_dim(), spec.max_action_width(), spec.state_dim);
-    let k = if spec.is_discrete() { a } else { 0 };
+    let mut rec = Recorder::new(env.spec());
     let mut seeds = ChaCha8Rng::seed_from_u64(seed);
     let mut policy_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9E37_79B9_7F4A_7C15);
-    let (mut observations, mut actions, mut rewards, mut states) = (vec![], vec![], vec![], vec![]);
-    let (mut terminals, mut truncations, mut legal) = (vec![], vec![], vec![]);
-    let mut returns = Vec::with_capacity(episodes);
     for e in 0..episodes {
         let mut obs = env.reset(seeds.random());
-        let mut ret = 0.0;
         loop {
-            states.extend(env.state().iter().map(|&x| x as f32));
-            for (i, oi) in obs.iter().enumerate() {
-                observations.extend(oi.iter().map(|&x| x as f32));
-                observations.extend(std::iter::repeat_n(0.0f32, o - oi.len()));
-                if k > 0 {
-                    let mask = env.legal_actions(i).unwrap_or_else(|| vec![true; k]);
-                    legal.extend(mask.iter().map(|&m| m as u8));
-                    legal.extend(std::iter::repeat_n(0u8, k - mask.len()));
-                }
-            }
             let joint = policy.act(env, &mut policy_rng);
-            for (act, agent) in joint.iter().zip(&spec.agents) {
-                match (act, &agent.action) {
-                    (Action::Continuous(v), _) => {
-                        actions.extend(v.iter().map(|&x| x as f32));
-                        actions.extend(std::iter::repeat_n(0.0f32, a - v.len()));
-                    }
-                    (Action::Discrete(i), ActionSpace::Discrete { .. }) => {
-                        actions.extend((0..a).map(|j| if j == *i { 1.0f32 } else { 0.0 }));
-                    }
-                    (Action::Discrete(_), ActionSpace::Continuous { .. }) => {
-                        bail!("the behaviour policy gave a discrete action for continuous {}", spec.id)
-                    }
-                }
-            }
+            let before = (env.state(), (0..obs.len()).map(|i| env.legal_actions(i)).collect::<Vec<_>>());
             let step =
                 env.step(&joint).with_context(|| format!("episode {e}: the behaviour policy's action"))?;
-            rewards.extend(step.rewards.iter().map(|&r| r as f32));
-            ret += step.rewards.iter().sum::<f64>() / n as f64;
-            terminals.push(step.terminated as u8);
-            truncations.push(step.truncated as u8);
+            rec.push(&obs, &before.0, &before.1, &joint, &step)?;
             if step.terminated || step.truncated {
                 break;
             }
             obs = step.obs;
         }
-        on_episode(e, ret);
-        returns.push(ret);
+        on_episode(e, *rec.returns().last().expect("an episode ended"));
     }
-    let (mean_return, std_return) = mean_std(&returns);
-    let ds = Dataset {
-        meta: DatasetMeta {
-            format_version: FORMAT_VERSION,
-            env_id: spec.id.clone(),
-            agent_obsk,
-            partition: spec.partition.clone(),
-            obs_dims: spec.agents.iter().map(|x| x.obs_dim).collect(),
-            action_spaces: spec.agents.iter().map(|x| x.action.clone()).collect(),
-            state_dim: s,
-            behaviour_policy: policy.describe(),
-            seed,
-            episodes,
-            transitions: terminals.len(),
-            mean_return,
-            std_return,
-            created_by: format!("macflow {}", env!("CARGO_PKG_VERSION")),
-        },
-        observations,
-        actions,
-        rewards,
-        terminals,
-        truncations,
-        states,
-        legal_actions: (k > 0).then_some(legal),
-    };
-    ds.validate().context("collected dataset")?;
-    Ok(ds)
+    rec.finish(policy.describe(), seed, agent_obsk)
+}
+
+/// Accumulates steps `(o_t, s_t, legal_t, a_t, r_t, done_t)` in the dataset's row layout.
+pub struct Recorder {
+    spec: EnvSpec,
+    k: usize,
+    observations: Vec<f32>,
+    actions: Vec<f32>,
+    rewards: Vec<f32>,
+    terminals: Vec<u8>,
+    truncations: Vec<u8>,
+    states: Vec<f32>,
+    legal: Vec<u8>,
+    returns: Vec<f64>,
+    episode_return: f64,
+}
+
+impl Recorder {
+    pub fn new(spec: &EnvSpec) -> Self {
+        Recorder {
+            k: if spec.is_discrete() { spec.max_action_width() } else { 0 },
+            spec: spec.clone(),
+            observations: vec![],
+            actions: vec![],
+            rewards: vec![],
+            terminals: vec![],
+            truncations: vec![],
+            states: vec![],
+            legal: vec![],
+            returns: vec![],
+            episode_return: 0.0,
+        }
+    }
+
+    /// Rows recorded so far.
+    pub fn len(&self) -> usize {
+        self.terminals.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.terminals.is_empty()
+    }
+
+    /// Returns of the finished episodes (sum over steps of the mean reward over agents).
+    pub fn returns(&self) -> &[f64] {
+        &self.returns
+    }
+
+    /// One step: the observations, state and legal masks before it, the joint action
+    /// taken, and what the env returned.
+    pub fn push(
+        &mut self,
+        obs: &[Vec<f64>],
+        state: &[f64],
+        legal: &[Option<Vec<bool>>],
+        joint: &[Action],
+        step: &Step,
+    ) -> Result<()> {
+        let (o, a, k) = (self.spec.max_obs_dim(), self.spec.max_action_width(), self.k);
+        self.states.extend(state.iter().map(|&x| x as f32));
+        for (i, oi) in obs.iter().enumerate() {
+            self.observations.extend(oi.iter().map(|&x| x as f32));
+            self.observations.extend(std::iter::repeat_n(0.0f32, o - oi.len()));
+            if k > 0 {
+                let mask = legal.get(i).cloned().flatten().unwrap_or_else(|| vec![true; k]);
+                self.legal.extend(mask.iter().map(|&m| m as u8));
+                self.legal.extend(std::iter::repeat_n(0u8, k - mask.len()));
+            }
+        }
+        for (act, agent) in joint.iter().zip(&self.spec.agents) {
+            match (act, &agent.action) {
+                (Action::Continuous(v), _) => {
+                    self.actions.extend(v.iter().map(|&x| x as f32));
+                    self.actions.extend(std::iter::repeat_n(0.0f32, a - v.len()));
+                }
+                (Action::Discrete(i), ActionSpace::Discrete { .. }) => {
+                    self.actions.extend((0..a).map(|j| if j == *i { 1.0f32 } else { 0.0 }));
+                }
+                (Action::Discrete(_), ActionSpace::Continuous { .. }) => {
+                    bail!("a discrete action for continuous {}", self.spec.id)
+                }
+            }
+        }
+        self.rewards.extend(step.rewards.iter().map(|&r| r as f32));
+        self.episode_return += step.rewards.iter().sum::<f64>() / self.spec.n_agents() as f64;
+        self.terminals.push(step.terminated as u8);
+        self.truncations.push(step.truncated as u8);
+        if step.terminated || step.truncated {
+            self.returns.push(std::mem::take(&mut self.episode_return));
+        }
+        Ok(())
+    }
+
+    /// Marks the last row truncated: its next row (if any) is not its successor (an
+    /// interrupted episode, or a gap in the record).
+    pub fn cut(&mut self) {
+        if let Some(t) = self.truncations.last_mut()
+            && *t == 0
+            && self.terminals.last() == Some(&0)
+        {
+            *t = 1;
+            self.returns.push(std::mem::take(&mut self.episode_return));
+        }
+    }
+
+    /// The dataset, with its provenance.
+    pub fn finish(mut self, behaviour_policy: String, seed: u64, agent_obsk: usize) -> Result<Dataset> {
+        self.cut();
+        let (mean_return, std_return) = mean_std(&self.returns);
+        let spec = &self.spec;
+        let ds = Dataset {
+            meta: DatasetMeta {
+                format_version: FORMAT_VERSION,
+                env_id: spec.id.clone(),
+                agent_obsk,
+                partition: spec.partition.clone(),
+                obs_dims: spec.agents.iter().map(|x| x.obs_dim).collect(),
+                action_spaces: spec.agents.iter().map(|x| x.action.clone()).collect(),
+                state_dim: spec.state_dim,
+                behaviour_policy,
+                seed,
+                episodes: self.returns.len(),
+                transitions: self.terminals.len(),
+                mean_return,
+                std_return,
+                created_by: format!("macflow {}", env!("CARGO_PKG_VERSION")),
+            },
+            observations: self.observations,
+            actions: self.actions,
+            rewards: self.rewards,
+            terminals: self.terminals,
+            truncations: self.truncations,
+            states: self.states,
+            legal_actions: (self.k > 0).then_some(self.legal),
+        };
+        ds.validate().context("recorded dataset")?;
+        Ok(ds)
+    }
 }

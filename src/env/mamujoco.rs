@@ -338,6 +338,7 @@ impl MaMuJoCo {
             _ => bail!("unknown MA-MuJoCo robot '{name}' in '{id}' (known: halfcheetah, hopper, ant)"),
         };
         let g = graph(robot, conf)?;
+        install_warning_handler();
         let model = MjModel::from_xml_string(robot.xml())
             .map_err(|e| anyhow::anyhow!("MuJoCo could not load the {name} model: {e}"))?;
         let (nq, nv) = (model.ffi().nq as usize, model.ffi().nv as usize);
@@ -601,6 +602,26 @@ impl MultiAgentEnv for MaMuJoCo {
     fn observations(&self) -> Vec<Vec<f64>> {
         (0..self.spec.n_agents()).map(|i| self.agent_obs(i)).collect()
     }
+}
+
+/// MuJoCo prints every warning, and Gymnasium's models trigger a deprecation warning each
+/// time one is compiled (`settotalmass`, harmless): print each distinct warning once per
+/// process instead of once per env.
+fn install_warning_handler() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        unsafe extern "C" fn once_per_message(msg: *const std::os::raw::c_char) {
+            static SEEN: std::sync::Mutex<BTreeSet<String>> = std::sync::Mutex::new(BTreeSet::new());
+            // SAFETY: MuJoCo passes a NUL-terminated message.
+            let text = unsafe { std::ffi::CStr::from_ptr(msg) }.to_string_lossy().into_owned();
+            if SEEN.lock().map(|mut s| s.insert(text.clone())).unwrap_or(true) {
+                eprintln!("MuJoCo warning: {text}");
+            }
+        }
+        // SAFETY: set once, before any model is compiled in this process; MuJoCo reads
+        // the pointer when it warns.
+        unsafe { mujoco_rs::mujoco_c::mju_user_warning = Some(once_per_message) };
+    });
 }
 
 #[cfg(test)]

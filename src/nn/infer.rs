@@ -44,25 +44,60 @@ impl Isa {
     }
 }
 
-#[derive(Clone, Debug)]
+/// One layer of an [`MlpLayout`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LayerShape {
+    pub input: usize,
+    pub output: usize,
+    pub layer_norm: bool,
+}
+
+/// Where each layer's parameters sit in one flat `f32` buffer: per layer, in order, the
+/// row-major `[input, output]` kernel, the bias, then LayerNorm's gamma and beta if it has
+/// one. One flat buffer is what the runtime publishes as a single shared-memory sample,
+/// which every actor evaluates in place ([`InferenceMlp::forward_with`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct MlpLayout {
+    pub layers: Vec<LayerShape>,
+}
+
+impl MlpLayout {
+    /// Floats in the flat buffer.
+    pub fn len(&self) -> usize {
+        self.layers
+            .iter()
+            .map(|l| l.input * l.output + l.output + if l.layer_norm { 2 * l.output } else { 0 })
+            .sum()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.layers.is_empty()
+    }
+}
+
+/// Offsets of one layer's parameters in the flat buffer.
+#[derive(Clone, Copy, Debug)]
 struct Layer {
     input: usize,
     output: usize,
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-    norm: Option<(Vec<f32>, Vec<f32>)>,
+    weight: usize,
+    bias: usize,
+    norm: Option<(usize, usize)>,
 }
 
 /// A batch-1 MLP evaluator built from an [`Mlp`]'s exported weights.
 #[derive(Clone, Debug)]
 pub struct InferenceMlp {
     layers: Vec<Layer>,
+    layout: MlpLayout,
+    flat: Vec<f32>,
     gelu: GeluKind,
     eps: f32,
     a: Vec<f32>,
     b: Vec<f32>,
     kernel: MatVec,
     isa: Isa,
+    out_in_a: bool,
 }
 
 impl InferenceMlp {
@@ -78,8 +113,8 @@ impl InferenceMlp {
     pub fn from_weights(weights: Vec<LayerWeights>, gelu: GeluKind, layer_norm_eps: f64) -> Result<Self> {
         ensure!(!weights.is_empty(), "an MLP needs at least one layer");
         let last = weights.len() - 1;
-        let mut widest = 0;
-        let mut layers = Vec::with_capacity(weights.len());
+        let mut shapes = Vec::with_capacity(weights.len());
+        let mut flat = Vec::new();
         for (i, w) in weights.into_iter().enumerate() {
             ensure!(
                 w.weight.len() == w.input * w.output,
@@ -94,7 +129,7 @@ impl InferenceMlp {
                 w.bias.len(),
                 w.output
             );
-            if let Some(prev) = layers.last().map(|l: &Layer| l.output) {
+            if let Some(prev) = shapes.last().map(|l: &LayerShape| l.output) {
                 ensure!(
                     prev == w.input,
                     "layer {i} takes {} inputs but layer {} gives {prev}",
@@ -110,24 +145,76 @@ impl InferenceMlp {
                     w.output
                 );
             }
-            widest = widest.max(w.output).max(w.input);
-            layers.push(Layer {
-                input: w.input,
-                output: w.output,
-                weight: w.weight,
-                bias: w.bias,
-                norm: w.norm,
+            shapes.push(LayerShape { input: w.input, output: w.output, layer_norm: w.norm.is_some() });
+            flat.extend_from_slice(&w.weight);
+            flat.extend_from_slice(&w.bias);
+            if let Some((g, b)) = &w.norm {
+                flat.extend_from_slice(g);
+                flat.extend_from_slice(b);
+            }
+        }
+        let mut net = Self::from_layout(MlpLayout { layers: shapes }, gelu, layer_norm_eps)?;
+        net.flat = flat;
+        Ok(net)
+    }
+
+    /// An evaluator for networks of `layout` whose parameters live elsewhere (e.g. in a
+    /// shared-memory sample): use it with [`forward_with`](Self::forward_with). Its own
+    /// parameters are zeros.
+    pub fn from_layout(layout: MlpLayout, gelu: GeluKind, layer_norm_eps: f64) -> Result<Self> {
+        ensure!(!layout.layers.is_empty(), "an MLP needs at least one layer");
+        let last = layout.layers.len() - 1;
+        let (mut widest, mut at) = (0, 0);
+        let mut layers = Vec::with_capacity(layout.layers.len());
+        for (i, l) in layout.layers.iter().enumerate() {
+            ensure!(l.input > 0 && l.output > 0, "layer {i} has a zero size");
+            ensure!(!(l.layer_norm && i == last), "the output layer has no LayerNorm");
+            if i > 0 {
+                ensure!(
+                    layout.layers[i - 1].output == l.input,
+                    "layer {i} input differs from layer {}",
+                    i - 1
+                );
+            }
+            let weight = at;
+            let bias = weight + l.input * l.output;
+            at = bias + l.output;
+            let norm = l.layer_norm.then(|| {
+                at += 2 * l.output;
+                (bias + l.output, bias + 2 * l.output)
             });
+            layers.push(Layer { input: l.input, output: l.output, weight, bias, norm });
+            widest = widest.max(l.output).max(l.input);
         }
         Ok(Self {
             layers,
+            flat: vec![0.0; layout.len()],
+            layout,
             gelu,
             eps: layer_norm_eps as f32,
             a: vec![0.0; widest],
             b: vec![0.0; widest],
             kernel: MatVec::Loop,
             isa: Isa::detect(),
+            out_in_a: false,
         })
+    }
+
+    pub fn layout(&self) -> &MlpLayout {
+        &self.layout
+    }
+
+    /// The parameters in [`MlpLayout`] order.
+    pub fn flat_weights(&self) -> &[f32] {
+        &self.flat
+    }
+
+    pub fn gelu(&self) -> GeluKind {
+        self.gelu
+    }
+
+    pub fn layer_norm_eps(&self) -> f32 {
+        self.eps
     }
 
     /// Chooses the matrix-vector kernel.
@@ -148,10 +235,29 @@ impl InferenceMlp {
 
     /// Evaluates the network on one input vector; the result lives until the next call.
     pub fn forward(&mut self, x: &[f32]) -> &[f32] {
-        assert_eq!(x.len(), self.input_len(), "InferenceMlp input length");
+        let flat = std::mem::take(&mut self.flat);
+        self.run(&flat, x);
+        self.flat = flat;
+        self.output()
+    }
+
+    /// Evaluates the network with the parameters `flat` (in this network's
+    /// [`MlpLayout`]) instead of its own, reading them where they are.
+    pub fn forward_with(&mut self, flat: &[f32], x: &[f32]) -> &[f32] {
+        assert_eq!(flat.len(), self.layout.len(), "InferenceMlp parameter count");
+        self.run(flat, x);
+        self.output()
+    }
+
+    fn output(&self) -> &[f32] {
         let n_out = self.output_len();
-        let Self { layers, gelu, eps, a, b, kernel, isa } = self;
-        let args = Args { layers, gelu: *gelu, eps: *eps, kernel: *kernel, x, a, b };
+        if self.out_in_a { &self.a[..n_out] } else { &self.b[..n_out] }
+    }
+
+    fn run(&mut self, flat: &[f32], x: &[f32]) {
+        assert_eq!(x.len(), self.input_len(), "InferenceMlp input length");
+        let Self { layers, gelu, eps, a, b, kernel, isa, .. } = self;
+        let args = Args { layers, flat, gelu: *gelu, eps: *eps, kernel: *kernel, x, a, b };
         let in_a = match isa {
             // SAFETY: the features these functions are compiled for were detected at run time.
             #[cfg(target_arch = "x86_64")]
@@ -160,7 +266,7 @@ impl InferenceMlp {
             Isa::Avx2 => unsafe { forward_avx2(args) },
             Isa::Portable => forward_body::<false>(args),
         };
-        if in_a { &self.a[..n_out] } else { &self.b[..n_out] }
+        self.out_in_a = in_a;
     }
 
     /// Like [`forward`](Self::forward), copying the result into `out`.
@@ -171,6 +277,7 @@ impl InferenceMlp {
 
 struct Args<'a> {
     layers: &'a [Layer],
+    flat: &'a [f32],
     gelu: GeluKind,
     eps: f32,
     kernel: MatVec,
@@ -194,7 +301,7 @@ fn forward_avx2(args: Args<'_>) -> bool {
 /// Runs every layer, ping-ponging between `a` and `b`; returns whether the output is in `a`.
 #[inline(always)]
 fn forward_body<const FMA: bool>(args: Args<'_>) -> bool {
-    let Args { layers, gelu, eps, kernel, x, a, b } = args;
+    let Args { layers, flat, gelu, eps, kernel, x, a, b } = args;
     let last = layers.len() - 1;
     let mut in_a = false; // where the current input lives (initially `x`)
     for (i, layer) in layers.iter().enumerate() {
@@ -205,16 +312,19 @@ fn forward_body<const FMA: bool>(args: Args<'_>) -> bool {
         } else {
             (&b[..layer.input], &mut a[..layer.output])
         };
+        let weight = &flat[layer.weight..layer.weight + layer.input * layer.output];
+        let bias = &flat[layer.bias..layer.bias + layer.output];
         match kernel {
-            MatVec::Loop => matvec::<FMA>(src, &layer.weight, &layer.bias, dst),
-            MatVec::Gemm => matvec_gemm(src, &layer.weight, &layer.bias, dst),
+            MatVec::Loop => matvec::<FMA>(src, weight, bias, dst),
+            MatVec::Gemm => matvec_gemm(src, weight, bias, dst),
         }
         if i < last {
             match gelu {
                 GeluKind::Tanh => dst.iter_mut().for_each(|v| *v = gelu_tanh::<FMA>(*v)),
                 GeluKind::Erf => dst.iter_mut().for_each(|v| *v = gelu_erf::<FMA>(*v)),
             }
-            if let Some((gamma, beta)) = &layer.norm {
+            if let Some((g, be)) = layer.norm {
+                let (gamma, beta) = (&flat[g..g + layer.output], &flat[be..be + layer.output]);
                 layer_norm::<FMA>(dst, gamma, beta, eps);
             }
         }

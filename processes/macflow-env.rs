@@ -1,0 +1,21 @@
+//! `macflow-env --run-dir <dir>`: the env process of a run (see `macflow::runtime::env_node`).
+use clap::Parser;
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(about = "The env process of a macflow run: steps the environment, talks to actors and the learner")]
+struct Args {
+    /// Run directory written by `macflow run` (holds run.json).
+    #[arg(long)]
+    run_dir: PathBuf,
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let report = macflow::runtime::env_node::run(&args.run_dir)?;
+    eprintln!(
+        "env: {} steps, {} episodes, fallbacks {:?}",
+        report.env_steps, report.episodes, report.fallback_actions
+    );
+    Ok(())
+}

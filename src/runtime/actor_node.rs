@@ -1,0 +1,129 @@
+//! Actor process of agent i: subscribes only to agent i's observations and to the
+//! weights topic, acts with μ_wi(o_i, z_i) alone (it never sees another agent's
+//! observation: decentralized execution), and publishes the action.
+//!
+//! Weights are evaluated in place in the shared-memory sample; a newer version is
+//! taken only between decisions, so one action never mixes two versions.
+use super::graph::RunInfo;
+use super::latency::Recorder as Latency;
+use super::messages::{ActionMsg, MAX_ACTION, Observation, Stamp, Topics, now_ns};
+use super::ports::{self, ix};
+use super::wait::{Waiter, Waker};
+use super::weights::{WeightsSubscriber, spec_of};
+use crate::algo::deploy::AgentPolicy;
+use crate::env::Action;
+use anyhow::{Context, Result, ensure};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// What one actor process did (also written to `<run>/actor_<i>_report.json`).
+#[derive(Debug, serde::Serialize)]
+pub struct ActorReport {
+    pub agent: usize,
+    pub decisions: u64,
+    pub weights_versions_used: u64,
+    pub last_weights_version: u64,
+}
+
+pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
+    let info = RunInfo::load(run_dir)?;
+    let g = &info.graph;
+    let spec = g.env_spec()?;
+    ensure!(agent < spec.n_agents(), "--agent {agent}: {} has {} agents", g.env, spec.n_agents());
+    let topics = Topics::new(info.run_id);
+    let node = ports::node(&format!("macflow-{:x}-actor-{agent}", info.run_id))?;
+    let obs_sub = ix(
+        ports::observation(&node, &topics, agent)?.subscriber_builder().create(),
+        "observation subscriber",
+    )?;
+    let waiter = Waiter::new(
+        &node,
+        g.runtime.wait,
+        Duration::from_micros(g.runtime.spin_us),
+        &topics.observation_ready(agent),
+    )?;
+    let act_pub = ix(ports::action(&node, &topics, agent)?.publisher_builder().create(), "action publisher")?;
+    let waker = Waker::new(&node, g.runtime.wait, &topics.action_ready())?;
+    let mut weights = WeightsSubscriber::new(&node, &topics, info.run_id)?;
+    let process = format!("actor_{agent}");
+    let mut lat = Latency::open(run_dir, &process)?;
+    // Seeded per agent; a restarted actor draws a fresh stream (its predecessor's
+    // position is unknown), which only changes the exploration noise.
+    let restarts = std::env::var("MACFLOW_RESTART").ok().and_then(|s| s.parse::<u64>().ok()).unwrap_or(0);
+    let mut rng =
+        ChaCha8Rng::seed_from_u64(g.seed ^ (agent as u64 + 1).wrapping_mul(0x9E37_79B9) ^ (restarts << 48));
+    let mut policy: Option<AgentPolicy> = None;
+    let mut report = ActorReport { agent, decisions: 0, weights_versions_used: 0, last_weights_version: 0 };
+    let mut last_seq = None;
+    loop {
+        if node.wait(Duration::ZERO).is_err() {
+            break;
+        }
+        let got = waiter.wait_until(Instant::now() + Duration::from_millis(50), || {
+            let mut newest: Option<Observation> = None;
+            while let Some(s) = ix(obs_sub.receive(), "receive observation")? {
+                newest = Some(*s);
+            }
+            Ok(newest)
+        })?;
+        let Some(obs) = got else { continue };
+        let taken = now_ns();
+        obs.stamp.check(info.run_id).context("observation")?;
+        if last_seq == Some(obs.stamp.seq) {
+            continue; // the history sample of a round this process already answered
+        }
+        // Between decisions: switch to the newest weights, if any.
+        if weights.refresh()? {
+            report.weights_versions_used += 1;
+            let (h, _) = weights.current().expect("just switched");
+            let s = spec_of(h);
+            if policy.as_ref().is_none_or(|p| p.spec() != &s) {
+                policy = Some(AgentPolicy::new(&s, &spec, agent)?);
+            }
+        }
+        let (Some(p), Some((_, flat))) = (policy.as_mut(), weights.current()) else {
+            // No weights yet: leave the round to the env's deadline policy.
+            continue;
+        };
+        let legal = obs.legal();
+        let action = p.act(flat, obs.obs(), legal.as_deref(), &mut rng)?;
+        let inference_ns = now_ns() - taken;
+        let mut m = ActionMsg {
+            stamp: Stamp::new(info.run_id, agent, obs.stamp.episode, obs.stamp.step, obs.stamp.seq),
+            obs_received_ns: taken,
+            inference_ns,
+            weights_version: weights.version(),
+            discrete: -1,
+            len: 0,
+            action: [0.0; MAX_ACTION],
+        };
+        match action {
+            Action::Discrete(c) => m.discrete = c as i32,
+            Action::Continuous(v) => {
+                m.len = v.len() as u32;
+                for (d, x) in m.action.iter_mut().zip(v) {
+                    *d = x as f32;
+                }
+            }
+        }
+        m.stamp.sent_ns = now_ns();
+        ix(act_pub.send_copy(m), "send action")?;
+        waker.wake()?;
+        last_seq = Some(obs.stamp.seq);
+        report.decisions += 1;
+        report.last_weights_version = weights.version();
+        lat.record_ns("inference", inference_ns);
+        lat.record_ns("observation_hop", taken.saturating_sub(obs.stamp.sent_ns));
+        if report.decisions.is_multiple_of(2000) {
+            lat.save()?;
+        }
+    }
+    lat.save()?;
+    crate::fsutil::atomic_write(
+        &run_dir.join(format!("{process}_report.json")),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
+    Ok(report)
+}

@@ -1,0 +1,376 @@
+//! The env process: owns the MuJoCo (or other) environment. Per decision round it
+//! publishes each agent's observation on that agent's topic, waits until every agent's
+//! action for that round has arrived (or the deadline passes: then the configured
+//! fallback, counted), steps, and publishes the joint transition to the learner.
+//!
+//! Online, the env is paced by the learner: it runs at most `max_lead` env steps ahead of
+//! the updates it is owed (`updates_per_step` per step after `learning_starts`), so the
+//! update-to-data ratio is the configured one whatever the machine's speed.
+use super::graph::{Fallback, RunInfo};
+use super::latency::Recorder as Latency;
+use super::messages::{
+    ActionMsg, EnvStatus, MAX_ACTION, Observation, Stamp, Topics, TransitionHeader, TransitionLayout, now_ns,
+    phase,
+};
+use super::ports::{self, Ipc, ix};
+use super::wait::{Waiter, Waker};
+use crate::data::collect::Recorder;
+use crate::env::{Action, ActionSpace, EnvOptions, make_env};
+use anyhow::{Context, Result, bail};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// What the env process reports at the end (`<run>/env_report.json`).
+#[derive(Debug, Serialize)]
+pub struct EnvReport {
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub episode_returns: Vec<f64>,
+    /// Per agent: actions replaced by the fallback after the deadline.
+    pub fallback_actions: Vec<u64>,
+    /// Actions that arrived for a round already decided (late or duplicate); dropped.
+    pub stale_actions: u64,
+    pub transitions_published: u64,
+    pub interrupted: bool,
+}
+
+pub fn run(run_dir: &Path) -> Result<EnvReport> {
+    let info = RunInfo::load(run_dir)?;
+    let g = &info.graph;
+    let topics = Topics::new(info.run_id);
+    let node = ports::node(&format!("macflow-{:x}-env", info.run_id))?;
+    let mut env = make_env(&g.env, &EnvOptions { agent_obsk: g.agent_obsk })?;
+    let spec = env.spec().clone();
+    let n = spec.n_agents();
+    let (o, a) = (spec.max_obs_dim(), spec.max_action_width());
+    let k = if spec.is_discrete() { a } else { 0 };
+    let layout = TransitionLayout { n, o, a, k };
+    let strategy = g.runtime.wait;
+
+    let mut obs_pub = Vec::with_capacity(n);
+    let mut obs_wake = Vec::with_capacity(n);
+    let mut act_sub = Vec::with_capacity(n);
+    for i in 0..n {
+        obs_pub.push(ix(
+            ports::observation(&node, &topics, i)?.publisher_builder().create(),
+            "observation publisher",
+        )?);
+        obs_wake.push(Waker::new(&node, strategy, &topics.observation_ready(i))?);
+        act_sub
+            .push(ix(ports::action(&node, &topics, i)?.subscriber_builder().create(), "action subscriber")?);
+    }
+    let action_waiter =
+        Waiter::new(&node, strategy, Duration::from_micros(g.runtime.spin_us), &topics.action_ready())?;
+    let history = transition_history(g.phases.online_steps);
+    let trans_pub = ix(
+        ports::transitions(&node, &topics, history)?
+            .publisher_builder()
+            .initial_max_slice_len(layout.len())
+            .create(),
+        "transition publisher",
+    )?;
+    let learner_sub =
+        ix(ports::learner_status(&node, &topics)?.subscriber_builder().create(), "learner status")?;
+    let status_pub = ix(ports::env_status(&node, &topics)?.publisher_builder().create(), "env status")?;
+    let mut lat = Latency::open(run_dir, "env")?;
+    let names: Vec<[String; 3]> = (0..n)
+        .map(|i| [format!("agent_{i}_round_trip"), format!("agent_{i}_ipc"), format!("agent_{i}_action_hop")])
+        .collect();
+
+    // Offline phase: nothing to step until the learner goes online.
+    let mut learner = Default::default();
+    loop {
+        if node.wait(Duration::from_millis(20)).is_err() {
+            return finish(run_dir, &mut lat, Recorder::new(&spec), EnvTally::new(n), true, &info);
+        }
+        while let Some(s) = ix(learner_sub.receive(), "learner status")? {
+            learner = *s;
+        }
+        let l: &super::messages::LearnerStatus = &learner;
+        if l.phase == phase::ONLINE {
+            break;
+        }
+        if l.phase == phase::DONE {
+            return finish(run_dir, &mut lat, Recorder::new(&spec), EnvTally::new(n), false, &info);
+        }
+    }
+
+    let mut seeds = ChaCha8Rng::seed_from_u64(g.seed ^ 0x0E0E);
+    let mut tally = EnvTally::new(n);
+    let mut record = Recorder::new(&spec);
+    let mut last_actions: Vec<Action> = spec.agents.iter().map(|ag| zero_action(&ag.action)).collect();
+    let mut obs = env.reset(seeds.random());
+    let (mut episode, mut step, mut seq) = (0u64, 0u64, 0u64);
+    let deadline = Duration::from_millis(g.runtime.action_deadline_ms);
+    let p = &g.phases;
+    let mut interrupted = false;
+    while (seq as usize) < p.online_steps {
+        // Pacing: wait for the learner to catch up with the updates this step is owed.
+        let owed = (seq as f64 - p.learning_starts as f64 - p.max_lead as f64).max(0.0) * p.updates_per_step;
+        loop {
+            while let Some(s) = ix(learner_sub.receive(), "learner status")? {
+                learner = *s;
+            }
+            let l: &super::messages::LearnerStatus = &learner;
+            if l.updates as f64 >= owed || l.phase == phase::DONE {
+                break;
+            }
+            if node.wait(Duration::from_micros(200)).is_err() {
+                interrupted = true;
+                break;
+            }
+        }
+        if interrupted || node.wait(Duration::ZERO).is_err() {
+            interrupted = true;
+            break;
+        }
+        let legal: Vec<Option<Vec<bool>>> = (0..n).map(|i| env.legal_actions(i)).collect();
+        let state = env.state();
+        let mut sent_ns = vec![0u64; n];
+        for i in 0..n {
+            let mut m = Observation::new(
+                Stamp::new(info.run_id, i, episode, step, seq),
+                &obs[i],
+                legal[i].as_deref(),
+            )?;
+            m.stamp.sent_ns = now_ns();
+            sent_ns[i] = m.stamp.sent_ns;
+            ix(obs_pub[i].send_copy(m), "send observation")?;
+            obs_wake[i].wake()?;
+        }
+        let mut joint: Vec<Option<Action>> = vec![None; n];
+        let mut missing = n;
+        let until = Instant::now() + deadline;
+        action_waiter.wait_until(until, || {
+            for (i, sub) in act_sub.iter().enumerate() {
+                while let Some(s) = ix(sub.receive(), "receive action")? {
+                    let m: &ActionMsg = &s;
+                    let now = now_ns();
+                    if m.stamp.run_id != info.run_id || m.stamp.seq != seq || joint[i].is_some() {
+                        tally.stale += 1;
+                        continue;
+                    }
+                    joint[i] = Some(decode_action(m, &spec.agents[i].action)?);
+                    missing -= 1;
+                    let rt = now.saturating_sub(sent_ns[i]);
+                    lat.record_ns(&names[i][0], rt);
+                    lat.record_ns(&names[i][1], rt.saturating_sub(m.inference_ns));
+                    lat.record_ns(&names[i][2], now.saturating_sub(m.stamp.sent_ns));
+                }
+            }
+            Ok((missing == 0).then_some(()))
+        })?;
+        let mut fallback_agents = 0u32;
+        let joint: Vec<Action> = joint
+            .into_iter()
+            .enumerate()
+            .map(|(i, act)| {
+                act.unwrap_or_else(|| {
+                    tally.fallback[i] += 1;
+                    fallback_agents |= 1 << i;
+                    match g.runtime.fallback {
+                        Fallback::Zeros => zero_action(&spec.agents[i].action),
+                        Fallback::Last => last_actions[i].clone(),
+                    }
+                })
+            })
+            .collect();
+        let result = env.step(&joint).with_context(|| format!("env step {seq}"))?;
+        record.push(&obs, &state, &legal, &joint, &result)?;
+        publish_transition(
+            &trans_pub,
+            layout,
+            &info,
+            [episode, step, seq],
+            &obs,
+            &joint,
+            &result,
+            &legal,
+            env.as_ref(),
+            fallback_agents,
+        )?;
+        tally.published += 1;
+        seq += 1;
+        step += 1;
+        last_actions = joint;
+        if result.terminated || result.truncated {
+            episode += 1;
+            step = 0;
+            obs = env.reset(seeds.random());
+            last_actions = spec.agents.iter().map(|ag| zero_action(&ag.action)).collect();
+            tally.last_return = *record.returns().last().unwrap_or(&0.0);
+        } else {
+            obs = result.obs;
+        }
+        if seq.is_multiple_of(50) || step == 0 {
+            ix(status_pub.send_copy(tally.status(info.run_id, seq, episode, false)), "env status")?;
+        }
+        if seq.is_multiple_of(2000) {
+            lat.save()?;
+        }
+    }
+    ix(status_pub.send_copy(tally.status(info.run_id, seq, episode, !interrupted)), "env status")?;
+    finish(run_dir, &mut lat, record, tally, interrupted, &info)
+}
+
+/// Transitions kept for a restarted learner: the whole online phase where that fits in
+/// a modest shared-memory segment.
+pub fn transition_history(online_steps: usize) -> usize {
+    online_steps.clamp(1, 16_384)
+}
+
+struct EnvTally {
+    fallback: Vec<u64>,
+    stale: u64,
+    published: u64,
+    last_return: f64,
+}
+
+impl EnvTally {
+    fn new(n: usize) -> Self {
+        EnvTally { fallback: vec![0; n], stale: 0, published: 0, last_return: 0.0 }
+    }
+
+    fn status(&self, run_id: u64, seq: u64, episodes: u64, finished: bool) -> EnvStatus {
+        EnvStatus {
+            run_id,
+            env_steps: seq,
+            episodes,
+            last_episode_return: self.last_return,
+            fallback_actions: self.fallback.iter().sum(),
+            stale_actions: self.stale,
+            finished: finished as u32,
+            _pad: 0,
+        }
+    }
+}
+
+fn zero_action(space: &ActionSpace) -> Action {
+    match space {
+        ActionSpace::Continuous { .. } => Action::Continuous(vec![0.0; space.width()]),
+        ActionSpace::Discrete { .. } => Action::Discrete(0),
+    }
+}
+
+fn decode_action(m: &ActionMsg, space: &ActionSpace) -> Result<Action> {
+    Ok(match space {
+        ActionSpace::Discrete { .. } => {
+            if m.discrete < 0 || m.discrete as usize >= space.width() {
+                bail!("agent {}: discrete action {} out of range", m.stamp.agent, m.discrete)
+            }
+            Action::Discrete(m.discrete as usize)
+        }
+        ActionSpace::Continuous { .. } => {
+            let len = m.len as usize;
+            if len != space.width() || len > MAX_ACTION {
+                bail!("agent {}: action of {len} values, expected {}", m.stamp.agent, space.width())
+            }
+            Action::Continuous(m.action[..len].iter().map(|&x| x as f64).collect())
+        }
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn publish_transition(
+    publisher: &iceoryx2::port::publisher::Publisher<Ipc, [f32], TransitionHeader>,
+    layout: TransitionLayout,
+    info: &RunInfo,
+    [episode, step, seq]: [u64; 3],
+    obs: &[Vec<f64>],
+    joint: &[Action],
+    result: &crate::env::Step,
+    legal: &[Option<Vec<bool>>],
+    env: &dyn crate::env::MultiAgentEnv,
+    fallback_agents: u32,
+) -> Result<()> {
+    let mut sample = ix(publisher.loan_slice_uninit(layout.len()), "loan transition")?;
+    let mut stamp = Stamp::new(info.run_id, 0, episode, step, seq);
+    stamp.sent_ns = now_ns();
+    *sample.user_header_mut() = TransitionHeader {
+        stamp,
+        n: layout.n as u32,
+        o: layout.o as u32,
+        a: layout.a as u32,
+        k: layout.k as u32,
+        terminal: result.terminated as u8,
+        truncated: result.truncated as u8,
+        _pad: [0; 2],
+        fallback_agents,
+    };
+    let mut sample = sample.write_from_fn(|_| 0.0f32);
+    let TransitionLayout { o, a, k, .. } = layout;
+    let [s_obs, s_act, s_rew, s_next, s_legal, s_next_legal] = layout.split_mut(sample.payload_mut());
+    for (i, oi) in obs.iter().enumerate() {
+        for (d, &x) in s_obs[i * o..].iter_mut().zip(oi) {
+            *d = x as f32;
+        }
+        match &joint[i] {
+            Action::Continuous(v) => {
+                for (d, &x) in s_act[i * a..].iter_mut().zip(v) {
+                    *d = x as f32;
+                }
+            }
+            Action::Discrete(c) => s_act[i * a + c] = 1.0,
+        }
+        s_rew[i] = result.rewards[i] as f32;
+        // A terminal transition has no next observation to bootstrap from (zeros, as in
+        // the offline batches); a truncated one does.
+        if !result.terminated {
+            for (d, &x) in s_next[i * o..].iter_mut().zip(&result.obs[i]) {
+                *d = x as f32;
+            }
+        }
+        if k > 0 {
+            let cur = legal[i].clone().unwrap_or_else(|| vec![true; k]);
+            for (d, &x) in s_legal[i * k..].iter_mut().zip(&cur) {
+                *d = x as u8 as f32;
+            }
+            let next =
+                if result.terminated { cur } else { env.legal_actions(i).unwrap_or_else(|| vec![true; k]) };
+            for (d, &x) in s_next_legal[i * k..].iter_mut().zip(&next) {
+                *d = x as u8 as f32;
+            }
+        }
+    }
+    ix(sample.send(), "send transition")?;
+    Ok(())
+}
+
+fn finish(
+    run_dir: &Path,
+    lat: &mut Latency,
+    record: Recorder,
+    tally: EnvTally,
+    interrupted: bool,
+    info: &RunInfo,
+) -> Result<EnvReport> {
+    lat.save()?;
+    let returns = record.returns().to_vec();
+    let env_steps = record.len() as u64;
+    if !record.is_empty() {
+        let g = &info.graph;
+        let ds = record.finish(
+            format!("online rollouts of macflow run {:016x} ({})", info.run_id, g.algo),
+            g.seed,
+            g.agent_obsk,
+        )?;
+        ds.save(&run_dir.join("rollouts.safetensors"))?;
+    }
+    let report = EnvReport {
+        env_steps,
+        episodes: returns.len() as u64,
+        episode_returns: returns,
+        fallback_actions: tally.fallback,
+        stale_actions: tally.stale,
+        transitions_published: tally.published,
+        interrupted,
+    };
+    crate::fsutil::atomic_write(
+        &run_dir.join("env_report.json"),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
+    Ok(report)
+}

@@ -1,0 +1,269 @@
+//! A process graph: the TOML file in `configs/` that says what one run launches and how
+//! long each phase lasts. Unknown keys are an error naming the key and the file;
+//! everything that can be checked before a process starts is checked by
+//! [`Graph::validate`].
+use super::wait::WaitStrategy;
+use crate::algo;
+use crate::data::Dataset;
+use crate::env::{EnvOptions, EnvSpec, make_env};
+use anyhow::{Context, Result, bail, ensure};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Graph {
+    pub name: String,
+    /// Environment id (`macflow env list`); the number of agents follows from it.
+    pub env: String,
+    #[serde(default = "one")]
+    pub agent_obsk: usize,
+    /// Algorithm name (`macflow train --help`); it must deploy as one forward pass per agent.
+    pub algo: String,
+    /// Fields of the algorithm's config to override, e.g. `hidden = [64, 64]`.
+    #[serde(default)]
+    pub algo_config: toml::Table,
+    #[serde(default = "flex")]
+    pub device: String,
+    #[serde(default)]
+    pub seed: u64,
+    /// Base output directory; each run writes `<out>/<run id>/`.
+    pub out: PathBuf,
+    #[serde(default)]
+    pub dataset: Option<DatasetSource>,
+    pub phases: Phases,
+    #[serde(default)]
+    pub runtime: RuntimeOptions,
+}
+
+/// The offline dataset, and how to make it when the file is absent.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetSource {
+    pub path: PathBuf,
+    #[serde(default)]
+    pub collect: Option<CollectSpec>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CollectSpec {
+    pub policy: String,
+    pub episodes: usize,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Phases {
+    /// Updates on the dataset before the env starts (0: online from scratch).
+    pub offline_steps: usize,
+    /// Env steps of online fine-tuning.
+    pub online_steps: usize,
+    #[serde(default = "batch")]
+    pub batch_size: usize,
+    /// Learner updates per env step online (update-to-data ratio).
+    #[serde(default = "one_f")]
+    pub updates_per_step: f64,
+    /// Env steps before the first online update.
+    #[serde(default)]
+    pub learning_starts: usize,
+    /// How many env steps the env may run ahead of the updates it is owed.
+    #[serde(default = "lead")]
+    pub max_lead: usize,
+    /// Publish weights to the actors every this many updates.
+    #[serde(default = "publish")]
+    pub publish_every: usize,
+    /// Episodes of each evaluation (before and after online fine-tuning).
+    #[serde(default = "eval_eps")]
+    pub eval_episodes: usize,
+    /// Checkpoint (atomically) every this many updates.
+    #[serde(default = "ckpt")]
+    pub checkpoint_every: usize,
+    #[serde(default = "capacity")]
+    pub replay_capacity: usize,
+    /// Share of each online batch drawn from the offline dataset.
+    #[serde(default)]
+    pub offline_fraction: f64,
+}
+
+/// How the env and actors wait for each other, and what happens when an action is late.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RuntimeOptions {
+    #[serde(default)]
+    pub wait: WaitStrategy,
+    /// Hybrid: spin this long before blocking.
+    #[serde(default = "spin_us")]
+    pub spin_us: u64,
+    /// The env waits this long for every agent's action before the fallback.
+    #[serde(default = "deadline")]
+    pub action_deadline_ms: u64,
+    #[serde(default)]
+    pub fallback: Fallback,
+    /// Restarts of crashed processes the supervisor allows per run.
+    #[serde(default = "restarts")]
+    pub max_restarts: usize,
+}
+
+impl Default for RuntimeOptions {
+    fn default() -> Self {
+        RuntimeOptions {
+            wait: WaitStrategy::default(),
+            spin_us: spin_us(),
+            action_deadline_ms: deadline(),
+            fallback: Fallback::default(),
+            max_restarts: restarts(),
+        }
+    }
+}
+
+/// The action the env applies for an agent whose actor missed the deadline.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Fallback {
+    /// All-zero continuous action (or discrete action 0).
+    #[default]
+    Zeros,
+    /// The agent's previous action in this episode (zeros at its first step).
+    Last,
+}
+
+fn one() -> usize {
+    1
+}
+fn one_f() -> f64 {
+    1.0
+}
+fn flex() -> String {
+    "flex".into()
+}
+fn batch() -> usize {
+    64
+}
+fn lead() -> usize {
+    100
+}
+fn publish() -> usize {
+    100
+}
+fn eval_eps() -> usize {
+    5
+}
+fn ckpt() -> usize {
+    1000
+}
+fn capacity() -> usize {
+    1_000_000
+}
+fn spin_us() -> u64 {
+    50
+}
+fn deadline() -> u64 {
+    2000
+}
+fn restarts() -> usize {
+    5
+}
+
+impl Graph {
+    /// Reads `path`; a syntax error or unknown key names the file and the key.
+    pub fn load(path: &Path) -> Result<Graph> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("cannot read graph {}", path.display()))?;
+        toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end()))
+    }
+
+    /// The algorithm config overrides as JSON (what [`algo::make`] takes).
+    pub fn algo_overrides(&self) -> Result<Option<serde_json::Value>> {
+        if self.algo_config.is_empty() {
+            return Ok(None);
+        }
+        Ok(Some(serde_json::to_value(&self.algo_config).context("algo_config")?))
+    }
+
+    pub fn device(&self) -> Result<crate::nn::DeviceKind> {
+        self.device.parse().map_err(|e| anyhow::anyhow!("device: {e}"))
+    }
+
+    pub fn env_spec(&self) -> Result<EnvSpec> {
+        let env = make_env(&self.env, &EnvOptions { agent_obsk: self.agent_obsk })
+            .with_context(|| format!("env '{}'", self.env))?;
+        Ok(env.spec().clone())
+    }
+
+    /// Every check that needs no process: env, algorithm and its overrides, that the
+    /// algorithm deploys to per-agent actors, phases, and the dataset (it must exist or be
+    /// collectable, and fit the env). `file` names the graph in errors.
+    pub fn validate(&self, file: &Path) -> Result<EnvSpec> {
+        let f = file.display();
+        let spec = self.env_spec().with_context(|| format!("{f}: env"))?;
+        let p = &self.phases;
+        ensure!(p.batch_size > 0, "{f}: phases.batch_size must be positive");
+        ensure!(p.publish_every > 0, "{f}: phases.publish_every must be positive");
+        ensure!(p.checkpoint_every > 0, "{f}: phases.checkpoint_every must be positive");
+        ensure!(p.replay_capacity > 0, "{f}: phases.replay_capacity must be positive");
+        ensure!(p.updates_per_step >= 0.0, "{f}: phases.updates_per_step must be ≥ 0");
+        ensure!((0.0..=1.0).contains(&p.offline_fraction), "{f}: phases.offline_fraction must be in [0, 1]");
+        ensure!(
+            p.offline_steps + p.online_steps > 0,
+            "{f}: phases: nothing to do (offline_steps = online_steps = 0)"
+        );
+        ensure!(self.runtime.action_deadline_ms > 0, "{f}: runtime.action_deadline_ms must be positive");
+        let device = self.device().with_context(|| format!("{f}"))?;
+        let overrides = self.algo_overrides().with_context(|| format!("{f}"))?;
+        let learner = algo::make(&self.algo, &spec, device, self.seed, overrides.as_ref())
+            .with_context(|| format!("{f}: algo '{}' / algo_config", self.algo))?;
+        learner.deployed_weights().with_context(|| format!("{f}: algo '{}'", self.algo))?;
+        match &self.dataset {
+            Some(ds) if ds.path.exists() => {
+                Dataset::load_for(&ds.path, &spec).with_context(|| format!("{f}: dataset.path"))?;
+            }
+            Some(ds) => {
+                let Some(c) = &ds.collect else {
+                    bail!(
+                        "{f}: dataset.path {} does not exist and [dataset.collect] is absent",
+                        ds.path.display()
+                    )
+                };
+                crate::env::registry::behaviour_policy(&self.env, &c.policy)
+                    .with_context(|| format!("{f}: dataset.collect.policy"))?;
+                ensure!(c.episodes > 0, "{f}: dataset.collect.episodes must be positive");
+            }
+            None => ensure!(
+                p.offline_steps == 0 && p.offline_fraction == 0.0,
+                "{f}: offline_steps > 0 (or offline_fraction > 0) needs a [dataset]"
+            ),
+        }
+        Ok(spec)
+    }
+}
+
+/// What the supervisor tells every process of one run: `<run dir>/run.json`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunInfo {
+    pub run_id: u64,
+    /// The graph file the run was launched from.
+    pub graph_file: PathBuf,
+    pub graph: Graph,
+    /// The dataset to train on offline (resolved, collected if it was absent).
+    pub dataset: Option<PathBuf>,
+}
+
+impl RunInfo {
+    pub fn path(run_dir: &Path) -> PathBuf {
+        run_dir.join("run.json")
+    }
+
+    pub fn save(&self, run_dir: &Path) -> Result<()> {
+        crate::fsutil::atomic_write(&Self::path(run_dir), serde_json::to_string_pretty(self)?.as_bytes())
+    }
+
+    pub fn load(run_dir: &Path) -> Result<Self> {
+        let p = Self::path(run_dir);
+        let text = std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{}", p.display()))
+    }
+}

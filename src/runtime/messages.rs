@@ -1,0 +1,344 @@
+//! Every message the runtime's processes exchange, and every service (topic) name: the
+//! one place where payload layouts and their versions live.
+//!
+//! All payloads are `#[repr(C)]` plain data ([`ZeroCopySend`]): a subscriber reads the
+//! publisher's shared-memory sample in place. Observations and actions are fixed-size;
+//! transitions and weights are `f32` slices sized for the run, behind a fixed header.
+//!
+//! Services of one run are namespaced `macflow/<run id>/...`, so two graphs on one
+//! machine never cross. Every header carries the run id, episode, step and agent, so each
+//! consumer checks order and detects loss or duplication.
+use iceoryx2::prelude::*;
+
+/// Bumped whenever a payload layout below changes; checked on every received header.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+/// Widest observation a message holds (MA-MuJoCo Ant 2x4 with k = 1 has 63).
+pub const MAX_OBS: usize = 128;
+/// Widest action (continuous dimensions or discrete choices).
+pub const MAX_ACTION: usize = 32;
+/// Most layers of a deployed network.
+pub const MAX_LAYERS: usize = 12;
+
+/// Nanoseconds on `CLOCK_MONOTONIC`, which every process on the machine shares, so a
+/// timestamp taken by one process can be subtracted from one taken by another.
+pub fn now_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `ts` is a valid timespec; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Identity and ordering of one message.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+pub struct Stamp {
+    pub protocol: u32,
+    pub agent: u32,
+    pub run_id: u64,
+    /// Episode index since the env started (0-based).
+    pub episode: u64,
+    /// Step within the episode.
+    pub step: u64,
+    /// Env steps since the run started: the sequence number of the decision round.
+    pub seq: u64,
+    /// [`now_ns`] when the message was published.
+    pub sent_ns: u64,
+}
+
+impl Stamp {
+    pub fn new(run_id: u64, agent: usize, episode: u64, step: u64, seq: u64) -> Self {
+        Stamp { protocol: PROTOCOL_VERSION, agent: agent as u32, run_id, episode, step, seq, sent_ns: 0 }
+    }
+
+    /// Whether this message belongs to `run_id` and speaks this build's protocol.
+    pub fn check(&self, run_id: u64) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.protocol == PROTOCOL_VERSION,
+            "message speaks protocol {} but this build speaks {PROTOCOL_VERSION}",
+            self.protocol
+        );
+        anyhow::ensure!(self.run_id == run_id, "message of run {:x} in run {run_id:x}", self.run_id);
+        Ok(())
+    }
+}
+
+/// Env → actor i: agent i's observation for decision round `stamp.seq`.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+pub struct Observation {
+    pub stamp: Stamp,
+    pub obs_len: u32,
+    /// Legal-action mask length (0 for continuous actions).
+    pub legal_len: u32,
+    pub obs: [f32; MAX_OBS],
+    pub legal: [u8; MAX_ACTION],
+}
+
+impl Observation {
+    pub fn new(stamp: Stamp, obs: &[f64], legal: Option<&[bool]>) -> anyhow::Result<Self> {
+        anyhow::ensure!(obs.len() <= MAX_OBS, "observation of {} values exceeds {MAX_OBS}", obs.len());
+        let mut m = Observation {
+            stamp,
+            obs_len: obs.len() as u32,
+            legal_len: 0,
+            obs: [0.0; MAX_OBS],
+            legal: [0; MAX_ACTION],
+        };
+        for (d, &s) in m.obs.iter_mut().zip(obs) {
+            *d = s as f32;
+        }
+        if let Some(l) = legal {
+            anyhow::ensure!(l.len() <= MAX_ACTION, "{} legal actions exceed {MAX_ACTION}", l.len());
+            m.legal_len = l.len() as u32;
+            for (d, &s) in m.legal.iter_mut().zip(l) {
+                *d = s as u8;
+            }
+        }
+        Ok(m)
+    }
+
+    pub fn obs(&self) -> &[f32] {
+        &self.obs[..self.obs_len as usize]
+    }
+
+    pub fn legal(&self) -> Option<Vec<bool>> {
+        (self.legal_len > 0).then(|| self.legal[..self.legal_len as usize].iter().map(|&x| x != 0).collect())
+    }
+}
+
+/// Actor i → env: agent i's action for decision round `stamp.seq`, with the actor's own
+/// timings so the env can split the round trip into inference and IPC.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+pub struct ActionMsg {
+    pub stamp: Stamp,
+    /// [`now_ns`] when the actor took the observation.
+    pub obs_received_ns: u64,
+    /// Time spent computing the action.
+    pub inference_ns: u64,
+    /// Weights version the action was computed with.
+    pub weights_version: u64,
+    /// Discrete choice, or −1 for a continuous action in `action[..len]`.
+    pub discrete: i32,
+    pub len: u32,
+    pub action: [f32; MAX_ACTION],
+}
+
+/// Env → learner header of one joint transition; the slice after it is laid out by
+/// [`TransitionLayout`].
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct TransitionHeader {
+    pub stamp: Stamp,
+    pub n: u32,
+    pub o: u32,
+    pub a: u32,
+    pub k: u32,
+    pub terminal: u8,
+    pub truncated: u8,
+    pub _pad: [u8; 2],
+    /// Bit i set: agent i's action was the deadline fallback, not the actor's.
+    pub fallback_agents: u32,
+}
+
+/// Offsets of one transition's fields in its `f32` slice, for `n` agents with observations
+/// padded to `o`, actions of width `a` (one-hot for discrete) and `k` legal-mask entries
+/// (0 for continuous): `obs [n·o] | actions [n·a] | rewards [n] | next_obs [n·o] |
+/// legal [n·k] | next_legal [n·k]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TransitionLayout {
+    pub n: usize,
+    pub o: usize,
+    pub a: usize,
+    pub k: usize,
+}
+
+impl TransitionLayout {
+    pub fn len(&self) -> usize {
+        2 * self.n * self.o + self.n * self.a + self.n + 2 * self.n * self.k
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// `(obs, actions, rewards, next_obs, legal, next_legal)` ranges.
+    pub fn split<'a>(&self, s: &'a [f32]) -> [&'a [f32]; 6] {
+        let (no, na, nk) = (self.n * self.o, self.n * self.a, self.n * self.k);
+        let (obs, s) = s.split_at(no);
+        let (act, s) = s.split_at(na);
+        let (rew, s) = s.split_at(self.n);
+        let (next, s) = s.split_at(no);
+        let (legal, next_legal) = s.split_at(nk);
+        [obs, act, rew, next, legal, next_legal]
+    }
+
+    pub fn split_mut<'a>(&self, s: &'a mut [f32]) -> [&'a mut [f32]; 6] {
+        let (no, na, nk) = (self.n * self.o, self.n * self.a, self.n * self.k);
+        let (obs, s) = s.split_at_mut(no);
+        let (act, s) = s.split_at_mut(na);
+        let (rew, s) = s.split_at_mut(self.n);
+        let (next, s) = s.split_at_mut(no);
+        let (legal, next_legal) = s.split_at_mut(nk);
+        [obs, act, rew, next, legal, next_legal]
+    }
+}
+
+/// One layer of a deployed network (see [`crate::nn::MlpLayout`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+pub struct LayerDesc {
+    pub input: u32,
+    pub output: u32,
+    pub layer_norm: u32,
+}
+
+/// Learner → every actor: header of one weights sample. The slice after it holds
+/// `n_nets` networks of the same layout back to back; agent i evaluates net
+/// `i` (per-agent weights) or net 0 (shared weights, with a one-hot id in its input).
+/// Every actor reads the one sample in place; a new `version` replaces it between steps.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct WeightsHeader {
+    pub protocol: u32,
+    pub n_nets: u32,
+    pub run_id: u64,
+    /// 1, 2, ... in publish order.
+    pub version: u64,
+    /// Learner updates done when these weights were taken.
+    pub updates: u64,
+    pub published_ns: u64,
+    /// Input: `obs (padded to obs_width) | noise (noise_width) | one-hot id (id_width)`.
+    pub obs_width: u32,
+    pub noise_width: u32,
+    pub id_width: u32,
+    /// Output width (action dims, or discrete logits).
+    pub output_width: u32,
+    pub discrete: u32,
+    /// 0: tanh-approximate GELU, 1: erf GELU.
+    pub gelu: u32,
+    pub layer_norm_eps: f32,
+    /// Continuous: std of Gaussian noise added to the output (TD3-style exploration).
+    pub additive_noise_std: f32,
+    /// Discrete: 0 takes the argmax, > 0 samples softmax(logits / temperature).
+    pub temperature: f32,
+    pub n_layers: u32,
+    pub layers: [LayerDesc; MAX_LAYERS],
+}
+
+/// Phase of the learner, as published in [`LearnerStatus`].
+pub mod phase {
+    pub const STARTING: u32 = 0;
+    pub const OFFLINE: u32 = 1;
+    pub const ONLINE: u32 = 2;
+    pub const DONE: u32 = 3;
+}
+
+/// Learner → env and supervisor (latest value kept): progress of the learner.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct LearnerStatus {
+    pub run_id: u64,
+    pub phase: u32,
+    pub _pad: u32,
+    pub updates: u64,
+    pub weights_version: u64,
+    pub transitions_received: u64,
+    pub eval_return: f64,
+    pub eval_done: u32,
+    pub _pad2: u32,
+}
+
+/// Env → supervisor and learner (latest value kept): progress of the env.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct EnvStatus {
+    pub run_id: u64,
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub last_episode_return: f64,
+    pub fallback_actions: u64,
+    pub stale_actions: u64,
+    /// 1 once the env has produced every online step it was asked for.
+    pub finished: u32,
+    pub _pad: u32,
+}
+
+/// Every service name of run `run_id`.
+#[derive(Debug, Clone)]
+pub struct Topics {
+    prefix: String,
+}
+
+impl Topics {
+    pub fn new(run_id: u64) -> Self {
+        Topics { prefix: format!("macflow/{run_id:016x}") }
+    }
+
+    /// Agent i's observations (publish-subscribe, [`Observation`]).
+    pub fn observation(&self, agent: usize) -> String {
+        format!("{}/agent/{agent}/observation", self.prefix)
+    }
+    /// Wakes actor i when its observation is out (event).
+    pub fn observation_ready(&self, agent: usize) -> String {
+        format!("{}/agent/{agent}/observation_ready", self.prefix)
+    }
+    /// Agent i's actions (publish-subscribe, [`ActionMsg`]).
+    pub fn action(&self, agent: usize) -> String {
+        format!("{}/agent/{agent}/action", self.prefix)
+    }
+    /// Wakes the env when any action is out (event).
+    pub fn action_ready(&self) -> String {
+        format!("{}/action_ready", self.prefix)
+    }
+    /// Joint transitions, env → learner (publish-subscribe, `[f32]` with [`TransitionHeader`]).
+    pub fn transitions(&self) -> String {
+        format!("{}/transitions", self.prefix)
+    }
+    /// Policy weights, learner → actors (publish-subscribe, `[f32]` with [`WeightsHeader`]).
+    pub fn weights(&self) -> String {
+        format!("{}/weights", self.prefix)
+    }
+    pub fn learner_status(&self) -> String {
+        format!("{}/learner_status", self.prefix)
+    }
+    pub fn env_status(&self) -> String {
+        format!("{}/env_status", self.prefix)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn transition_layout_splits_in_documented_order() {
+        let l = TransitionLayout { n: 2, o: 3, a: 1, k: 2 };
+        assert_eq!(l.len(), 2 * 6 + 2 + 2 + 2 * 4);
+        let s: Vec<f32> = (0..l.len()).map(|x| x as f32).collect();
+        let [obs, act, rew, next, legal, next_legal] = l.split(&s);
+        assert_eq!(obs, &[0., 1., 2., 3., 4., 5.]);
+        assert_eq!(act, &[6., 7.]);
+        assert_eq!(rew, &[8., 9.]);
+        assert_eq!(next[0], 10.0);
+        assert_eq!(legal, &[16., 17., 18., 19.]);
+        assert_eq!(next_legal.len(), 4);
+    }
+
+    #[test]
+    fn topics_are_namespaced_by_run() {
+        let (a, b) = (Topics::new(1), Topics::new(2));
+        assert_ne!(a.observation(0), b.observation(0));
+        assert_eq!(a.action(3), "macflow/0000000000000001/agent/3/action");
+    }
+
+    #[test]
+    fn observation_round_trips_and_rejects_oversize() {
+        let m = Observation::new(Stamp::new(7, 1, 0, 2, 2), &[1.5, -2.0], Some(&[true, false])).unwrap();
+        assert_eq!(m.obs(), &[1.5, -2.0]);
+        assert_eq!(m.legal(), Some(vec![true, false]));
+        assert!(m.stamp.check(7).is_ok() && m.stamp.check(8).is_err());
+        assert!(Observation::new(Stamp::default(), &[0.0; MAX_OBS + 1], None).is_err());
+    }
+}

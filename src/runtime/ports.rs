@@ -1,0 +1,149 @@
+//! How each service of [`super::messages::Topics`] is opened: its payload type and
+//! quality of service (history, buffers, port counts). Every process opens a service
+//! through the one function here, so creator and openers always agree.
+use super::messages::{
+    ActionMsg, EnvStatus, LearnerStatus, Observation, Topics, TransitionHeader, WeightsHeader,
+};
+use anyhow::{Context, Result};
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+
+pub type Ipc = ipc::Service;
+
+/// Publishers and subscribers a service admits: one live process per side plus a
+/// crashed predecessor whose ports are not yet cleaned up.
+const PORTS_PER_SIDE: usize = 4;
+
+/// Turns an iceoryx2 error (Debug, not always `std::error::Error`) into `anyhow` with
+/// what was being done.
+pub fn ix<T, E: std::fmt::Debug>(r: std::result::Result<T, E>, what: impl std::fmt::Display) -> Result<T> {
+    r.map_err(|e| anyhow::anyhow!("{what}: {e:?}"))
+}
+
+fn name(s: &str) -> Result<ServiceName> {
+    s.try_into().with_context(|| format!("invalid service name {s}"))
+}
+
+/// A node named `name` (shown by iceoryx2's tools and in dead-node cleanup). Signal
+/// handling stays on: SIGINT/SIGTERM end `node.wait`, which the loops check.
+pub fn node(node_name: &str) -> Result<Node<Ipc>> {
+    // iceoryx2 warns on every start that no config file exists; its defaults are what we use.
+    set_log_level(LogLevel::Error);
+    let n: NodeName = node_name.try_into().with_context(|| format!("invalid node name {node_name}"))?;
+    ix(NodeBuilder::new().name(&n).create::<Ipc>(), format!("create node {node_name}"))
+}
+
+/// Removes what crashed processes left behind (their nodes' shared memory and ports);
+/// returns how many dead nodes were cleaned.
+pub fn cleanup_dead_nodes() -> usize {
+    let mut cleaned = 0;
+    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
+        if let NodeState::<Ipc>::Dead(view) = state
+            && view.try_remove_stale_resources().is_ok()
+        {
+            cleaned += 1;
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
+/// Agent i's observations: the newest one is kept for a (re)starting actor.
+pub fn observation(node: &Node<Ipc>, t: &Topics, agent: usize) -> Result<PortFactory<Ipc, Observation, ()>> {
+    let s = t.observation(agent);
+    ix(
+        node.service_builder(&name(&s)?)
+            .publish_subscribe::<Observation>()
+            .history_size(1)
+            .subscriber_max_buffer_size(4)
+            .max_publishers(PORTS_PER_SIDE)
+            .max_subscribers(PORTS_PER_SIDE)
+            .open_or_create(),
+        format!("service {s}"),
+    )
+}
+
+/// Agent i's actions.
+pub fn action(node: &Node<Ipc>, t: &Topics, agent: usize) -> Result<PortFactory<Ipc, ActionMsg, ()>> {
+    let s = t.action(agent);
+    ix(
+        node.service_builder(&name(&s)?)
+            .publish_subscribe::<ActionMsg>()
+            .history_size(0)
+            .subscriber_max_buffer_size(16)
+            .max_publishers(PORTS_PER_SIDE)
+            .max_subscribers(PORTS_PER_SIDE)
+            .open_or_create(),
+        format!("service {s}"),
+    )
+}
+
+/// Joint transitions env → learner. `history` transitions are kept for a restarted
+/// learner, which replays them into its buffer.
+pub fn transitions(
+    node: &Node<Ipc>,
+    t: &Topics,
+    history: usize,
+) -> Result<PortFactory<Ipc, [f32], TransitionHeader>> {
+    let s = t.transitions();
+    ix(
+        node.service_builder(&name(&s)?)
+            .publish_subscribe::<[f32]>()
+            .user_header::<TransitionHeader>()
+            .history_size(history)
+            .subscriber_max_buffer_size(history.max(1))
+            .max_publishers(PORTS_PER_SIDE)
+            .max_subscribers(PORTS_PER_SIDE)
+            .open_or_create(),
+        format!("service {s}"),
+    )
+}
+
+/// Policy weights learner → actors: the latest sample is kept for late or restarted
+/// actors, each of which holds at most two samples (the one it acts with and the next).
+pub fn weights(node: &Node<Ipc>, t: &Topics) -> Result<PortFactory<Ipc, [f32], WeightsHeader>> {
+    let s = t.weights();
+    ix(
+        node.service_builder(&name(&s)?)
+            .publish_subscribe::<[f32]>()
+            .user_header::<WeightsHeader>()
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .subscriber_max_borrowed_samples(2)
+            .enable_safe_overflow(true)
+            .max_publishers(PORTS_PER_SIDE)
+            .max_subscribers(64)
+            .open_or_create(),
+        format!("service {s}"),
+    )
+}
+
+pub fn learner_status(node: &Node<Ipc>, t: &Topics) -> Result<PortFactory<Ipc, LearnerStatus, ()>> {
+    let s = t.learner_status();
+    ix(
+        node.service_builder(&name(&s)?)
+            .publish_subscribe::<LearnerStatus>()
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .enable_safe_overflow(true)
+            .max_publishers(PORTS_PER_SIDE)
+            .max_subscribers(16)
+            .open_or_create(),
+        format!("service {s}"),
+    )
+}
+
+pub fn env_status(node: &Node<Ipc>, t: &Topics) -> Result<PortFactory<Ipc, EnvStatus, ()>> {
+    let s = t.env_status();
+    ix(
+        node.service_builder(&name(&s)?)
+            .publish_subscribe::<EnvStatus>()
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .enable_safe_overflow(true)
+            .max_publishers(PORTS_PER_SIDE)
+            .max_subscribers(16)
+            .open_or_create(),
+        format!("service {s}"),
+    )
+}

@@ -1,0 +1,377 @@
+//! `macflow run <graph.toml>`: checks the graph, makes the dataset if it is absent,
+//! cleans what crashed runs left in shared memory, launches the learner, the env and one
+//! actor per agent as separate processes, restarts the ones that crash (an actor as it
+//! was; the learner from its last checkpoint), streams a status line, and ends with the
+//! per-agent latency table and the evaluation returns before and after fine-tuning.
+//!
+//! Every process is told only the run directory; `run.json` there holds the run id
+//! (which namespaces every service name) and the graph.
+use super::graph::{Graph, RunInfo};
+use super::latency;
+use super::messages::{EnvStatus, LearnerStatus, Topics, phase};
+use super::ports::{self, ix};
+use crate::data::collect::collect;
+use crate::env::{EnvOptions, make_env};
+use anyhow::{Context, Result, bail};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// How often children are checked; a crash is noticed within this (≤ 200 ms).
+const POLL: Duration = Duration::from_millis(20);
+/// How long a stopping process may take before it is killed.
+const STOP_GRACE: Duration = Duration::from_secs(30);
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Restart {
+    pub process: String,
+    /// From the last check that saw it alive to the new process being spawned.
+    pub detected_within_ms: f64,
+    pub exit: String,
+}
+
+/// `report.json` of a run.
+#[derive(Debug, Serialize)]
+pub struct RunReport {
+    pub run_id: String,
+    pub run_dir: PathBuf,
+    pub graph_file: PathBuf,
+    pub env: String,
+    pub algo: String,
+    pub latency: std::collections::BTreeMap<String, latency::AgentProfile>,
+    pub learner_latency: std::collections::BTreeMap<String, latency::Summary>,
+    pub eval_return_before: Option<f64>,
+    pub eval_return_after: Option<f64>,
+    pub env_report: serde_json::Value,
+    pub learner_report: serde_json::Value,
+    pub restarts: Vec<Restart>,
+    pub dead_nodes_cleaned: usize,
+    pub interrupted: bool,
+    pub seconds: f64,
+}
+
+struct Proc {
+    name: String,
+    args: Vec<String>,
+    child: Child,
+    /// Exited successfully: not restarted.
+    done: bool,
+    restarts: usize,
+}
+
+/// Checks everything before any process starts, then runs the graph to completion.
+pub fn run(graph_file: &Path, progress: bool) -> Result<RunReport> {
+    let start = Instant::now();
+    let graph = Graph::load(graph_file)?;
+    graph.validate(graph_file)?;
+    let bin_dir = std::env::current_exe()?.parent().context("executable directory")?.to_path_buf();
+    for b in ["macflow-env", "macflow-actor", "macflow-learner"] {
+        if !bin_dir.join(b).exists() {
+            bail!(
+                "{} is missing next to {} (build all binaries: cargo build --release --bins)",
+                b,
+                bin_dir.display()
+            );
+        }
+    }
+    let dataset = ensure_dataset(&graph, progress)?;
+    let dead_nodes_cleaned = ports::cleanup_dead_nodes();
+    let run_id: u64 = rand::random::<u64>() ^ std::process::id() as u64;
+    let run_dir = graph.out.join(format!("{}-{run_id:016x}", graph.name));
+    std::fs::create_dir_all(run_dir.join("logs")).with_context(|| format!("create {}", run_dir.display()))?;
+    let info = RunInfo { run_id, graph_file: graph_file.to_path_buf(), graph: graph.clone(), dataset };
+    info.save(&run_dir)?;
+    let n = graph.env_spec()?.n_agents();
+    if progress {
+        eprintln!(
+            "run {run_id:016x}: {} with {} ({n} agents), {} offline updates then {} online env steps → {}",
+            graph.env,
+            graph.algo,
+            graph.phases.offline_steps,
+            graph.phases.online_steps,
+            run_dir.display()
+        );
+        if dead_nodes_cleaned > 0 {
+            eprintln!("cleaned the shared-memory resources of {dead_nodes_cleaned} dead iceoryx2 node(s)");
+        }
+    }
+
+    let node = ports::node(&format!("macflow-{run_id:x}-supervisor"))?;
+    let topics = Topics::new(run_id);
+    let env_status = ix(ports::env_status(&node, &topics)?.subscriber_builder().create(), "env status")?;
+    let learner_status =
+        ix(ports::learner_status(&node, &topics)?.subscriber_builder().create(), "learner status")?;
+    let dir = run_dir.display().to_string();
+    let mut procs = vec![spawn(
+        &bin_dir,
+        &run_dir,
+        "learner",
+        "macflow-learner",
+        vec!["--run-dir".into(), dir.clone()],
+        0,
+    )?];
+    procs.push(spawn(&bin_dir, &run_dir, "env", "macflow-env", vec!["--run-dir".into(), dir.clone()], 0)?);
+    for i in 0..n {
+        let args = vec!["--run-dir".into(), dir.clone(), "--agent".into(), i.to_string()];
+        procs.push(spawn(&bin_dir, &run_dir, &format!("actor_{i}"), "macflow-actor", args, 0)?);
+    }
+    let bar = if progress {
+        indicatif::ProgressBar::new_spinner()
+            .with_style(indicatif::ProgressStyle::with_template("{spinner} {msg}").expect("template"))
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let (mut es, mut ls) = (EnvStatus::default(), LearnerStatus::default());
+    let mut restarts = Vec::new();
+    let mut interrupted = false;
+    let mut last_seen = Instant::now();
+    let mut rate = Rates::new();
+    let failure: Option<anyhow::Error> = loop {
+        if node.wait(POLL).is_err() {
+            interrupted = true;
+            break None;
+        }
+        while let Some(s) = ix(env_status.receive(), "env status")? {
+            es = *s;
+        }
+        while let Some(s) = ix(learner_status.receive(), "learner status")? {
+            ls = *s;
+        }
+        let mut fatal = None;
+        for p in procs.iter_mut().filter(|p| !p.done) {
+            let Some(status) = p.child.try_wait()? else { continue };
+            if status.success() {
+                p.done = true;
+                continue;
+            }
+            let exit = format!("{status}");
+            if p.name == "env" {
+                fatal = Some(anyhow::anyhow!(
+                    "the env process failed ({exit}); see {}/logs/env.log",
+                    run_dir.display()
+                ));
+                break;
+            }
+            if restarts.len() >= graph.runtime.max_restarts {
+                fatal = Some(anyhow::anyhow!(
+                    "{} failed ({exit}) after {} restarts; see {}/logs",
+                    p.name,
+                    restarts.len(),
+                    run_dir.display()
+                ));
+                break;
+            }
+            let mut args = p.args.clone();
+            if p.name == "learner" && !args.contains(&"--resume".to_string()) {
+                args.push("--resume".into());
+            }
+            let bin = if p.name == "learner" { "macflow-learner" } else { "macflow-actor" };
+            *p = spawn(&bin_dir, &run_dir, &p.name, bin, args, p.restarts + 1)?;
+            restarts.push(Restart {
+                process: p.name.clone(),
+                detected_within_ms: last_seen.elapsed().as_secs_f64() * 1e3,
+                exit,
+            });
+            bar.println(format!("{} exited abnormally; restarted", p.name));
+        }
+        last_seen = Instant::now();
+        if let Some(e) = fatal {
+            break Some(e);
+        }
+        if procs[0].done {
+            break None; // the learner finished: the run is complete
+        }
+        if let Some(msg) = rate.line(&es, &ls) {
+            bar.set_message(msg);
+            bar.tick();
+        }
+    };
+    bar.finish_and_clear();
+    // Stop whoever is left (actors wait for observations forever; the env may be paced).
+    stop_all(&mut procs);
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    let report = summarize(&run_dir, &info, restarts, dead_nodes_cleaned, interrupted, start)?;
+    Ok(report)
+}
+
+/// Status line state: rates over the last interval.
+struct Rates {
+    at: Instant,
+    steps: u64,
+    updates: u64,
+    printed: Instant,
+}
+
+impl Rates {
+    fn new() -> Self {
+        Rates { at: Instant::now(), steps: 0, updates: 0, printed: Instant::now() - Duration::from_secs(1) }
+    }
+
+    fn line(&mut self, es: &EnvStatus, ls: &LearnerStatus) -> Option<String> {
+        if self.printed.elapsed() < Duration::from_millis(500) {
+            return None;
+        }
+        self.printed = Instant::now();
+        let dt = self.at.elapsed().as_secs_f64().max(1e-6);
+        let phase_name = match ls.phase {
+            phase::OFFLINE => "offline",
+            phase::ONLINE => "online",
+            phase::DONE => "done",
+            _ => "starting",
+        };
+        let updates = if ls.phase == phase::OFFLINE { ls.transitions_received } else { ls.updates };
+        let sps = es.env_steps.saturating_sub(self.steps) as f64 / dt;
+        let ups = updates.saturating_sub(self.updates) as f64 / dt;
+        (self.at, self.steps, self.updates) = (Instant::now(), es.env_steps, updates);
+        Some(format!(
+            "{phase_name:<8} updates {updates:>7} ({ups:>6.0}/s)  env steps {:>7} ({sps:>6.0}/s)  episodes {}  last return {:.1}  weights v{}  fallbacks {}",
+            es.env_steps, es.episodes, es.last_episode_return, ls.weights_version, es.fallback_actions
+        ))
+    }
+}
+
+fn spawn(
+    bin_dir: &Path,
+    run_dir: &Path,
+    name: &str,
+    bin: &str,
+    args: Vec<String>,
+    restarts: usize,
+) -> Result<Proc> {
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(run_dir.join("logs").join(format!("{name}.log")))
+        .with_context(|| format!("open the log of {name}"))?;
+    let mut cmd = Command::new(bin_dir.join(bin));
+    cmd.args(&args)
+        .env("MACFLOW_RESTART", restarts.to_string())
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log);
+    // SAFETY: prctl is async-signal-safe; it only sets this child's parent-death signal,
+    // so no process outlives a supervisor that was killed.
+    unsafe {
+        use std::os::unix::process::CommandExt;
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+    let child = cmd.spawn().with_context(|| format!("start {bin}"))?;
+    Ok(Proc { name: name.to_string(), args, child, done: false, restarts })
+}
+
+/// SIGTERM to every live child (iceoryx2 turns it into a termination request each loop
+/// checks), then SIGKILL after the grace period.
+fn stop_all(procs: &mut [Proc]) {
+    for p in procs.iter_mut() {
+        if p.child.try_wait().ok().flatten().is_none() {
+            // SAFETY: kill(2) on our own child's pid.
+            unsafe { libc::kill(p.child.id() as i32, libc::SIGTERM) };
+        }
+    }
+    let until = Instant::now() + STOP_GRACE;
+    for p in procs.iter_mut() {
+        while p.child.try_wait().ok().flatten().is_none() {
+            if Instant::now() > until {
+                let _ = p.child.kill();
+                let _ = p.child.wait();
+                break;
+            }
+            std::thread::sleep(POLL);
+        }
+    }
+}
+
+/// The dataset of the graph: the file if present, else collected as `[dataset.collect]`
+/// says (written atomically).
+fn ensure_dataset(g: &Graph, progress: bool) -> Result<Option<PathBuf>> {
+    let Some(src) = &g.dataset else { return Ok(None) };
+    if src.path.exists() {
+        return Ok(Some(src.path.clone()));
+    }
+    let c = src.collect.as_ref().expect("validate checked [dataset.collect]");
+    let mut env = make_env(&g.env, &EnvOptions { agent_obsk: g.agent_obsk })?;
+    let mut policy = crate::env::registry::behaviour_policy(&g.env, &c.policy)?;
+    if progress {
+        eprintln!(
+            "collecting {} episodes of '{}' on {} into {}",
+            c.episodes,
+            c.policy,
+            g.env,
+            src.path.display()
+        );
+    }
+    let ds = collect(env.as_mut(), policy.as_mut(), c.episodes, c.seed, g.agent_obsk, |_, _| {})?;
+    if let Some(parent) = src.path.parent() {
+        std::fs::create_dir_all(parent)?;
+    }
+    ds.save(&src.path)?;
+    Ok(Some(src.path.clone()))
+}
+
+fn read_json(path: &Path) -> serde_json::Value {
+    std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(serde_json::Value::Null)
+}
+
+fn summarize(
+    run_dir: &Path,
+    info: &RunInfo,
+    restarts: Vec<Restart>,
+    dead_nodes_cleaned: usize,
+    interrupted: bool,
+    start: Instant,
+) -> Result<RunReport> {
+    let env_report = read_json(&run_dir.join("env_report.json"));
+    let learner_report = read_json(&run_dir.join("learner_report.json"));
+    let prof = write_profile(run_dir)?;
+    let eval = |k: &str| learner_report.get(k).and_then(|e| e.get("mean_return")).and_then(|v| v.as_f64());
+    let report = RunReport {
+        run_id: format!("{:016x}", info.run_id),
+        run_dir: run_dir.to_path_buf(),
+        graph_file: info.graph_file.clone(),
+        env: info.graph.env.clone(),
+        algo: info.graph.algo.clone(),
+        latency: prof.latency,
+        learner_latency: prof.learner,
+        eval_return_before: eval("eval_before"),
+        eval_return_after: eval("eval_after"),
+        interrupted: interrupted
+            || learner_report.get("interrupted").and_then(|v| v.as_bool()).unwrap_or(true),
+        env_report,
+        learner_report,
+        restarts,
+        dead_nodes_cleaned,
+        seconds: start.elapsed().as_secs_f64(),
+    };
+    crate::fsutil::atomic_write(
+        &run_dir.join("report.json"),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
+    Ok(report)
+}
+
+/// `macflow profile <run dir>`: `profile.json` and `latency.png` from the run's
+/// histograms; returns the profile.
+pub fn write_profile(run_dir: &Path) -> Result<latency::Profile> {
+    let prof = latency::profile(run_dir)?;
+    crate::fsutil::atomic_write(
+        &run_dir.join("profile.json"),
+        serde_json::to_string_pretty(&prof)?.as_bytes(),
+    )?;
+    let agents: Vec<(String, [f64; 3])> =
+        prof.latency.iter().map(|(k, a)| (k.clone(), [a.p50_us, a.p90_us, a.p99_us])).collect();
+    crate::plot::latency(
+        &run_dir.join("latency.png"),
+        "decision round trip per agent (p50, p90, p99)",
+        &agents,
+    )?;
+    Ok(prof)
+}

@@ -1,0 +1,152 @@
+//! How a process waits for its next message: busy-polling, polling with
+//! `sched_yield`, blocking on an iceoryx2 event, or spinning briefly before blocking.
+//!
+//! With 6 actors, the env and the learner on 2 cores, pure spinning starves whoever is not
+//! scheduled; `macflow bench ipc` measures every strategy in that oversubscribed setting,
+//! and the default is the one its numbers pick (see the README).
+use anyhow::{Context, Result};
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::time::{Duration, Instant};
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WaitStrategy {
+    /// Poll without pause: the lowest latency while the waiter owns a core.
+    Spin,
+    /// Poll, yielding the core between polls.
+    Yield,
+    /// Block on an iceoryx2 event the sender raises after publishing.
+    Event,
+    /// Spin for `spin_us`, then block on the event.
+    #[default]
+    Hybrid,
+}
+
+impl WaitStrategy {
+    pub const ALL: [WaitStrategy; 4] =
+        [WaitStrategy::Spin, WaitStrategy::Yield, WaitStrategy::Event, WaitStrategy::Hybrid];
+
+    /// Whether senders must raise an event after publishing.
+    pub fn uses_events(self) -> bool {
+        matches!(self, WaitStrategy::Event | WaitStrategy::Hybrid)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            WaitStrategy::Spin => "spin",
+            WaitStrategy::Yield => "yield",
+            WaitStrategy::Event => "event",
+            WaitStrategy::Hybrid => "hybrid",
+        }
+    }
+}
+
+/// The receiving side: polls a condition under a strategy.
+pub struct Waiter {
+    strategy: WaitStrategy,
+    spin: Duration,
+    listener: Option<Listener<ipc::Service>>,
+}
+
+impl Waiter {
+    /// `event` names the event service to block on (opened or created); unused by
+    /// the polling strategies.
+    pub fn new(
+        node: &Node<ipc::Service>,
+        strategy: WaitStrategy,
+        spin: Duration,
+        event: &str,
+    ) -> Result<Self> {
+        let listener = if strategy.uses_events() {
+            let service = node
+                .service_builder(&event.try_into().with_context(|| format!("service name {event}"))?)
+                .event()
+                .max_notifiers(256)
+                .open_or_create()
+                .map_err(|e| anyhow::anyhow!("event service {event}: {e:?}"))?;
+            Some(
+                service
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| anyhow::anyhow!("listener on {event}: {e:?}"))?,
+            )
+        } else {
+            None
+        };
+        Ok(Waiter { strategy, spin, listener })
+    }
+
+    /// Calls `poll` until it yields a value or `deadline` passes (then `None`).
+    pub fn wait_until<T>(
+        &self,
+        deadline: Instant,
+        mut poll: impl FnMut() -> Result<Option<T>>,
+    ) -> Result<Option<T>> {
+        let spin_until = Instant::now() + self.spin;
+        loop {
+            if let Some(v) = poll()? {
+                return Ok(Some(v));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            match self.strategy {
+                WaitStrategy::Spin => std::hint::spin_loop(),
+                WaitStrategy::Yield => std::thread::yield_now(),
+                WaitStrategy::Hybrid if now < spin_until => std::hint::spin_loop(),
+                WaitStrategy::Event | WaitStrategy::Hybrid => {
+                    // Pending notifications are kept by the listener, so one raised between
+                    // `poll` and here returns at once; the cap bounds a lost wake-up.
+                    let cap = (deadline - now).min(Duration::from_millis(20));
+                    let listener = self.listener.as_ref().expect("event strategies have a listener");
+                    // A signal (SIGINT/SIGTERM) ends the wait early; the caller's loop sees
+                    // the termination request on its node.
+                    if let Err(e) = listener.timed_wait(|_| {}, cap) {
+                        if matches!(e, ListenerWaitError::InterruptSignal) {
+                            return Ok(None);
+                        }
+                        anyhow::bail!("event wait: {e:?}");
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The sending side: raises the event a [`Waiter`] blocks on (a no-op for polling).
+pub struct Waker {
+    notifier: Option<Notifier<ipc::Service>>,
+}
+
+impl Waker {
+    pub fn new(node: &Node<ipc::Service>, strategy: WaitStrategy, event: &str) -> Result<Self> {
+        let notifier = if strategy.uses_events() {
+            let service = node
+                .service_builder(&event.try_into().with_context(|| format!("service name {event}"))?)
+                .event()
+                .max_notifiers(256)
+                .open_or_create()
+                .map_err(|e| anyhow::anyhow!("event service {event}: {e:?}"))?;
+            Some(
+                service
+                    .notifier_builder()
+                    .create()
+                    .map_err(|e| anyhow::anyhow!("notifier on {event}: {e:?}"))?,
+            )
+        } else {
+            None
+        };
+        Ok(Waker { notifier })
+    }
+
+    pub fn wake(&self) -> Result<()> {
+        if let Some(n) = &self.notifier {
+            n.notify().map_err(|e| anyhow::anyhow!("notify: {e:?}"))?;
+        }
+        Ok(())
+    }
+}
