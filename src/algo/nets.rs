@@ -1,8 +1,10 @@
 //! Network wrappers and tensor plumbing shared by the algorithms: per-agent networks
 //! (one set of weights with a one-hot agent id, or one network per agent), twin critics,
 //! the Euler sampler of a flow (paper Algorithm 2), and conversions from batches.
+use crate::data::batch::Batch;
+use crate::env::{ActionSpace, EnvSpec};
 use crate::nn::{Mlp, MlpConfig};
-use anyhow::Result;
+use anyhow::{Result, ensure};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
@@ -177,6 +179,39 @@ impl TwinJoint {
     }
 }
 
+/// Refuses specs the continuous baselines cannot act in: discrete or mixed action spaces,
+/// and boxes other than `[-1, 1]` (their actors end in `tanh`, or are clipped there, and
+/// the critics see actions in those units).
+pub fn require_unit_box(spec: &EnvSpec, algo: &str) -> Result<()> {
+    ensure!(
+        !spec.is_discrete(),
+        "{algo} is implemented for continuous actions only; '{}' has discrete actions",
+        spec.id
+    );
+    ensure!(
+        spec.agents.iter().all(
+            |a| matches!(a.action, ActionSpace::Continuous { low, high, .. } if low == -1.0 && high == 1.0)
+        ),
+        "{algo} acts in [-1, 1]; the action bounds of '{}' differ",
+        spec.id
+    );
+    Ok(())
+}
+
+/// Checks that `batch` has the `[N, O, A]` an algorithm was built for (continuous).
+pub fn check_continuous_batch(batch: &Batch, n: usize, o: usize, a: usize, env: &str) -> Result<()> {
+    let d = batch.dims;
+    ensure!(
+        d.n == n && d.o == o && d.a == a && d.k == 0,
+        "batch has [N, O, A] = [{}, {}, {}]{}, the algorithm was built for continuous [{n}, {o}, {a}] ({env})",
+        d.n,
+        d.o,
+        d.a,
+        if d.k > 0 { " (discrete)" } else { "" }
+    );
+    Ok(())
+}
+
 /// The velocity field of a flow: `v(t, cond, x)`, input `[cond, x, t]`.
 pub trait VelocityField {
     fn velocity(&self, cond: Tensor<2>, x: Tensor<2>, t: Tensor<2>) -> Tensor<2>;
@@ -198,6 +233,15 @@ impl AgentMlp {
 impl VelocityField for AgentMlp {
     fn velocity(&self, cond: Tensor<2>, x: Tensor<2>, t: Tensor<2>) -> Tensor<2> {
         self.forward(Tensor::cat(vec![cond, x, t], 1))
+    }
+}
+
+/// Agent `agent`'s velocity field of a per-agent flow, for sampling one agent's rows.
+pub struct AgentField<'a>(pub &'a AgentMlp, pub usize);
+
+impl VelocityField for AgentField<'_> {
+    fn velocity(&self, cond: Tensor<2>, x: Tensor<2>, t: Tensor<2>) -> Tensor<2> {
+        self.0.velocity_agent(self.1, cond, x, t)
     }
 }
 
