@@ -6,7 +6,9 @@
 //! observation, and saves and loads its weights as one safetensors checkpoint.
 pub mod bc;
 pub mod checkpoint;
+pub mod fql;
 pub mod macflow;
+pub mod matd3bc;
 pub mod nets;
 
 use crate::data::batch::Batch;
@@ -52,6 +54,15 @@ pub const ALGORITHMS: &[(&str, &str)] = &[
     ("macflow-central-critic", "ablation: a centralized critic Q(o, a) instead of IGM critics"),
     ("macflow-individual-flow", "ablation: per-agent flows instead of the joint flow"),
     ("bc", "behaviour cloning: unit-variance Gaussian (continuous) or categorical (discrete) per agent"),
+    (
+        "matd3bc",
+        "MATD3+BC: deterministic per-agent actors, twin IGM critics (mean mixer), BC term (continuous)",
+    ),
+    ("matd3", "MATD3: matd3bc without the BC term, with Gaussian exploration noise 0.1 (online)"),
+    (
+        "ma-fql",
+        "MA-FQL: decentralized flow Q-learning, per-agent flows, critics and one-step policies (continuous)",
+    ),
 ];
 
 /// Builds algorithm `name` for `spec`. `overrides` (JSON object) replaces fields of the
@@ -70,6 +81,22 @@ pub fn make(
             None => bc::BcConfig::default(),
         };
         return Ok(Box::new(bc::Bc::new(spec, cfg, device, seed)?));
+    }
+    if name == "matd3bc" || name == "matd3" {
+        let base =
+            if name == "matd3" { matd3bc::Matd3BcConfig::matd3() } else { matd3bc::Matd3BcConfig::default() };
+        let cfg = match overrides {
+            Some(o) => merge_config(base, o)?,
+            None => base,
+        };
+        return Ok(Box::new(matd3bc::Matd3Bc::new(spec, cfg, device, seed)?));
+    }
+    if name == "ma-fql" {
+        let cfg = match overrides {
+            Some(o) => merge_config(fql::MaFqlConfig::default(), o)?,
+            None => fql::MaFqlConfig::default(),
+        };
+        return Ok(Box::new(fql::MaFql::new(spec, cfg, device, seed)?));
     }
     let mut cfg = MacFlowConfig::default();
     match name {
