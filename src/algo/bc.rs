@@ -3,7 +3,7 @@
 //! log-likelihood is `½‖a − μ(o_i)‖²` up to a constant; it acts with its mean. Discrete: a
 //! categorical over the (legal-masked) logits, trained by cross-entropy; it acts with the
 //! argmax.
-use super::nets::{AgentMlp, Sharing, pad_observations, tensor2, to_vec};
+use super::nets::{AgentMlp, Sharing, output_to_action, pad_observations, tensor2, to_vec};
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
@@ -81,19 +81,6 @@ impl Bc {
     fn policy(&self) -> &AgentMlp {
         self.policy.as_ref().expect("policy present outside update")
     }
-
-    fn choose(&self, agent: usize, row: &[f32], legal: Option<&[bool]>) -> Result<Action> {
-        Ok(if self.discrete {
-            let best = (0..self.a)
-                .filter(|&k| legal.is_none_or(|m| m[k]))
-                .max_by(|&i, &j| row[i].total_cmp(&row[j]))
-                .context("no legal action")?;
-            Action::Discrete(best)
-        } else {
-            let dim = self.spec.agents[agent].action.width();
-            Action::Continuous(row[..dim].iter().map(|&x| x.clamp(-1.0, 1.0) as f64).collect())
-        })
-    }
 }
 
 impl Algorithm for Bc {
@@ -134,7 +121,7 @@ impl Algorithm for Bc {
         padded.resize(self.o, 0.0);
         let policy = self.policy().valid();
         let row = to_vec(policy.forward_agent(agent, tensor2(padded, 1, self.o, &self.infer_device)));
-        self.choose(agent, &row, legal)
+        output_to_action(&self.spec, agent, &row, legal)
     }
 
     fn act_all(
@@ -148,7 +135,12 @@ impl Algorithm for Bc {
         let out = to_vec(self.policy().valid().forward(tensor2(flat, self.n, self.o, &self.infer_device)));
         (0..self.n)
             .map(|i| {
-                self.choose(i, &out[i * self.a..(i + 1) * self.a], legal.get(i).and_then(|l| l.as_deref()))
+                output_to_action(
+                    &self.spec,
+                    i,
+                    &out[i * self.a..(i + 1) * self.a],
+                    legal.get(i).and_then(|l| l.as_deref()),
+                )
             })
             .collect()
     }

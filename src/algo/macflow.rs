@@ -30,12 +30,12 @@
 //!   `1 / mean|Q_tot|` (stop-gradient), as in FQL.
 //! * Actor networks have no LayerNorm by default (FQL's default); every critic has it.
 use super::nets::{
-    AgentMlp, Sharing, TwinCritic, TwinJoint, euler, flow_matching_loss, normal, pad_observations, tensor2,
-    to_vec, uniform,
+    AgentMlp, Sharing, TwinCritic, TwinJoint, check_action_spaces, euler, flow_matching_loss, normal,
+    output_to_action, pad_observations, tensor2, to_vec, uniform,
 };
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
-use crate::env::{Action, ActionSpace, EnvSpec};
+use crate::env::{Action, EnvSpec};
 use crate::nn::{Adam, AdamSettings, DeviceKind, Mlp, MlpConfig, polyak_update};
 use anyhow::{Context, Result, bail, ensure};
 use burn::module::Module;
@@ -266,19 +266,7 @@ fn build_nets(cfg: &MacFlowConfig, s: Shape, seed: u64, device: &Device) -> Resu
 impl MacFlow {
     pub fn new(spec: &EnvSpec, cfg: MacFlowConfig, device_kind: DeviceKind, seed: u64) -> Result<Self> {
         cfg.validate()?;
-        let discrete = spec.is_discrete();
-        if discrete && spec.agents.iter().any(|a| !a.action.is_discrete()) {
-            bail!("{}: mixed discrete and continuous agents are not supported", spec.id);
-        }
-        if !discrete
-            && spec.agents.iter().any(|a| !matches!(a.action, ActionSpace::Continuous { low, high, .. } if low == -1.0 && high == 1.0))
-        {
-            bail!(
-                "{}: MAC-Flow's continuous actions live in [-1, 1] (the flow and policies are clipped there); \
-                 this env's action bounds differ",
-                spec.id
-            );
-        }
+        let discrete = check_action_spaces(spec)?;
         if discrete && cfg.critic == CriticKind::Centralized {
             bail!("the centralized-critic ablation is implemented for continuous actions only");
         }
@@ -684,7 +672,7 @@ impl Algorithm for MacFlow {
     }
 
     fn act(&self, agent: usize, obs: &[f32], noise: &[f32], legal: Option<&[bool]>) -> Result<Action> {
-        let Shape { n, o, a, discrete } = self.shape;
+        let Shape { n, o, a, .. } = self.shape;
         ensure!(agent < n, "agent {agent} out of range ({n} agents)");
         ensure!(self.cfg.distill, "without distillation the joint flow acts (centralized): use act_all");
         let true_o = self.spec.agents[agent].obs_dim;
@@ -701,16 +689,7 @@ impl Algorithm for MacFlow {
             let x = Tensor::cat(vec![tensor2(padded, 1, o, d), tensor2(noise.to_vec(), 1, a, d)], 1);
             to_vec(nets.one_step_policy.forward_agent(agent, x))
         });
-        Ok(if discrete {
-            let best = (0..a)
-                .filter(|&k| legal.is_none_or(|m| m[k]))
-                .max_by(|&i, &j| out[i].total_cmp(&out[j]))
-                .context("no legal action")?;
-            Action::Discrete(best)
-        } else {
-            let dim = self.spec.agents[agent].action.width();
-            Action::Continuous(out[..dim].iter().map(|&x| x.clamp(-1.0, 1.0) as f64).collect())
-        })
+        output_to_action(&self.spec, agent, &out, legal)
     }
 
     fn act_all(

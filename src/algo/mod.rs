@@ -6,6 +6,8 @@
 //! observation, and saves and loads its weights as one safetensors checkpoint.
 pub mod bc;
 pub mod checkpoint;
+pub mod diffusion_bc;
+pub mod flow_bc;
 pub mod macflow;
 pub mod nets;
 
@@ -52,6 +54,8 @@ pub const ALGORITHMS: &[(&str, &str)] = &[
     ("macflow-central-critic", "ablation: a centralized critic Q(o, a) instead of IGM critics"),
     ("macflow-individual-flow", "ablation: per-agent flows instead of the joint flow"),
     ("bc", "behaviour cloning: unit-variance Gaussian (continuous) or categorical (discrete) per agent"),
+    ("flow-bc", "per-agent flow-matching BC policies acting by 10 Euler steps, no Q, no distillation"),
+    ("diffusion-bc", "per-agent DDPM BC policies (cosine schedule, 200 steps), ancestral sampling"),
 ];
 
 /// Builds algorithm `name` for `spec`. `overrides` (JSON object) replaces fields of the
@@ -64,12 +68,18 @@ pub fn make(
     overrides: Option<&serde_json::Value>,
 ) -> Result<Box<dyn Algorithm>> {
     use macflow::{CriticKind, FlowKind, MacFlow, MacFlowConfig};
-    if name == "bc" {
-        let cfg = match overrides {
-            Some(o) => merge_config(bc::BcConfig::default(), o)?,
-            None => bc::BcConfig::default(),
-        };
-        return Ok(Box::new(bc::Bc::new(spec, cfg, device, seed)?));
+    fn config<C: Default + serde::Serialize + serde::de::DeserializeOwned>(
+        overrides: Option<&serde_json::Value>,
+    ) -> Result<C> {
+        overrides.map_or_else(|| Ok(C::default()), |o| merge_config(C::default(), o))
+    }
+    match name {
+        "bc" => return Ok(Box::new(bc::Bc::new(spec, config(overrides)?, device, seed)?)),
+        "flow-bc" => return Ok(Box::new(flow_bc::FlowBc::new(spec, config(overrides)?, device, seed)?)),
+        "diffusion-bc" => {
+            return Ok(Box::new(diffusion_bc::DiffusionBc::new(spec, config(overrides)?, device, seed)?));
+        }
+        _ => {}
     }
     let mut cfg = MacFlowConfig::default();
     match name {

@@ -1,8 +1,10 @@
 //! Network wrappers and tensor plumbing shared by the algorithms: per-agent networks
 //! (one set of weights with a one-hot agent id, or one network per agent), twin critics,
-//! the Euler sampler of a flow (paper Algorithm 2), and conversions from batches.
+//! the Euler sampler of a flow (paper Algorithm 2), conversions from batches, and the
+//! action-space checks and output-to-action rule the per-agent generative policies share.
+use crate::env::{Action, ActionSpace, EnvSpec};
 use crate::nn::{Mlp, MlpConfig};
-use anyhow::Result;
+use anyhow::{Context, Result, bail};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
@@ -199,6 +201,55 @@ impl VelocityField for AgentMlp {
     fn velocity(&self, cond: Tensor<2>, x: Tensor<2>, t: Tensor<2>) -> Tensor<2> {
         self.forward(Tensor::cat(vec![cond, x, t], 1))
     }
+}
+
+/// One agent's rows of a per-agent network as a velocity field (deployment and sampling
+/// of a single agent's policy): every row is agent `.1`'s.
+pub struct OneAgent<'a>(pub &'a AgentMlp, pub usize);
+
+impl VelocityField for OneAgent<'_> {
+    fn velocity(&self, cond: Tensor<2>, x: Tensor<2>, t: Tensor<2>) -> Tensor<2> {
+        self.0.velocity_agent(self.1, cond, x, t)
+    }
+}
+
+/// Whether `spec`'s agents are discrete, after checking what the generative policies
+/// assume: all agents discrete or all continuous, and continuous boxes `[-1, 1]` (flows
+/// and denoised actions are clipped there).
+pub fn check_action_spaces(spec: &EnvSpec) -> Result<bool> {
+    let discrete = spec.is_discrete();
+    if discrete && spec.agents.iter().any(|a| !a.action.is_discrete()) {
+        bail!("{}: mixed discrete and continuous agents are not supported", spec.id);
+    }
+    if !discrete
+        && spec.agents.iter().any(
+            |a| !matches!(a.action, ActionSpace::Continuous { low, high, .. } if low == -1.0 && high == 1.0),
+        )
+    {
+        bail!(
+            "{}: continuous actions must live in [-1, 1] (the policies are clipped there); \
+             this env's action bounds differ",
+            spec.id
+        );
+    }
+    Ok(discrete)
+}
+
+/// Agent `agent`'s action from its policy's output row (padded width): the box action
+/// clipped to [-1, 1], or the argmax over the legal entries of a discrete row (logits or
+/// an integrated one-hot relaxation).
+pub fn output_to_action(spec: &EnvSpec, agent: usize, row: &[f32], legal: Option<&[bool]>) -> Result<Action> {
+    Ok(match spec.agents[agent].action {
+        ActionSpace::Discrete { n } => Action::Discrete(
+            (0..n)
+                .filter(|&k| legal.is_none_or(|m| m[k]))
+                .max_by(|&i, &j| row[i].total_cmp(&row[j]))
+                .context("no legal action")?,
+        ),
+        ActionSpace::Continuous { dim, .. } => {
+            Action::Continuous(row[..dim].iter().map(|&x| x.clamp(-1.0, 1.0) as f64).collect())
+        }
+    })
 }
 
 /// Euler integration of `field` from `x0` at t = 0 to t = 1 in `steps` steps
