@@ -140,7 +140,9 @@ enum EnvCommand {
 
 #[derive(Subcommand)]
 enum BenchCommand {
-    /// Per-agent action latency at batch 1: one-step policy (burn and lean path) vs a 10-step flow.
+    /// Per-agent action latency at batch 1: MAC-Flow's one-step policy vs Flow BC (10 Euler
+    /// steps) vs Diffusion BC (200 DDPM steps), p50 and p99, all on the lean path (and the
+    /// one-step and flow policies through burn too).
     Inference {
         #[arg(long, default_value = "halfcheetah-6x1")]
         env: String,

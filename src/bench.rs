@@ -3,9 +3,9 @@
 //! median of several rounds, plus their ratio.
 use crate::env::{Action, BehaviourPolicy, MultiAgentEnv, RandomPolicy, mamujoco::MaMuJoCo};
 use anyhow::Result;
-use burn::tensor::Tensor;
 use rand::SeedableRng;
 use serde::Serialize;
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 #[derive(Debug, Serialize)]
@@ -118,87 +118,136 @@ pub struct InferenceBench {
     pub hidden: Vec<usize>,
     /// MAC-Flow's one-step policy through burn (`Algorithm::act`).
     pub one_step_burn: Percentiles,
-    /// The same network on the lean batch-1 path (`DeployedPolicy`).
+    /// The same network on the lean batch-1 path (`DeployedPolicy`, `InferenceMlp`).
     pub one_step_lean: Percentiles,
-    /// A per-agent flow policy sampled with 10 Euler steps through burn (Flow-BC-style
-    /// deployment; the network of the `macflow-individual-flow` ablation).
+    /// Flow BC's policy, `flow_steps` Euler steps of its velocity network on the lean path
+    /// (`DeployedFlow`, `InferenceMlp`).
     pub flow10: Percentiles,
+    /// The same Flow BC policy through burn (`Algorithm::act`), for reference.
+    pub flow10_burn: Percentiles,
+    /// `one_step_lean` again, `calls` times back to back after the interleaved rounds:
+    /// with its weights (3.2 MB at 512x4, more than a core's L2) still cached. Interleaved,
+    /// each one-step call starts cold, while the multi-step policies reuse their weights
+    /// from the second network evaluation on, so the interleaved ratios understate the
+    /// step counts; this figure shows by how much.
+    pub one_step_lean_back_to_back: Percentiles,
+    /// Diffusion BC's policy, `diffusion_steps` DDPM reverse steps on the lean path
+    /// (`DeployedDiffusion`, `InferenceMlp`). Not measured through burn: that would be
+    /// about `diffusion_steps` times `one_step_burn` and would dominate the run.
+    pub ddpm200: Percentiles,
+    /// The headline figures, every one on the lean path so that they differ only by the
+    /// number of network evaluations (1, `flow_steps`, `diffusion_steps`) and the
+    /// arithmetic between them.
     pub one_step_us_p50: f64,
     pub one_step_us_p99: f64,
     pub flow10_us_p50: f64,
+    pub flow10_us_p99: f64,
+    pub ddpm200_us_p50: f64,
+    pub ddpm200_us_p99: f64,
+    /// p50 ratios.
     pub flow10_over_one_step: f64,
+    pub ddpm200_over_one_step: f64,
+    /// Which code path each figure used.
+    pub paths: BTreeMap<&'static str, &'static str>,
+    pub flow_steps: usize,
+    pub diffusion_steps: usize,
     pub calls: usize,
     pub machine: String,
 }
 
-/// Per-agent action latency for one observation (batch 1), interleaving the variants.
+/// Per-agent action latency for one observation (batch 1), agent 0 of `env_id`, the
+/// three policies at their default configs with hidden sizes `hidden`, interleaved call
+/// by call so that machine noise hits them alike. Weights are the (untrained) initial
+/// ones: latency does not depend on their values.
 pub fn bench_inference(env_id: &str, hidden: &[usize], calls: usize) -> Result<InferenceBench> {
     use crate::algo::Algorithm;
-    use crate::algo::macflow::{FlowKind, MacFlow, MacFlowConfig};
-    use crate::algo::nets::{tensor2, to_vec};
+    use crate::algo::diffusion_bc::{DiffusionBc, DiffusionBcConfig};
+    use crate::algo::flow_bc::{FlowBc, FlowBcConfig};
+    use crate::algo::macflow::{MacFlow, MacFlowConfig};
     use crate::nn::DeviceKind;
+    anyhow::ensure!(calls > 0, "bench inference needs at least one call");
     let env = crate::env::make_env(env_id, &crate::env::EnvOptions::default())?;
     let spec = env.spec().clone();
-    let cfg = MacFlowConfig { hidden: hidden.to_vec(), ..MacFlowConfig::default() };
-    let algo = MacFlow::new(&spec, cfg.clone(), DeviceKind::Flex, 0)?;
-    let flow_algo = MacFlow::new(
+    let hidden = hidden.to_vec();
+    let macflow = MacFlow::new(
         &spec,
-        MacFlowConfig { flow: FlowKind::Individual, distill: false, ..cfg },
+        MacFlowConfig { hidden: hidden.clone(), ..Default::default() },
         DeviceKind::Flex,
         0,
     )?;
-    let mut lean = algo.deployed_policy(0)?;
+    let flow_cfg = FlowBcConfig { hidden: hidden.clone(), ..Default::default() };
+    let ddpm_cfg = DiffusionBcConfig { hidden: hidden.clone(), ..Default::default() };
+    let (flow_steps, diffusion_steps) = (flow_cfg.flow_steps, ddpm_cfg.diffusion_steps);
+    let flow = FlowBc::new(&spec, flow_cfg, DeviceKind::Flex, 0)?;
+    let ddpm = DiffusionBc::new(&spec, ddpm_cfg, DeviceKind::Flex, 0)?;
+    let (mut one_step_lean, mut flow_lean, mut ddpm_lean) =
+        (macflow.deployed_policy(0)?, flow.deployed_policy(0)?, ddpm.deployed_policy(0)?);
     let o = spec.agents[0].obs_dim;
-    let a = algo.noise_dim(0);
     let obs: Vec<f32> = (0..o).map(|i| (i as f32 * 0.3).sin()).collect();
-    let noise = vec![0.25f32; a];
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let (mut t_burn, mut t_lean, mut t_flow) = (Vec::new(), Vec::new(), Vec::new());
-    let mut sink = 0.0f64;
-    // Warm-up builds the inference copies and touches the weights once.
-    algo.act(0, &obs, &noise, None)?;
-    let flow_obs: Vec<Vec<f64>> = spec.agents.iter().map(|s| vec![0.1; s.obs_dim]).collect();
-    flow_algo.act_all(&flow_obs, &vec![None; spec.n_agents()], &mut rng)?;
-    let flow_net = flow_algo.individual_flow_inference();
-    let device = DeviceKind::Flex.device();
-    let o_pad = spec.max_obs_dim();
+    let noise = |len: usize| -> Vec<f32> { (0..len).map(|j| (j as f32 * 0.7).sin()).collect() };
+    let (z_one, z_flow, z_ddpm) =
+        (noise(macflow.noise_dim(0)), noise(flow.noise_dim(0)), noise(ddpm.noise_dim(0)));
+    // Every output feeds a sum checked at the end, so no call can be optimized away.
+    let first = |a: Action| match a {
+        Action::Continuous(v) => v[0],
+        Action::Discrete(k) => k as f64,
+    };
+    // Warm-up builds the burn inference copies and touches every weight once.
+    let mut sink = first(macflow.act(0, &obs, &z_one, None)?)
+        + first(flow.act(0, &obs, &z_flow, None)?)
+        + ddpm_lean.sample(&obs, &z_ddpm)[0] as f64;
+    let mut times: [Vec<f64>; 5] = Default::default();
+    let mut time = |slot: usize, f: &mut dyn FnMut() -> Result<f64>| -> Result<()> {
+        let t = Instant::now();
+        sink += f()?;
+        times[slot].push(t.elapsed().as_secs_f64() * 1e6);
+        Ok(())
+    };
+    for _ in 0..calls {
+        time(0, &mut || Ok(first(macflow.act(0, &obs, &z_one, None)?)))?;
+        time(1, &mut || Ok(one_step_lean.forward(&obs, &z_one)[0] as f64))?;
+        time(2, &mut || Ok(flow_lean.sample(&obs, &z_flow)[0] as f64))?;
+        time(3, &mut || Ok(first(flow.act(0, &obs, &z_flow, None)?)))?;
+        time(4, &mut || Ok(ddpm_lean.sample(&obs, &z_ddpm)[0] as f64))?;
+    }
+    let mut back_to_back = Vec::with_capacity(calls);
     for _ in 0..calls {
         let t = Instant::now();
-        if let Action::Continuous(v) = algo.act(0, &obs, &noise, None)? {
-            sink += v[0];
-        }
-        t_burn.push(t.elapsed().as_secs_f64() * 1e6);
-
-        let t = Instant::now();
-        sink += lean.forward(&obs, &noise)[0] as f64;
-        t_lean.push(t.elapsed().as_secs_f64() * 1e6);
-
-        let t = Instant::now();
-        let mut padded = obs.clone();
-        padded.resize(o_pad, 0.0);
-        let cond = tensor2(padded, 1, o_pad, &device);
-        let mut x = tensor2(noise.clone(), 1, a, &device);
-        for k in 0..10 {
-            let tt = Tensor::<2>::full([1, 1], k as f32 / 10.0, &device);
-            x = x.clone() + flow_net.velocity_agent(0, cond.clone(), x, tt) * 0.1;
-        }
-        sink += to_vec(x)[0] as f64;
-        t_flow.push(t.elapsed().as_secs_f64() * 1e6);
+        sink += one_step_lean.forward(&obs, &z_one)[0] as f64;
+        back_to_back.push(t.elapsed().as_secs_f64() * 1e6);
     }
     assert!(sink.is_finite());
-    let (one_step_burn, one_step_lean, flow10) =
-        (percentiles(t_burn), percentiles(t_lean), percentiles(t_flow));
-    let best = if one_step_lean.p50_us < one_step_burn.p50_us { one_step_lean } else { one_step_burn };
+    let [one_step_burn, one_step, flow10, flow10_burn, ddpm200] = times.map(percentiles);
     Ok(InferenceBench {
         env: env_id.into(),
-        hidden: hidden.to_vec(),
+        hidden,
         one_step_burn,
-        one_step_lean,
+        one_step_lean: one_step,
+        one_step_lean_back_to_back: percentiles(back_to_back),
         flow10,
-        one_step_us_p50: best.p50_us,
-        one_step_us_p99: best.p99_us,
+        flow10_burn,
+        ddpm200,
+        one_step_us_p50: one_step.p50_us,
+        one_step_us_p99: one_step.p99_us,
         flow10_us_p50: flow10.p50_us,
-        flow10_over_one_step: flow10.p50_us / best.p50_us,
+        flow10_us_p99: flow10.p99_us,
+        ddpm200_us_p50: ddpm200.p50_us,
+        ddpm200_us_p99: ddpm200.p99_us,
+        flow10_over_one_step: flow10.p50_us / one_step.p50_us,
+        ddpm200_over_one_step: ddpm200.p50_us / one_step.p50_us,
+        paths: BTreeMap::from([
+            ("one_step_burn", "MacFlow::act (burn-flex)"),
+            ("one_step_lean / one_step_us_*", "MacFlow::deployed_policy -> DeployedPolicy (InferenceMlp)"),
+            ("one_step_lean_back_to_back", "DeployedPolicy (InferenceMlp), weights cached"),
+            ("flow10 / flow10_us_*", "FlowBc::deployed_policy -> DeployedFlow (InferenceMlp, Euler)"),
+            ("flow10_burn", "FlowBc::act (burn-flex, Euler)"),
+            (
+                "ddpm200 / ddpm200_us_*",
+                "DiffusionBc::deployed_policy -> DeployedDiffusion (InferenceMlp, DDPM)",
+            ),
+        ]),
+        flow_steps,
+        diffusion_steps,
         calls,
         machine: machine(),
     })
