@@ -96,6 +96,23 @@ fn bench_env_writes_its_report() {
 }
 
 #[test]
+fn bench_inference_reports_one_step_flow_bc_and_diffusion_bc() {
+    let dir = tempfile::tempdir().unwrap();
+    let args =
+        ["bench", "inference", "--env", "hopper-3x1", "--hidden", "16", "--calls", "3", "--report", "i.json"];
+    let (ok, _, err) = macflow(&args, dir.path());
+    assert!(ok, "{err}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("i.json")).unwrap()).unwrap();
+    for key in
+        ["one_step_us_p50", "one_step_us_p99", "flow10_us_p50", "ddpm200_us_p50", "ddpm200_over_one_step"]
+    {
+        assert!(r[key].as_f64().is_some_and(|x| x > 0.0), "{key}: {}", r[key]);
+    }
+    assert_eq!((r["flow_steps"].as_u64(), r["diffusion_steps"].as_u64()), (Some(10), Some(200)));
+}
+
+#[test]
 fn replay_mpe_spread_from_a_world_state() {
     let dir = tempfile::tempdir().unwrap();
     let fixture: serde_json::Value = serde_json::from_str(

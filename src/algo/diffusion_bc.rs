@@ -5,22 +5,23 @@
 //!
 //! * **Schedule**: cosine (Nichol & Dhariwal, 2021), `ᾱ(k) = f(k) / f(0)`,
 //!   `f(k) = cos²((k/K + s) / (1 + s) · π/2)`, `s = 0.008`, `β_k = min(1 − ᾱ(k+1)/ᾱ(k), 0.999)`,
-//!   as the diffusion baselines the paper compares with (MADiff, DoF, via Diffuser) use.
+//!   as MADiff (a baseline of the paper) configures diffusers' DDPM scheduler
+//!   (`squaredcos_cap_v2`, `clip_sample`, the default posterior variance).
 //!   A linear schedule at K = 200 (β from 1e-4 to 0.02, Ho et al.'s values for K = 1000)
 //!   would end at `ᾱ_K ≈ e^{-2} ≈ 0.14`, far from pure noise; the cosine one ends at
 //!   `ᾱ_{K−1} ≈ 6e-8`.
 //! * **Step embedding**: the step index k (0-based: k = 0 is the least noisy) enters the
 //!   MLP as a 16-dimensional sinusoidal embedding `[sin(k ω_j), cos(k ω_j)]`,
-//!   `ω_j = 10000^{−j/(8−1)}`, j = 0..8, concatenated to `[o_i, x_k]`: the `t_dim = 16`
+//!   `ω_j = 10000^{−j/(8−1)}`, j = 0, …, 7, concatenated to `[o_i, x_k]`: the `t_dim = 16`
 //!   embedding of Diffusion-QL's MLP denoiser, without its extra time MLP (the 512x4 MLP
 //!   takes the features directly).
 //! * **Loss**: ε-prediction, `‖ε_φ(o_i, √ᾱ_k a_i + √(1−ᾱ_k) ε, emb(k)) − ε‖²` averaged
 //!   over rows and dimensions, k uniform on {0, …, K−1} per row.
 //! * **Sampling**: ancestral, through the posterior `q(x_{k−1} | x_k, x̂_0)` with the
 //!   predicted `x̂_0 = (x_k − √(1−ᾱ_k) ε̂) / √ᾱ_k` clipped to the action box [-1, 1]
-//!   (Diffuser's and Diffusion-QL's `clip_denoised`; without it the first steps, where
-//!   `1/√α_k` reaches 31, blow up) and the posterior variance `β̃_k`. `β̃_0 = 0`, so the last
-//!   step returns the clipped `x̂_0` itself.
+//!   (`clip_sample` / `clip_denoised` of MADiff, Diffuser, Diffusion-QL; without it the
+//!   first steps, where `1/√α_k` reaches 31, blow up) and the posterior variance `β̃_k`.
+//!   `β̃_0 = 0`, so the last step returns the clipped `x̂_0` itself.
 //!
 //! **Noise**: [`Algorithm::act`] is a deterministic function of its inputs: agent i's noise
 //! (`noise_dim` = K·A values) is `x_K` followed by the fresh noise of steps K−1, …, 1

@@ -1,11 +1,15 @@
 //! Flow BC (appendix F, "Flow BC"): per-agent flow-matching policies `v_φ(t, o_i, x)`
-//! trained by the flow-BC loss of eq. (4) (the individual form of eq. 8,
-//! `‖v(t, o_i, x_t) − (a_i − x_0)‖²` with `x_t = (1 − t) x_0 + t a_i`) on the dataset's
+//! trained by the single-policy flow-BC loss of Section 2 (`\label{flowBC}`, eq. 5 in the
+//! LaTeX source; MAC-Flow's Stage I is its joint form) on each agent's own observation,
+//! `‖v(t, o_i, x_t) − (a_i − x_0)‖²` with `x_t = (1 − t) x_0 + t a_i`, on the dataset's
 //! actions, with neither Q maximization nor distillation: the trained flow itself acts,
 //! by `flow_steps` Euler steps (Algorithm 2) from the agent's own noise `z_i ~ N(0, I)`.
 //! The flows are individual (one per agent, or one shared with a one-hot agent id) so
 //! that execution is decentralized, which also means the policy is a product of
 //! marginals: it cannot express a coupling between agents' actions (see the XOR test).
+//! The loss and sampler are MAC-Flow's own ([`flow_matching_loss`], [`euler`]): the
+//! appendix builds Flow BC "on top of the same codebase ... sharing the same
+//! flow-matching implementation".
 //!
 //! Discrete actions are handled as MAC-Flow does (appendix E): the flow runs from noise
 //! to the one-hot action, and the agent takes the argmax of the integrated flow over its
