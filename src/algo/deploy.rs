@@ -3,8 +3,8 @@
 //! forward pass over those weights, read where they lie (a shared-memory sample).
 //!
 //! The policy of agent i is an MLP on `obs_i (padded) | noise z_i | one-hot id` (the id
-//! only with shared weights). Continuous outputs are clipped to [-1, 1] after optional
-//! additive Gaussian exploration noise (MATD3); discrete outputs are logits, masked by
+//! only with shared weights). Continuous outputs (optionally tanh-squashed) are clipped to
+//! [-1, 1] after optional additive Gaussian exploration noise (MATD3); discrete outputs are logits, masked by
 //! the legal actions and taken by argmax or sampled at a temperature.
 use crate::env::{Action, EnvSpec};
 use crate::nn::{GeluKind, InferenceMlp, Mlp, MlpLayout};
@@ -28,6 +28,8 @@ pub struct DeploySpec {
     pub id_width: usize,
     pub output_width: usize,
     pub discrete: bool,
+    /// Squash continuous outputs with tanh before noise and clipping (MATD3's actors).
+    pub output_tanh: bool,
     pub additive_noise_std: f32,
     pub temperature: f32,
 }
@@ -38,6 +40,26 @@ pub struct DeploySpec {
 pub struct DeployedWeights {
     pub spec: DeploySpec,
     pub flat: Vec<f32>,
+}
+
+impl DeploySpec {
+    /// A spec whose layout [`DeployedWeights::from_mlps`] fills in from the networks.
+    pub fn for_inputs(obs_width: usize, noise_width: usize, id_width: usize, output_width: usize) -> Self {
+        DeploySpec {
+            layout: MlpLayout { layers: vec![] },
+            gelu: GeluKind::default(),
+            layer_norm_eps: 0.0,
+            n_nets: 0,
+            obs_width,
+            noise_width,
+            id_width,
+            output_width,
+            discrete: false,
+            output_tanh: false,
+            additive_noise_std: 0.0,
+            temperature: 0.0,
+        }
+    }
 }
 
 impl DeployedWeights {
@@ -165,6 +187,7 @@ impl AgentPolicy {
             let act = out[..self.action_dim]
                 .iter()
                 .map(|&x| {
+                    let x = if s.output_tanh { x.tanh() } else { x };
                     let e = if std > 0.0 { std * rng.sample::<f32, _>(StandardNormal) } else { 0.0 };
                     (x + e).clamp(-1.0, 1.0) as f64
                 })

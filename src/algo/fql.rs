@@ -21,7 +21,7 @@
 //!   (FQL takes one joint step at the old parameters).
 //! * Continuous actions only.
 use super::nets::{
-    AgentField, AgentMlp, Sharing, TwinCritic, check_continuous_batch, euler, flow_matching_loss, normal,
+    OneAgent, AgentMlp, Sharing, TwinCritic, check_continuous_batch, euler, flow_matching_loss, normal,
     pad_observations, require_unit_box, tensor2, to_vec, uniform,
 };
 use super::{Algorithm, Metrics, checkpoint};
@@ -240,7 +240,7 @@ impl MaFql {
         let (x, zt) = (tensor2(x, rows, o, d), tensor2(z.to_vec(), rows, a, d));
         Ok(self.with_deploy(|nets| {
             let out = if flow {
-                euler(&AgentField(&nets.flow, agent), x, zt, self.cfg.flow_steps)
+                euler(&OneAgent(&nets.flow, agent), x, zt, self.cfg.flow_steps)
             } else {
                 nets.one_step_policy.forward_agent(agent, Tensor::cat(vec![x, zt], 1))
             };
@@ -372,6 +372,14 @@ impl Algorithm for MaFql {
     /// The one-step policy's noise z_i: the action width.
     fn noise_dim(&self, _agent: usize) -> usize {
         self.a
+    }
+
+    /// The one-step policies μ_i(o_i, z_i).
+    fn deployed_weights(&self) -> Result<super::deploy::DeployedWeights> {
+        let policy = &self.nets().one_step_policy;
+        let spec =
+            super::deploy::DeploySpec::for_inputs(self.o, self.a, if policy.shared() { self.n } else { 0 }, self.a);
+        super::deploy::DeployedWeights::from_mlps(&policy.nets, spec)
     }
 
     fn save(&self, path: &Path) -> Result<()> {

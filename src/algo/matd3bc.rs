@@ -359,6 +359,16 @@ impl Algorithm for Matd3Bc {
         self.a
     }
 
+    /// Deterministic actors `tanh(f_i(o_i))`; the actor process adds the exploration noise.
+    fn deployed_weights(&self) -> Result<super::deploy::DeployedWeights> {
+        let actor = &self.nets().actor;
+        let mut spec =
+            super::deploy::DeploySpec::for_inputs(self.o, 0, if actor.shared() { self.n } else { 0 }, self.a);
+        spec.output_tanh = true;
+        spec.additive_noise_std = self.cfg.exploration_noise as f32;
+        super::deploy::DeployedWeights::from_mlps(&actor.nets, spec)
+    }
+
     fn save(&self, path: &Path) -> Result<()> {
         checkpoint::save(self.nets(), "matd3bc", &self.spec, &self.cfg, self.device_kind, path)
     }

@@ -7,6 +7,8 @@
 pub mod bc;
 pub mod checkpoint;
 pub mod deploy;
+pub mod diffusion_bc;
+pub mod flow_bc;
 pub mod fql;
 pub mod macflow;
 pub mod matd3bc;
@@ -61,6 +63,8 @@ pub const ALGORITHMS: &[(&str, &str)] = &[
     ("macflow-central-critic", "ablation: a centralized critic Q(o, a) instead of IGM critics"),
     ("macflow-individual-flow", "ablation: per-agent flows instead of the joint flow"),
     ("bc", "behaviour cloning: unit-variance Gaussian (continuous) or categorical (discrete) per agent"),
+    ("flow-bc", "per-agent flow-matching BC policies acting by 10 Euler steps, no Q, no distillation"),
+    ("diffusion-bc", "per-agent DDPM BC policies (cosine schedule, 200 steps), ancestral sampling"),
     (
         "matd3bc",
         "MATD3+BC: deterministic per-agent actors, twin IGM critics (mean mixer), BC term (continuous)",
@@ -82,12 +86,18 @@ pub fn make(
     overrides: Option<&serde_json::Value>,
 ) -> Result<Box<dyn Algorithm>> {
     use macflow::{CriticKind, FlowKind, MacFlow, MacFlowConfig};
-    if name == "bc" {
-        let cfg = match overrides {
-            Some(o) => merge_config(bc::BcConfig::default(), o)?,
-            None => bc::BcConfig::default(),
-        };
-        return Ok(Box::new(bc::Bc::new(spec, cfg, device, seed)?));
+    fn config<C: Default + serde::Serialize + serde::de::DeserializeOwned>(
+        overrides: Option<&serde_json::Value>,
+    ) -> Result<C> {
+        overrides.map_or_else(|| Ok(C::default()), |o| merge_config(C::default(), o))
+    }
+    match name {
+        "bc" => return Ok(Box::new(bc::Bc::new(spec, config(overrides)?, device, seed)?)),
+        "flow-bc" => return Ok(Box::new(flow_bc::FlowBc::new(spec, config(overrides)?, device, seed)?)),
+        "diffusion-bc" => {
+            return Ok(Box::new(diffusion_bc::DiffusionBc::new(spec, config(overrides)?, device, seed)?));
+        }
+        _ => {}
     }
     if name == "matd3bc" || name == "matd3" {
         let base =

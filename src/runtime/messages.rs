@@ -216,6 +216,8 @@ pub struct WeightsHeader {
     /// Output width (action dims, or discrete logits).
     pub output_width: u32,
     pub discrete: u32,
+    /// 1: continuous outputs are tanh-squashed.
+    pub output_tanh: u32,
     /// 0: tanh-approximate GELU, 1: erf GELU.
     pub gelu: u32,
     pub layer_norm_eps: f32,

@@ -66,6 +66,7 @@ fn header(spec: &DeploySpec, run_id: u64, version: u64, updates: u64) -> Result<
         id_width: spec.id_width as u32,
         output_width: spec.output_width as u32,
         discrete: spec.discrete as u32,
+        output_tanh: spec.output_tanh as u32,
         gelu: matches!(spec.gelu, GeluKind::Erf) as u32,
         layer_norm_eps: spec.layer_norm_eps,
         additive_noise_std: spec.additive_noise_std,
@@ -96,6 +97,7 @@ pub fn spec_of(h: &WeightsHeader) -> DeploySpec {
         id_width: h.id_width as usize,
         output_width: h.output_width as usize,
         discrete: h.discrete != 0,
+        output_tanh: h.output_tanh != 0,
         additive_noise_std: h.additive_noise_std,
         temperature: h.temperature,
     }
