@@ -21,7 +21,7 @@
 //!   (FQL takes one joint step at the old parameters).
 //! * Continuous actions only.
 use super::nets::{
-    OneAgent, AgentMlp, Sharing, TwinCritic, check_continuous_batch, euler, flow_matching_loss, normal,
+    AgentMlp, OneAgent, Sharing, TwinCritic, check_continuous_batch, euler, flow_matching_loss, normal,
     pad_observations, require_unit_box, tensor2, to_vec, uniform,
 };
 use super::{Algorithm, Metrics, checkpoint};
@@ -377,8 +377,12 @@ impl Algorithm for MaFql {
     /// The one-step policies μ_i(o_i, z_i).
     fn deployed_weights(&self) -> Result<super::deploy::DeployedWeights> {
         let policy = &self.nets().one_step_policy;
-        let spec =
-            super::deploy::DeploySpec::for_inputs(self.o, self.a, if policy.shared() { self.n } else { 0 }, self.a);
+        let spec = super::deploy::DeploySpec::for_inputs(
+            self.o,
+            self.a,
+            if policy.shared() { self.n } else { 0 },
+            self.a,
+        );
         super::deploy::DeployedWeights::from_mlps(&policy.nets, spec)
     }
 

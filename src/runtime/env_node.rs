@@ -8,6 +8,7 @@
 //! update-to-data ratio is the configured one whatever the machine's speed.
 use super::graph::{Fallback, RunInfo};
 use super::latency::Recorder as Latency;
+use super::learner_node::CONNECT_EVERY;
 use super::messages::{
     ActionMsg, EnvStatus, MAX_ACTION, Observation, Stamp, Topics, TransitionHeader, TransitionLayout, now_ns,
     phase,
@@ -17,6 +18,7 @@ use super::wait::{Waiter, Waker};
 use crate::data::collect::Recorder;
 use crate::env::{Action, ActionSpace, EnvOptions, make_env};
 use anyhow::{Context, Result, bail};
+use iceoryx2::port::update_connections::UpdateConnections;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -118,6 +120,9 @@ pub fn run(run_dir: &Path) -> Result<EnvReport> {
             if l.updates as f64 >= owed || l.phase == phase::DONE {
                 break;
             }
+            // A restarted learner's subscriber is connected (and handed the history of
+            // transitions) only by a send or an explicit update.
+            ix(trans_pub.update_connections(), "update transition connections")?;
             if node.wait(Duration::from_micros(200)).is_err() {
                 interrupted = true;
                 break;
@@ -144,7 +149,16 @@ pub fn run(run_dir: &Path) -> Result<EnvReport> {
         let mut joint: Vec<Option<Action>> = vec![None; n];
         let mut missing = n;
         let until = Instant::now() + deadline;
+        let mut last_connect = Instant::now();
         action_waiter.wait_until(until, || {
+            // A restarted actor is connected, and handed this round's observation from
+            // the history, only by a send or an explicit update.
+            if last_connect.elapsed() >= CONNECT_EVERY {
+                for p in &obs_pub {
+                    ix(p.update_connections(), "update observation connections")?;
+                }
+                last_connect = Instant::now();
+            }
             for (i, sub) in act_sub.iter().enumerate() {
                 while let Some(s) = ix(sub.receive(), "receive action")? {
                     let m: &ActionMsg = &s;

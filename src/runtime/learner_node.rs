@@ -151,6 +151,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
     let mut env_finished = false;
     let online_start = Instant::now();
     let updates_at_start = state.online_updates;
+    let mut last_connect = Instant::now();
     if !interrupted {
         state.weights_version = publish(&mut weights, algo.as_ref(), state.online_updates as u64, &mut lat)?;
         status.phase = phase::ONLINE;
@@ -205,6 +206,10 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
             } else if env_finished && received as usize >= p.online_steps {
                 break;
             }
+            if last_connect.elapsed() >= CONNECT_EVERY {
+                weights.connect_new_subscribers()?;
+                last_connect = Instant::now();
+            }
             status.updates = state.online_updates as u64;
             status.weights_version = state.weights_version;
             status.transitions_received = received;
@@ -243,6 +248,10 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
 }
 
 type Transition = (TransitionHeader, Vec<f32>);
+
+/// How often a waiting publisher connects new subscribers (restarted processes), which
+/// then receive the service's history.
+pub const CONNECT_EVERY: Duration = Duration::from_millis(10);
 
 /// The receiver thread: its own node and subscriber (iceoryx2 ports stay on the thread
 /// that made them), forwarding each transition's header and a copy of its payload.

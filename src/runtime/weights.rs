@@ -8,6 +8,7 @@ use crate::nn::{GeluKind, LayerShape, MlpLayout};
 use anyhow::{Result, ensure};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
@@ -35,6 +36,12 @@ impl WeightsPublisher {
     /// Continues numbering after `version` (a restarted learner).
     pub fn resume_from(&mut self, version: u64) {
         self.version = version;
+    }
+
+    /// Connects subscribers that appeared since the last send (a restarted actor) and
+    /// hands them the latest sample from the history; sends do this implicitly.
+    pub fn connect_new_subscribers(&self) -> Result<()> {
+        ix(self.publisher.update_connections(), "update weights connections")
     }
 
     /// Publishes `w` as the next version; returns it.
@@ -117,8 +124,8 @@ impl WeightsSubscriber {
         Ok(WeightsSubscriber { subscriber, current: None, run_id })
     }
 
-    /// Switches to the newest published version, if there is one newer than the current;
-    /// returns whether it switched. Call between steps only.
+    /// Switches to the newest published sample, if one arrived; returns whether it
+    /// switched. Call between steps only.
     pub fn refresh(&mut self) -> Result<bool> {
         let mut switched = false;
         while let Some(s) = ix(self.subscriber.receive(), "receive weights")? {
@@ -129,11 +136,12 @@ impl WeightsSubscriber {
                 h.protocol
             );
             ensure!(h.run_id == self.run_id, "weights of another run");
-            if self.version() < h.version {
-                // Dropping the previous sample hands it back to the learner's pool.
-                self.current = Some(s);
-                switched = true;
-            }
+            // Samples arrive in publish order, and a restarted learner's are newer than
+            // its predecessor's even where its numbering (resumed from its checkpoint)
+            // repeats: the newest received wins. Dropping the previous sample hands it
+            // back to the learner's pool.
+            self.current = Some(s);
+            switched = true;
         }
         Ok(switched)
     }

@@ -1,0 +1,344 @@
+//! The runtime through real processes and real shared memory, at small size: a full
+//! offline-to-online run, kill -9 of an actor and of the learner (counting transitions
+//! end to end), Ctrl-C, two concurrent graphs, stale resources of a crashed run, config
+//! errors; and the actor's in-place policy equal to the algorithm's own `act`.
+use macflow::algo::{self, deploy::AgentPolicy};
+use macflow::data::Dataset;
+use macflow::env::{Action, EnvOptions, RandomPolicy, make_env};
+use macflow::nn::DeviceKind;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+/// The multi-process tests run one at a time: each launches eight processes on a
+/// 2-core machine.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn dataset(dir: &Path) -> PathBuf {
+    let path = dir.join("hc.safetensors");
+    let mut env = make_env("halfcheetah-6x1", &EnvOptions::default()).unwrap();
+    let ds = macflow::data::collect::collect(env.as_mut(), &mut RandomPolicy, 2, 0, 1, |_, _| {}).unwrap();
+    ds.save(&path).unwrap();
+    path
+}
+
+/// A tiny graph in `dir`, writing runs under `dir/runs`.
+fn graph(dir: &Path, name: &str, online_steps: usize, extra: &str) -> PathBuf {
+    let ds = dataset(dir);
+    let text = format!(
+        r#"name = "{name}"
+env = "halfcheetah-6x1"
+algo = "macflow"
+seed = 3
+out = "{out}"
+[algo_config]
+hidden = [32, 32]
+flow_steps = 2
+[dataset]
+path = "{ds}"
+[phases]
+offline_steps = 20
+online_steps = {online_steps}
+batch_size = 16
+publish_every = 25
+eval_episodes = 1
+checkpoint_every = 50
+{extra}
+"#,
+        out = dir.join("runs").display(),
+        ds = ds.display()
+    );
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn launch(graph: &Path) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_macflow"))
+        .args(["run", "--quiet"])
+        .arg(graph)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn finish(child: Child) -> String {
+    let out = child.wait_with_output().unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "macflow run failed:\n{text}");
+    text
+}
+
+fn run_dir(dir: &Path) -> PathBuf {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        if let Ok(mut e) = std::fs::read_dir(dir.join("runs"))
+            && let Some(Ok(d)) = e.next()
+        {
+            return d.path();
+        }
+        assert!(Instant::now() < deadline, "no run directory appeared");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// Waits (generously: this is not a timing assertion) until the learner is online.
+fn wait_online(run: &Path) {
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !std::fs::read_to_string(run.join("learner_state.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+        .is_some_and(|v| !v["eval_before"].is_null())
+    {
+        assert!(Instant::now() < deadline, "the learner never went online");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+}
+
+/// Pids of live processes whose command line holds every one of `needles`.
+fn pids(needles: &[&str]) -> Vec<i32> {
+    let mut out = vec![];
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
+        let zombie = stat.rsplit(')').next().is_some_and(|s| s.trim_start().starts_with('Z'));
+        if !zombie && needles.iter().all(|n| cmd.contains(n)) {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+fn kill9(pid: i32) {
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+}
+
+/// Transitions counted end to end: the env published exactly `online_steps`, the learner
+/// received each once, the rollouts file holds them all.
+fn assert_transitions(run: &Path, online_steps: u64) -> (Value, Value) {
+    let env = json(&run.join("env_report.json"));
+    let learner = json(&run.join("learner_report.json"));
+    assert_eq!(env["transitions_published"], online_steps, "{env}");
+    assert_eq!(learner["transitions_received"], online_steps, "{learner}");
+    assert_eq!(learner["duplicate_transitions"], 0, "{learner}");
+    let rollouts = Dataset::load(&run.join("rollouts.safetensors")).unwrap();
+    assert_eq!(rollouts.meta.transitions as u64, online_steps);
+    (env, learner)
+}
+
+#[test]
+fn offline_then_online_through_real_processes() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let g = graph(dir.path(), "full", 150, "");
+    let text = finish(launch(&g));
+    let run = run_dir(dir.path());
+    let report = json(&run.join("report.json"));
+    let (env, learner) = assert_transitions(&run, 150);
+    assert_eq!(learner["offline_updates"], 20);
+    assert_eq!(learner["online_updates"], 150, "one update per env step");
+    assert!(learner["weights_version"].as_u64().unwrap() >= 150 / 25);
+    assert_eq!(env["fallback_actions"], serde_json::json!([0, 0, 0, 0, 0, 0]), "every actor answered");
+    for i in 0..6 {
+        let a = &report["latency"][format!("agent_{i}")];
+        assert_eq!(a["decisions"], 150, "{a}");
+        assert!(
+            a["p50_us"].as_f64().unwrap() > 0.0
+                && a["p99_us"].as_f64().unwrap() >= a["p50_us"].as_f64().unwrap()
+        );
+        assert!(a["parts"]["inference"]["count"].as_u64().unwrap() >= 150);
+        let actor = json(&run.join(format!("actor_{i}_report.json")));
+        assert_eq!(actor["decisions"], 150);
+        assert!(actor["last_weights_version"].as_u64().unwrap() >= 2, "actors took newer weights");
+    }
+    assert!(report["eval_return_before"].is_f64() && report["eval_return_after"].is_f64());
+    assert!(run.join("profile.json").exists() && run.join("latency.png").exists());
+    assert!(text.contains("agent_5") && text.contains("eval return before fine-tuning"));
+    // `macflow profile` rebuilds the same table from the histograms.
+    let out = Command::new(env!("CARGO_BIN_EXE_macflow")).arg("profile").arg(&run).output().unwrap();
+    assert!(out.status.success() && String::from_utf8_lossy(&out.stdout).contains("agent_0"));
+    assert!(pids(&[&run.display().to_string()]).is_empty(), "no process outlives the run");
+}
+
+#[test]
+fn a_killed_actor_is_restarted_and_no_transition_is_lost_or_duplicated() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let g = graph(dir.path(), "kill-actor", 600, "");
+    let child = launch(&g);
+    let run = run_dir(dir.path());
+    wait_online(&run);
+    let victims = pids(&["macflow-actor", &run.display().to_string(), "--agent 2"]);
+    assert_eq!(victims.len(), 1);
+    kill9(victims[0]);
+    finish(child);
+    let report = json(&run.join("report.json"));
+    let restarts = report["restarts"].as_array().unwrap();
+    assert_eq!(restarts.len(), 1, "{report}");
+    assert_eq!(restarts[0]["process"], "actor_2");
+    let (env, _) = assert_transitions(&run, 600);
+    // The restarted actor answers the round in flight from the observation topic's
+    // history; at most that one round can have fallen back.
+    let fallbacks: u64 =
+        env["fallback_actions"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).sum();
+    assert!(fallbacks <= 1, "{env}");
+    assert!(pids(&[&run.display().to_string()]).is_empty());
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let g = graph(dir.path(), "kill-learner", 600, "");
+    let child = launch(&g);
+    let run = run_dir(dir.path());
+    wait_online(&run);
+    let victims = pids(&["macflow-learner", &run.display().to_string()]);
+    assert_eq!(victims.len(), 1);
+    kill9(victims[0]);
+    finish(child);
+    let report = json(&run.join("report.json"));
+    assert_eq!(report["restarts"][0]["process"], "learner", "{report}");
+    let (_, learner) = assert_transitions(&run, 600);
+    assert_eq!(learner["resumed"], true);
+    assert_eq!(learner["offline_updates"], 20, "the offline phase is not repeated");
+    assert!(learner["eval_before"].is_object(), "the pre-fine-tuning evaluation survives the restart");
+}
+
+#[test]
+fn ctrl_c_stops_the_graph_cleanly() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let g = graph(dir.path(), "ctrl-c", 100_000, "");
+    let child = launch(&g);
+    let run = run_dir(dir.path());
+    wait_online(&run);
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report = json(&run.join("report.json"));
+    assert_eq!(report["interrupted"], true);
+    assert_eq!(json(&run.join("learner_report.json"))["interrupted"], true);
+    assert!(run.join("checkpoint.safetensors").exists());
+    let env = json(&run.join("env_report.json"));
+    let published = env["transitions_published"].as_u64().unwrap();
+    assert!(published > 0 && published < 100_000);
+    assert!(pids(&[&run.display().to_string()]).is_empty(), "no orphan processes");
+}
+
+#[test]
+fn two_graphs_on_one_machine_never_cross() {
+    let _g = serial();
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let (ga, gb) = (graph(a.path(), "left", 120, ""), graph(b.path(), "right", 80, ""));
+    let (ca, cb) = (launch(&ga), launch(&gb));
+    finish(ca);
+    finish(cb);
+    let (ea, _) = assert_transitions(&run_dir(a.path()), 120);
+    let (eb, _) = assert_transitions(&run_dir(b.path()), 80);
+    assert_eq!(ea["stale_actions"], 0);
+    assert_eq!(eb["stale_actions"], 0);
+}
+
+#[test]
+fn resources_of_a_crashed_run_are_cleaned_at_the_next_launch() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let g = graph(dir.path(), "crashed", 50, "");
+    // A crashed run: an actor process holding iceoryx2 resources, killed by SIGKILL.
+    let fake = dir.path().join("fake-run");
+    std::fs::create_dir_all(&fake).unwrap();
+    let graph = macflow::runtime::graph::Graph::load(&g).unwrap();
+    let info =
+        macflow::runtime::graph::RunInfo { run_id: 0xdead, graph_file: g.clone(), graph, dataset: None };
+    info.save(&fake).unwrap();
+    let mut actor = Command::new(env!("CARGO_BIN_EXE_macflow-actor"))
+        .arg("--run-dir")
+        .arg(&fake)
+        .args(["--agent", "0"])
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    actor.kill().unwrap();
+    actor.wait().unwrap();
+    finish(launch(&g));
+    let report = json(&run_dir(dir.path()).join("report.json"));
+    assert!(report["dead_nodes_cleaned"].as_u64().unwrap() >= 1, "{report}");
+}
+
+#[test]
+fn config_errors_name_the_file_and_field_before_any_process_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    let g = graph(dir.path(), "bad", 10, "");
+    let text = std::fs::read_to_string(&g).unwrap();
+    let cases = [
+        (text.replace("online_steps", "onlin_steps"), "onlin_steps"),
+        (text.replace("algo = \"macflow\"", "algo = \"macflow-typo\""), "unknown algorithm"),
+        (text.replace("hidden = [32, 32]", "hiden = [32, 32]"), "hiden"),
+        (text.replace("hc.safetensors", "missing.safetensors"), "does not exist"),
+        (text.replace("env = \"halfcheetah-6x1\"", "env = \"hopper-3x1\""), "dataset"),
+    ];
+    for (i, (bad, expect)) in cases.iter().enumerate() {
+        let path = dir.path().join(format!("bad{i}.toml"));
+        std::fs::write(&path, bad).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_macflow")).arg("run").arg(&path).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success());
+        assert!(err.contains(expect), "case {i}: expected '{expect}' in:\n{err}");
+        assert!(err.contains(&format!("bad{i}.toml")), "case {i}: the file is named:\n{err}");
+        assert!(!dir.path().join("runs").exists(), "case {i}: nothing was launched");
+    }
+}
+
+/// The actor's policy (weights read in place from the flat buffer) acts exactly as the
+/// algorithm's own `act` given the same noise.
+#[test]
+fn deployed_weights_act_as_the_algorithm_does() {
+    let over = serde_json::json!({"hidden": [16, 16]});
+    for (name, env_id) in [
+        ("macflow", "halfcheetah-6x1"),
+        ("matd3", "halfcheetah-6x1"),
+        ("ma-fql", "hopper-3x1"),
+        ("bc", "mpe-spread-discrete"),
+    ] {
+        let mut env = make_env(env_id, &EnvOptions::default()).unwrap();
+        let spec = env.spec().clone();
+        let algo = algo::make(name, &spec, DeviceKind::Flex, 7, Some(&over)).unwrap();
+        let w = algo.deployed_weights().unwrap();
+        let obs = env.reset(5);
+        for agent in 0..spec.n_agents() {
+            let mut policy = AgentPolicy::new(&w.spec, &spec, agent).unwrap();
+            let o: Vec<f32> = obs[agent].iter().map(|&x| x as f32).collect();
+            let legal = env.legal_actions(agent);
+            let got = policy.act(&w.flat, &o, legal.as_deref(), &mut ChaCha8Rng::seed_from_u64(11)).unwrap();
+            let noise =
+                macflow::algo::nets::normal(&mut ChaCha8Rng::seed_from_u64(11), algo.noise_dim(agent));
+            let want = algo.act(agent, &o, &noise, legal.as_deref()).unwrap();
+            match (got, want) {
+                (Action::Continuous(g), Action::Continuous(w)) => {
+                    for (x, y) in g.iter().zip(&w) {
+                        assert!((x - y).abs() < 1e-5, "{name} agent {agent}: {g:?} vs {w:?}");
+                    }
+                }
+                (g, w) => assert_eq!(g, w, "{name} agent {agent}"),
+            }
+        }
+    }
+}
