@@ -98,11 +98,13 @@ fn json(path: &Path) -> Value {
 /// Waits (generously: this is not a timing assertion) until the learner is online.
 fn wait_online(run: &Path) {
     let deadline = Instant::now() + Duration::from_secs(300);
-    while !std::fs::read_to_string(run.join("learner_state.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<Value>(&t).ok())
-        .is_some_and(|v| !v["eval_before"].is_null())
-    {
+    let online = || {
+        let state = std::fs::read_to_string(run.join("learner_state.json")).ok();
+        state
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .is_some_and(|v| !v["eval_before"].is_null())
+    };
+    while !online() {
         assert!(Instant::now() < deadline, "the learner never went online");
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -323,9 +325,9 @@ fn deployed_weights_act_as_the_algorithm_does() {
         let algo = algo::make(name, &spec, DeviceKind::Flex, 7, Some(&over)).unwrap();
         let w = algo.deployed_weights().unwrap();
         let obs = env.reset(5);
-        for agent in 0..spec.n_agents() {
+        for (agent, obs_i) in obs.iter().enumerate() {
             let mut policy = AgentPolicy::new(&w.spec, &spec, agent).unwrap();
-            let o: Vec<f32> = obs[agent].iter().map(|&x| x as f32).collect();
+            let o: Vec<f32> = obs_i.iter().map(|&x| x as f32).collect();
             let legal = env.legal_actions(agent);
             let got = policy.act(&w.flat, &o, legal.as_deref(), &mut ChaCha8Rng::seed_from_u64(11)).unwrap();
             let noise =
