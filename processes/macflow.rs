@@ -123,6 +123,10 @@ enum Command {
         /// No status line.
         #[arg(long)]
         quiet: bool,
+        /// Only prepare the run directory and print the commands that start its processes
+        /// by hand (each in its own terminal, in any order).
+        #[arg(long)]
+        prepare: bool,
     },
     /// Per-agent latency of a run: prints p50/p90/p99/max, writes profile.json and latency.png.
     Profile { run_dir: PathBuf },
@@ -181,6 +185,42 @@ enum BenchCommand {
         #[arg(long)]
         report: Option<PathBuf>,
     },
+    /// Decision round trip over iceoryx2 vs a Unix-domain socket, every wait strategy,
+    /// with one echo process per agent and busy load processes (oversubscribed cores).
+    Ipc {
+        #[arg(long, default_value_t = 6)]
+        agents: usize,
+        #[arg(long, default_value_t = 2000)]
+        rounds: usize,
+        /// Busy processes standing in for the learner.
+        #[arg(long, default_value_t = 1)]
+        load: usize,
+        #[arg(long, default_value_t = 50)]
+        spin_us: u64,
+        /// The strategy whose figures go under the top-level keys.
+        #[arg(long, default_value = "event")]
+        strategy: String,
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
+    /// (internal) An echo actor or a load process of `bench ipc`.
+    #[command(hide = true)]
+    IpcEcho {
+        #[arg(long)]
+        burn: bool,
+        #[arg(long, default_value = "iceoryx2")]
+        transport: String,
+        #[arg(long, default_value = "hybrid")]
+        strategy: String,
+        #[arg(long, default_value_t = 0)]
+        agent: usize,
+        #[arg(long, default_value_t = 0)]
+        run_id: u64,
+        #[arg(long, default_value_t = 50)]
+        spin_us: u64,
+        #[arg(long, default_value = "/tmp")]
+        dir: PathBuf,
+    },
     /// In-process env steps/s against the raw mj_step rate of the same model.
     Env {
         #[arg(long, default_value = "halfcheetah-6x1")]
@@ -192,6 +232,11 @@ enum BenchCommand {
         #[arg(long)]
         report: Option<PathBuf>,
     },
+}
+
+fn parse_strategy(s: &str) -> Result<macflow::runtime::wait::WaitStrategy> {
+    serde_json::from_value(serde_json::Value::String(s.to_string()))
+        .map_err(|_| anyhow::anyhow!("--strategy '{s}': expected spin, yield, event or hybrid"))
 }
 
 fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
@@ -370,7 +415,42 @@ fn main() -> Result<()> {
         Some(Command::Bench { command: BenchCommand::Env { env, steps, rounds, report: report_path } }) => {
             report(&macflow::bench::bench_env(&env, steps, rounds)?, report_path)
         }
-        Some(Command::Run { graph, quiet }) => {
+        Some(Command::Bench {
+            command: BenchCommand::Ipc { agents, rounds, load, spin_us, strategy, report: path },
+        }) => {
+            let default_strategy = parse_strategy(&strategy)?;
+            let opts = macflow::runtime::bench_ipc::IpcBenchOptions {
+                agents,
+                rounds,
+                load,
+                spin_us,
+                default_strategy,
+            };
+            report(&macflow::runtime::bench_ipc::run(&opts)?, path)
+        }
+        Some(Command::Bench {
+            command: BenchCommand::IpcEcho { burn, transport, strategy, agent, run_id, spin_us, dir },
+        }) => {
+            if burn {
+                macflow::runtime::bench_ipc::burn();
+            }
+            macflow::runtime::bench_ipc::echo(
+                transport.parse()?,
+                parse_strategy(&strategy)?,
+                agent,
+                run_id,
+                &dir,
+                spin_us,
+            )
+        }
+        Some(Command::Run { graph, prepare: true, .. }) => {
+            let p = macflow::runtime::supervisor::prepare(&graph, true)?;
+            for c in p.commands() {
+                println!("{c}");
+            }
+            Ok(())
+        }
+        Some(Command::Run { graph, quiet, .. }) => {
             let r = macflow::runtime::supervisor::run(&graph, !quiet)?;
             let prof = macflow::runtime::latency::Profile {
                 latency: r.latency.clone(),

@@ -46,7 +46,7 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
     )?;
     let act_pub = ix(ports::action(&node, &topics, agent)?.publisher_builder().create(), "action publisher")?;
     let waker = Waker::new(&node, g.runtime.wait, &topics.action_ready())?;
-    let mut weights = WeightsSubscriber::new(&node, &topics, info.run_id)?;
+    let mut weights = WeightsSubscriber::new(&node, &topics, info.run_id, spec.n_agents())?;
     let process = format!("actor_{agent}");
     let mut lat = Latency::open(run_dir, &process)?;
     // Seeded per agent; a restarted actor draws a fresh stream (its predecessor's

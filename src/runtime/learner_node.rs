@@ -75,7 +75,8 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
         algo.load(&ckpt).context("resume from the last checkpoint")?;
     }
     let deployed = algo.deployed_weights()?;
-    let mut weights = WeightsPublisher::new(&node, &topics, info.run_id, deployed.flat.len())?;
+    let mut weights =
+        WeightsPublisher::new(&node, &topics, info.run_id, deployed.flat.len(), spec.n_agents())?;
     weights.resume_from(state.weights_version);
     let status_pub =
         ix(ports::learner_status(&node, &topics)?.publisher_builder().create(), "learner status")?;

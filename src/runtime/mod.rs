@@ -10,6 +10,7 @@
 //! * [`replay`]: the learner's online replay buffer;
 //! * [`graph`]: the TOML process graph.
 pub mod actor_node;
+pub mod bench_ipc;
 pub mod env_node;
 pub mod graph;
 pub mod latency;

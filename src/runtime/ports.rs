@@ -101,7 +101,14 @@ pub fn transitions(
 
 /// Policy weights learner → actors: the latest sample is kept for late or restarted
 /// actors, each of which holds at most two samples (the one it acts with and the next).
-pub fn weights(node: &Node<Ipc>, t: &Topics) -> Result<PortFactory<Ipc, [f32], WeightsHeader>> {
+/// iceoryx2 preallocates samples for every admitted subscriber, so the admitted count
+/// follows the number of agents (plus restarts) rather than a large constant: a
+/// paper-sized sample is 3 MB.
+pub fn weights(
+    node: &Node<Ipc>,
+    t: &Topics,
+    n_agents: usize,
+) -> Result<PortFactory<Ipc, [f32], WeightsHeader>> {
     let s = t.weights();
     ix(
         node.service_builder(&name(&s)?)
@@ -112,7 +119,7 @@ pub fn weights(node: &Node<Ipc>, t: &Topics) -> Result<PortFactory<Ipc, [f32], W
             .subscriber_max_borrowed_samples(2)
             .enable_safe_overflow(true)
             .max_publishers(PORTS_PER_SIDE)
-            .max_subscribers(64)
+            .max_subscribers(n_agents + PORTS_PER_SIDE)
             .open_or_create(),
         format!("service {s}"),
     )

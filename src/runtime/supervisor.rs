@@ -60,9 +60,29 @@ struct Proc {
     restarts: usize,
 }
 
-/// Checks everything before any process starts, then runs the graph to completion.
-pub fn run(graph_file: &Path, progress: bool) -> Result<RunReport> {
-    let start = Instant::now();
+/// A run directory ready for its processes.
+pub struct Prepared {
+    pub info: RunInfo,
+    pub run_dir: PathBuf,
+    pub bin_dir: PathBuf,
+    pub n_agents: usize,
+    pub dead_nodes_cleaned: usize,
+}
+
+impl Prepared {
+    /// The command lines that start the run's processes by hand (what `run` spawns).
+    pub fn commands(&self) -> Vec<String> {
+        let (b, d) = (self.bin_dir.display(), self.run_dir.display());
+        let mut c =
+            vec![format!("{b}/macflow-learner --run-dir {d}"), format!("{b}/macflow-env --run-dir {d}")];
+        c.extend((0..self.n_agents).map(|i| format!("{b}/macflow-actor --run-dir {d} --agent {i}")));
+        c
+    }
+}
+
+/// Everything before the first process starts: the graph is checked, the dataset made if
+/// absent, stale shared memory cleaned, the run directory and its `run.json` written.
+pub fn prepare(graph_file: &Path, progress: bool) -> Result<Prepared> {
     let graph = Graph::load(graph_file)?;
     graph.validate(graph_file)?;
     let bin_dir = std::env::current_exe()?.parent().context("executable directory")?.to_path_buf();
@@ -83,6 +103,14 @@ pub fn run(graph_file: &Path, progress: bool) -> Result<RunReport> {
     let info = RunInfo { run_id, graph_file: graph_file.to_path_buf(), graph: graph.clone(), dataset };
     info.save(&run_dir)?;
     let n = graph.env_spec()?.n_agents();
+    Ok(Prepared { info, run_dir, bin_dir, n_agents: n, dead_nodes_cleaned })
+}
+
+/// Checks everything before any process starts, then runs the graph to completion.
+pub fn run(graph_file: &Path, progress: bool) -> Result<RunReport> {
+    let start = Instant::now();
+    let Prepared { info, run_dir, bin_dir, n_agents: n, dead_nodes_cleaned } = prepare(graph_file, progress)?;
+    let (graph, run_id) = (info.graph.clone(), info.run_id);
     if progress {
         eprintln!(
             "run {run_id:016x}: {} with {} ({n} agents), {} offline updates then {} online env steps → {}",

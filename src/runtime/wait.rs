@@ -18,10 +18,12 @@ pub enum WaitStrategy {
     Spin,
     /// Poll, yielding the core between polls.
     Yield,
-    /// Block on an iceoryx2 event the sender raises after publishing.
+    /// Block on an iceoryx2 event the sender raises after publishing. The default:
+    /// `macflow bench ipc` on 2 cores with 6 actors and a busy learner gives it the best
+    /// p99 of the four (spinning starves the other processes; see the README).
+    #[default]
     Event,
     /// Spin for `spin_us`, then block on the event.
-    #[default]
     Hybrid,
 }
 

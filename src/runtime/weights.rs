@@ -19,9 +19,16 @@ pub struct WeightsPublisher {
 }
 
 impl WeightsPublisher {
-    /// `floats`: size of every sample (the deployed networks never change shape in a run).
-    pub fn new(node: &Node<Ipc>, topics: &Topics, run_id: u64, floats: usize) -> Result<Self> {
-        let service = ports::weights(node, topics)?;
+    /// `floats`: size of every sample (the deployed networks never change shape in a
+    /// run); `n_agents` sizes the sample pool (see [`ports::weights`]).
+    pub fn new(
+        node: &Node<Ipc>,
+        topics: &Topics,
+        run_id: u64,
+        floats: usize,
+        n_agents: usize,
+    ) -> Result<Self> {
+        let service = ports::weights(node, topics, n_agents)?;
         let publisher = ix(
             service
                 .publisher_builder()
@@ -118,8 +125,8 @@ pub struct WeightsSubscriber {
 }
 
 impl WeightsSubscriber {
-    pub fn new(node: &Node<Ipc>, topics: &Topics, run_id: u64) -> Result<Self> {
-        let service = ports::weights(node, topics)?;
+    pub fn new(node: &Node<Ipc>, topics: &Topics, run_id: u64, n_agents: usize) -> Result<Self> {
+        let service = ports::weights(node, topics, n_agents)?;
         let subscriber = ix(service.subscriber_builder().create(), "weights subscriber")?;
         Ok(WeightsSubscriber { subscriber, current: None, run_id })
     }
