@@ -78,7 +78,7 @@ fn each_loss_updates_only_its_own_network() {
     assert_ne!(b.0, with_q.0);
     assert_ne!(b.1, with_q.1);
     assert_ne!(b.2, with_q.2);
-    // The Q term of eq. (12) back-propagates through the critic, but must change neither
+    // The Q term of eq. (9) back-propagates through the critic, but must change neither
     // the critic nor the flow: both are identical with and without it.
     assert_eq!(with_q.0, without_q.0, "the actor loss leaked into the flow");
     assert_eq!(with_q.1, without_q.1, "the actor loss leaked into the critic");

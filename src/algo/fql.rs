@@ -1,7 +1,7 @@
 //! MA-FQL (appendix G, "MAC-Flow vs. MA-FQL"): flow Q-learning (FQL, Park et al. 2025,
 //! `agents/fql.py`) run by every agent on its own, "a fully decentralized version of
 //! MAC-Flow ... decentralized Q without IGM and flow decentralized policy". Per agent i:
-//! * an individual BC flow `v_i(t, o_i, x)` trained by flow matching (eq. 8 on o_i, a_i);
+//! * an individual BC flow `v_i(t, o_i, x)` trained by flow matching (eq. 5, `flowBC`, on o_i, a_i);
 //! * its own twin critic `Q_i(o_i, a_i)`, trained by TD on its own reward r_i with its own
 //!   next action from its one-step policy, `y_i = r_i + γ (1 − d) mean_k Q̄_ik(o'_i,
 //!   clip(μ_i(o'_i, z')))` (FQL's `critic_loss`; twins averaged, FQL's `q_agg = mean`);

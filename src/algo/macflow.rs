@@ -5,13 +5,13 @@
 //! observation.
 //!
 //! One [`MacFlow::update`] on a batch runs, in the order of Algorithm 1:
-//! 1. **flow BC** (eq. 8): `‖v_φ(t, o, x_t) − (a − x_0)‖²` on the joint observation and
+//! 1. **flow BC** (eq. 6, `eq: flowMABC`): `‖v_φ(t, o, x_t) − (a − x_0)‖²` on the joint observation and
 //!    joint action (`flow = individual`: per-agent flows, the ablation of appendix G);
 //! 2. **critic**: TD on `Q_tot = mean_i Q_θi(o_i, a_i)` with next joint actions sampled
 //!    from the joint flow by Euler integration (Algorithm 2; `td_actions = one_step` takes
 //!    them from the one-step policies instead, as the authors' released code does);
 //!    twin critics combined by their mean; Polyak-averaged targets;
-//! 3. **distillation** (eq. 12): `−Q_tot(o, μ_w(o, z)) / mean|Q_tot| + α Σ_i ‖μ_wi(o_i, z_i) − [μ_φ(o, z)]_i‖²`
+//! 3. **distillation** (eq. 9, `eq: distill`): `−Q_tot(o, μ_w(o, z)) / mean|Q_tot| + α Σ_i ‖μ_wi(o_i, z_i) − [μ_φ(o, z)]_i‖²`
 //!    with the *same* noise z in both terms, which is what makes the W2 bound of
 //!    Proposition 3.2 hold: `sqrt` of the distillation term bounds W2(π_w, π_φ) and is
 //!    logged as `w2_upper_bound`.
@@ -21,12 +21,15 @@
 //! Euler-integrated flow; Q guidance is the expected Q under the head's softmax (the
 //! critic gives Q for every action), with illegal actions masked before the softmax.
 //!
+//! Equation numbers count the numbered displays of the paper's LaTeX source
+//! (`../shared/paper`): (6) joint flow BC, (9) the full Stage II objective.
+//!
 //! Choices where the paper is silent, made as its users would expect:
 //! * TD is taken on the mixed value (`mean_i r_i + γ mean_i Q̄_i`), as value decomposition
 //!   with a mixer does (VDN); with MA-MuJoCo's shared reward it equals per-agent TD on
 //!   the mean.
 //! * Flow BC and distillation average over rows and sum over agents and action
-//!   dimensions as written in eqs. (8) and (12) respectively; the Q term is normalized by
+//!   dimensions as written in eqs. (6) and (9) respectively; the Q term is normalized by
 //!   `1 / mean|Q_tot|` (stop-gradient), as in FQL.
 //! * Actor networks have no LayerNorm by default (FQL's default); every critic has it.
 use super::nets::{
@@ -93,7 +96,7 @@ pub struct MacFlowConfig {
     pub discount: f64,
     /// Polyak coefficient of the target critics.
     pub tau: f64,
-    /// BC distillation coefficient α of eq. (12).
+    /// BC distillation coefficient α of eq. (9).
     pub alpha: f64,
     /// Euler steps M of Algorithm 2.
     pub flow_steps: usize,
@@ -102,7 +105,7 @@ pub struct MacFlowConfig {
     pub flow: FlowKind,
     pub critic: CriticKind,
     pub td_actions: TdActions,
-    /// Ablation switch: `false` drops the Q term of eq. (12) (pure distillation).
+    /// Ablation switch: `false` drops the Q term of eq. (9) (pure distillation).
     pub q_max: bool,
     /// Ablation switch: `false` skips Stage II; the joint flow itself acts (centralized).
     pub distill: bool,
@@ -507,7 +510,7 @@ impl Algorithm for MacFlow {
         let before = self.nets().valid();
         let mut nets = self.nets.take().expect("networks present");
 
-        // 1. Flow BC (eq. 8).
+        // 1. Flow BC (eq. 6).
         let x0 = normal(rng, b * n * a);
         let t = uniform(rng, b);
         let flow_loss = match cfg.flow {
@@ -601,7 +604,7 @@ impl Algorithm for MacFlow {
             }
         }
 
-        // 3. Distillation with Q maximization (eq. 12), same noise z for both policies.
+        // 3. Distillation with Q maximization (eq. 9), same noise z for both policies.
         if cfg.distill {
             let z = normal(rng, b * n * a);
             let flow_out = self.sample_flow(&before, &batch.obs, z.clone(), b);

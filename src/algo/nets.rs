@@ -300,7 +300,7 @@ pub fn euler(field: &impl VelocityField, cond: Tensor<2>, x0: Tensor<2>, steps: 
     x
 }
 
-/// The flow-matching loss of paper eq. (8): `E || v(t, o, x_t) - (a - x_0) ||^2` with
+/// The flow-matching loss of paper eqs. (5)-(6): `E || v(t, o, x_t) - (a - x_0) ||^2` with
 /// `x_t = (1 - t) x_0 + t a`, averaged over rows and dimensions (as FQL does).
 pub fn flow_matching_loss(
     field: &impl VelocityField,

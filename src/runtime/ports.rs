@@ -125,11 +125,11 @@ pub fn weights(
     )
 }
 
-pub fn learner_status(node: &Node<Ipc>, t: &Topics) -> Result<PortFactory<Ipc, LearnerStatus, ()>> {
-    let s = t.learner_status();
+/// A service that keeps only its latest value (status topics).
+fn latest<T: std::fmt::Debug + ZeroCopySend>(node: &Node<Ipc>, s: &str) -> Result<PortFactory<Ipc, T, ()>> {
     ix(
-        node.service_builder(&name(&s)?)
-            .publish_subscribe::<LearnerStatus>()
+        node.service_builder(&name(s)?)
+            .publish_subscribe::<T>()
             .history_size(1)
             .subscriber_max_buffer_size(1)
             .enable_safe_overflow(true)
@@ -140,17 +140,10 @@ pub fn learner_status(node: &Node<Ipc>, t: &Topics) -> Result<PortFactory<Ipc, L
     )
 }
 
+pub fn learner_status(node: &Node<Ipc>, t: &Topics) -> Result<PortFactory<Ipc, LearnerStatus, ()>> {
+    latest(node, &t.learner_status())
+}
+
 pub fn env_status(node: &Node<Ipc>, t: &Topics) -> Result<PortFactory<Ipc, EnvStatus, ()>> {
-    let s = t.env_status();
-    ix(
-        node.service_builder(&name(&s)?)
-            .publish_subscribe::<EnvStatus>()
-            .history_size(1)
-            .subscriber_max_buffer_size(1)
-            .enable_safe_overflow(true)
-            .max_publishers(PORTS_PER_SIDE)
-            .max_subscribers(16)
-            .open_or_create(),
-        format!("service {s}"),
-    )
+    latest(node, &t.env_status())
 }

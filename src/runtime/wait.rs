@@ -46,6 +46,18 @@ impl WaitStrategy {
     }
 }
 
+/// The event service a [`Waiter`] blocks on and [`Waker`]s raise.
+fn event_service(
+    node: &Node<ipc::Service>,
+    event: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>> {
+    node.service_builder(&event.try_into().with_context(|| format!("service name {event}"))?)
+        .event()
+        .max_notifiers(256)
+        .open_or_create()
+        .map_err(|e| anyhow::anyhow!("event service {event}: {e:?}"))
+}
+
 /// The receiving side: polls a condition under a strategy.
 pub struct Waiter {
     strategy: WaitStrategy,
@@ -63,12 +75,7 @@ impl Waiter {
         event: &str,
     ) -> Result<Self> {
         let listener = if strategy.uses_events() {
-            let service = node
-                .service_builder(&event.try_into().with_context(|| format!("service name {event}"))?)
-                .event()
-                .max_notifiers(256)
-                .open_or_create()
-                .map_err(|e| anyhow::anyhow!("event service {event}: {e:?}"))?;
+            let service = event_service(node, event)?;
             Some(
                 service
                     .listener_builder()
@@ -127,12 +134,7 @@ pub struct Waker {
 impl Waker {
     pub fn new(node: &Node<ipc::Service>, strategy: WaitStrategy, event: &str) -> Result<Self> {
         let notifier = if strategy.uses_events() {
-            let service = node
-                .service_builder(&event.try_into().with_context(|| format!("service name {event}"))?)
-                .event()
-                .max_notifiers(256)
-                .open_or_create()
-                .map_err(|e| anyhow::anyhow!("event service {event}: {e:?}"))?;
+            let service = event_service(node, event)?;
             Some(
                 service
                     .notifier_builder()
