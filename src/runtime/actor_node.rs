@@ -58,7 +58,7 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
     let mut report = ActorReport { agent, decisions: 0, weights_versions_used: 0, last_weights_version: 0 };
     let mut last_seq = None;
     loop {
-        if node.wait(Duration::ZERO).is_err() {
+        if ports::stop_requested(&node, Duration::ZERO) {
             break;
         }
         let got = waiter.wait_until(Instant::now() + Duration::from_millis(50), || {

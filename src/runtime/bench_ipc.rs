@@ -404,7 +404,7 @@ pub fn echo(
             let waiter = Waiter::new(&node, s, spin, &topics.observation_ready(agent))?;
             let publ = ix(ports::action(&node, &topics, agent)?.publisher_builder().create(), "publisher")?;
             let waker = Waker::new(&node, s, &topics.action_ready())?;
-            while node.wait(Duration::ZERO).is_ok() {
+            while !ports::stop_requested(&node, Duration::ZERO) {
                 let got = waiter.wait_until(Instant::now() + Duration::from_millis(100), || {
                     Ok(ix(sub.receive(), "receive")?.map(|s| *s))
                 })?;

@@ -85,7 +85,7 @@ pub fn run(run_dir: &Path) -> Result<EnvReport> {
     // Offline phase: nothing to step until the learner goes online.
     let mut learner = Default::default();
     loop {
-        if node.wait(Duration::from_millis(20)).is_err() {
+        if ports::stop_requested(&node, Duration::from_millis(20)) {
             return finish(run_dir, &mut lat, Recorder::new(&spec), EnvTally::new(n), true, &info);
         }
         while let Some(s) = ix(learner_sub.receive(), "learner status")? {
@@ -123,12 +123,12 @@ pub fn run(run_dir: &Path) -> Result<EnvReport> {
             // A restarted learner's subscriber is connected (and handed the history of
             // transitions) only by a send or an explicit update.
             ix(trans_pub.update_connections(), "update transition connections")?;
-            if node.wait(Duration::from_micros(200)).is_err() {
+            if ports::stop_requested(&node, Duration::from_micros(200)) {
                 interrupted = true;
                 break;
             }
         }
-        if interrupted || node.wait(Duration::ZERO).is_err() {
+        if interrupted || ports::stop_requested(&node, Duration::ZERO) {
             interrupted = true;
             break;
         }

@@ -97,7 +97,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
 
     // Offline phase.
     while state.offline_updates < p.offline_steps {
-        if node.wait(Duration::ZERO).is_err() {
+        if ports::stop_requested(&node, Duration::ZERO) {
             interrupted = true;
             break;
         }
@@ -158,7 +158,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
         status.phase = phase::ONLINE;
         let env_status = ix(ports::env_status(&node, &topics)?.subscriber_builder().create(), "env status")?;
         loop {
-            if node.wait(Duration::ZERO).is_err() {
+            if ports::stop_requested(&node, Duration::ZERO) {
                 interrupted = true;
                 break;
             }
@@ -305,7 +305,7 @@ fn spawn_receiver(
                 any = true;
             }
             if !any {
-                let _ = node.wait(Duration::from_micros(500));
+                ports::stop_requested(&node, Duration::from_micros(500));
             }
         }
         Ok(())

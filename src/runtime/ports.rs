@@ -25,12 +25,26 @@ fn name(s: &str) -> Result<ServiceName> {
 }
 
 /// A node named `name` (shown by iceoryx2's tools and in dead-node cleanup). Signal
-/// handling stays on: SIGINT/SIGTERM end `node.wait`, which the loops check.
+/// handling stays on: SIGINT/SIGTERM are seen by [`stop_requested`], which the loops check.
 pub fn node(node_name: &str) -> Result<Node<Ipc>> {
     // iceoryx2 warns on every start that no config file exists; its defaults are what we use.
     set_log_level(LogLevel::Error);
     let n: NodeName = node_name.try_into().with_context(|| format!("invalid node name {node_name}"))?;
     ix(NodeBuilder::new().name(&n).create::<Ipc>(), format!("create node {node_name}"))
+}
+
+static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Sleeps `d` (zero: just checks) and tells whether SIGINT or SIGTERM has arrived.
+/// iceoryx2 hands a signal to the first `Node::wait` that sees it, so the answer is
+/// latched here for every thread of the process (the learner's receiver thread must not
+/// swallow its trainer's stop).
+pub fn stop_requested(node: &Node<Ipc>, d: std::time::Duration) -> bool {
+    use std::sync::atomic::Ordering;
+    if STOP.load(Ordering::Relaxed) || node.wait(d).is_err() {
+        STOP.store(true, Ordering::Relaxed);
+    }
+    STOP.load(Ordering::Relaxed)
 }
 
 /// Removes what crashed processes left behind (their nodes' shared memory and ports);

@@ -156,7 +156,7 @@ pub fn run(graph_file: &Path, progress: bool) -> Result<RunReport> {
     let mut last_seen = Instant::now();
     let mut rate = Rates::new();
     let failure: Option<anyhow::Error> = loop {
-        if node.wait(POLL).is_err() {
+        if ports::stop_requested(&node, POLL) {
             interrupted = true;
             break None;
         }
