@@ -27,10 +27,14 @@ fn name(s: &str) -> Result<ServiceName> {
 /// A node named `name` (shown by iceoryx2's tools and in dead-node cleanup). Signal
 /// handling stays on: SIGINT/SIGTERM are seen by [`stop_requested`], which the loops check.
 pub fn node(node_name: &str) -> Result<Node<Ipc>> {
-    // iceoryx2 warns on every start that no config file exists; its defaults are what we use.
-    set_log_level(LogLevel::Error);
+    quiet();
     let n: NodeName = node_name.try_into().with_context(|| format!("invalid node name {node_name}"))?;
     ix(NodeBuilder::new().name(&n).create::<Ipc>(), format!("create node {node_name}"))
+}
+
+/// iceoryx2 warns on every start that no config file exists; its defaults are what we use.
+fn quiet() {
+    set_log_level(LogLevel::Error);
 }
 
 static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
@@ -50,6 +54,7 @@ pub fn stop_requested(node: &Node<Ipc>, d: std::time::Duration) -> bool {
 /// Removes what crashed processes left behind (their nodes' shared memory and ports);
 /// returns how many dead nodes were cleaned.
 pub fn cleanup_dead_nodes() -> usize {
+    quiet();
     let mut cleaned = 0;
     let _ = Node::<Ipc>::list(Config::global_config(), |state| {
         if let NodeState::<Ipc>::Dead(view) = state
