@@ -97,12 +97,13 @@ enum Command {
     },
     /// Run one of the paper's didactic experiments and write its report.
     Experiment {
-        /// pure-coordination or xor
+        /// pure-coordination, xor, payoff or landmark
         name: String,
         #[arg(long)]
         report: PathBuf,
-        #[arg(long, default_value_t = 3000)]
-        steps: usize,
+        /// Updates per trained model [default: 3000; landmark 1000, as in appendix H.1].
+        #[arg(long)]
+        steps: Option<usize>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long, value_delimiter = ',', default_value = "256,256")]
@@ -330,15 +331,15 @@ fn main() -> Result<()> {
             Ok(())
         }
         Some(Command::Experiment { name, report, steps, seed, hidden, device }) => {
-            let opts =
-                macflow::experiment::ExperimentOptions { steps, seed, hidden, device, ..Default::default() };
-            let value = match name.as_str() {
-                "pure-coordination" => {
-                    serde_json::to_value(macflow::experiment::pure_coordination::run(&opts)?)?
-                }
-                "xor" => serde_json::to_value(macflow::experiment::xor::run(&opts)?)?,
-                other => bail!("unknown experiment '{other}'; known: pure-coordination, xor"),
+            let defaults = macflow::experiment::ExperimentOptions::for_experiment(&name);
+            let opts = macflow::experiment::ExperimentOptions {
+                steps: steps.unwrap_or(defaults.steps),
+                seed,
+                hidden,
+                device,
+                ..defaults
             };
+            let value = macflow::experiment::run(&name, &opts)?;
             println!("{}", serde_json::to_string_pretty(&value)?);
             write_json(&report, &value)
         }

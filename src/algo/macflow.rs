@@ -438,6 +438,52 @@ impl MacFlow {
         })
     }
 
+    /// The two mappings of Proposition 3.1 driven by the *same* joint noise: for `b` joint
+    /// observations `obs` (`[B, N, O]` flat, padded) and noise `z` (`[B, N, A]`), the joint
+    /// flow μ_φ(o, z) (as [`Self::sample_joint_flow`] gives it) and the factorized one-step
+    /// outputs μ_w(o, z) = [μ_wi(o_i, z_i)]_i, each `[B, N, A]` flat. The one-step outputs
+    /// are raw (before the deployment clip, or logits), as eq. (12)'s distillation term
+    /// sees them. Since the z_i are independent, the second is a sample of π_w itself.
+    pub fn joint_and_factorized(&self, obs: &[f32], z: &[f32], b: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        let Shape { n, o, a, .. } = self.shape;
+        ensure!(obs.len() == b * n * o, "expected {b} x {n} x {o} observation values, got {}", obs.len());
+        ensure!(z.len() == b * n * a, "expected {b} x {n} x {a} noise values, got {}", z.len());
+        ensure!(self.cfg.distill, "without distillation there are no one-step policies");
+        Ok(self.with_deploy(|nets| {
+            (self.sample_flow(nets, obs, z.to_vec(), b), self.one_step_outputs(nets, obs, z, b * n))
+        }))
+    }
+
+    /// Q_tot(o, a) from the online critics (twin mean; IGM: the mean mixer over agents),
+    /// the value the one-step policies maximize in eq. (12), and its gradient ∇_a Q_tot
+    /// with respect to the joint action, by autodiff. `obs` is `[B, N, O]` flat, `actions`
+    /// `[B, N, A]` (continuous spaces only). Rows are independent (LayerNorm normalizes
+    /// each row on its own), so the gradient of Σ_b Q_tot is every row's own gradient.
+    /// Returns (`[B]`, `[B, N, A]`).
+    pub fn q_tot_action_grad(&self, obs: &[f32], actions: &[f32], b: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        let Shape { n, o, a, discrete } = self.shape;
+        ensure!(!discrete, "∇_a Q_tot needs continuous actions ({} is discrete)", self.spec.id);
+        ensure!(obs.len() == b * n * o, "expected {b} x {n} x {o} observation values, got {}", obs.len());
+        ensure!(actions.len() == b * n * a, "expected {b} x {n} x {a} action values, got {}", actions.len());
+        let dev = &self.train_device;
+        let nets = self.nets();
+        let act = tensor2(actions.to_vec(), b * n, a, dev).require_grad();
+        let q_tot = match (&nets.igm_critic, &nets.central_critic) {
+            (Some(critic), _) => critic
+                .forward_mean(Tensor::cat(vec![tensor2(obs.to_vec(), b * n, o, dev), act.clone()], 1))
+                .reshape([b, n])
+                .mean_dim(1),
+            (None, Some(critic)) => critic.forward_mean(Tensor::cat(
+                vec![tensor2(obs.to_vec(), b, n * o, dev), act.clone().reshape([b, n * a])],
+                1,
+            )),
+            (None, None) => unreachable!("one critic is always built"),
+        };
+        let grads = q_tot.clone().sum().backward();
+        let grad = act.grad(&grads).context("no gradient reached the actions")?;
+        Ok((to_vec(q_tot.detach()), to_vec(grad)))
+    }
+
     /// Agent `agent`'s deployed one-step policy on the lean batch-1 inference path
     /// ([`crate::nn::InferenceMlp`]), numerically the same network as [`Algorithm::act`].
     pub fn deployed_policy(&self, agent: usize) -> Result<DeployedPolicy> {

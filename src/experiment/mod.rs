@@ -1,9 +1,18 @@
 //! The paper's didactic results as experiments with asserted outcomes
 //! (`macflow experiment <name>`); each also runs as a test at small size.
+pub mod landmark;
+pub mod payoff;
 pub mod pure_coordination;
 pub mod xor;
 
+use crate::algo::macflow::{MacFlow, MacFlowConfig};
+use crate::algo::{Algorithm, Metrics};
+use crate::data::batch::DatasetSampler;
+use crate::env::EnvSpec;
 use crate::nn::DeviceKind;
+use anyhow::Result;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 /// Size knobs shared by the experiments (the tests use small ones).
@@ -32,6 +41,57 @@ impl Default for ExperimentOptions {
             device: DeviceKind::Flex,
         }
     }
+}
+
+/// The experiments `macflow experiment <name>` runs.
+pub const EXPERIMENTS: &[&str] = &["pure-coordination", "xor", "payoff", "landmark"];
+
+impl ExperimentOptions {
+    /// The defaults of experiment `name`: [`ExperimentOptions::default`], except the
+    /// landmark game, which follows appendix H.1 (50 expert trajectories, 1000 updates).
+    pub fn for_experiment(name: &str) -> Self {
+        match name {
+            "landmark" => ExperimentOptions {
+                steps: landmark::STEPS,
+                dataset_episodes: landmark::DATASET_EPISODES,
+                ..Default::default()
+            },
+            _ => ExperimentOptions::default(),
+        }
+    }
+}
+
+/// Runs experiment `name` (one of [`EXPERIMENTS`]) and returns its report as JSON.
+pub fn run(name: &str, opts: &ExperimentOptions) -> Result<serde_json::Value> {
+    Ok(match name {
+        "pure-coordination" => serde_json::to_value(pure_coordination::run(opts)?)?,
+        "xor" => serde_json::to_value(xor::run(opts)?)?,
+        "payoff" => serde_json::to_value(payoff::run(opts)?)?,
+        "landmark" => serde_json::to_value(landmark::run(opts)?)?,
+        other => anyhow::bail!("unknown experiment '{other}'; known: {}", EXPERIMENTS.join(", ")),
+    })
+}
+
+/// Trains MAC-Flow from seed `opts.seed` for `opts.steps` updates on batches of
+/// `opts.batch_size` drawn from `sampler`; `on_update(step, algo, metrics)` runs after
+/// every update (`step` counts from 1), for experiments that look inside training.
+/// Returns the trained algorithm and the training stream's generator, which evaluation
+/// may continue.
+pub fn train_macflow(
+    cfg: MacFlowConfig,
+    opts: &ExperimentOptions,
+    spec: &EnvSpec,
+    sampler: &DatasetSampler,
+    mut on_update: impl FnMut(usize, &MacFlow, &Metrics) -> Result<()>,
+) -> Result<(MacFlow, ChaCha8Rng)> {
+    let mut algo = MacFlow::new(spec, cfg, opts.device, opts.seed)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed + 1);
+    for step in 1..=opts.steps {
+        let batch = sampler.sample(opts.batch_size, &mut rng);
+        let m = algo.update(&batch, &mut rng)?;
+        on_update(step, &algo, &m)?;
+    }
+    Ok((algo, rng))
 }
 
 /// The frequency table `[[p00, p01], [p10, p11]]` of joint binary actions.

@@ -11,8 +11,7 @@
 //! of the Euler-integrated one-hot relaxation, and for factorized policies the product of
 //! the agents' marginals of the deployed action (argmax of the logits), since their noise
 //! draws are independent.
-use super::{ExperimentOptions, argmax, table};
-use crate::algo::Algorithm;
+use super::{ExperimentOptions, argmax, table, train_macflow};
 use crate::algo::macflow::{MacFlow, MacFlowConfig};
 use crate::data::batch::DatasetSampler;
 use crate::data::collect::collect;
@@ -46,21 +45,6 @@ fn expected(t: &[[f64; 2]; 2]) -> f64 {
     t[0][1] + t[1][0] + 2.0 * t[1][1]
 }
 
-fn train(
-    cfg: MacFlowConfig,
-    opts: &ExperimentOptions,
-    sampler: &DatasetSampler,
-    spec: &crate::env::EnvSpec,
-) -> Result<MacFlow> {
-    let mut algo = MacFlow::new(spec, cfg, opts.device, opts.seed)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed + 1);
-    for _ in 0..opts.steps {
-        let batch = sampler.sample(opts.batch_size, &mut rng);
-        algo.update(&batch, &mut rng)?;
-    }
-    Ok(algo)
-}
-
 /// Product of the agents' deployed-action marginals.
 fn factorized_table(algo: &MacFlow, obs: &[Vec<f64>], samples: usize, rng: &mut ChaCha8Rng) -> [[f64; 2]; 2] {
     let p1: Vec<f64> = (0..2)
@@ -85,8 +69,9 @@ pub fn run(opts: &ExperimentOptions) -> Result<PureCoordinationReport> {
     let spec = env.spec().clone();
     let obs = env.reset(0);
     let base = MacFlowConfig { hidden: opts.hidden.clone(), ..MacFlowConfig::default() };
-    let macflow = train(base.clone(), opts, &sampler, &spec)?;
-    let no_igm = train(MacFlowConfig { q_max: false, ..base }, opts, &sampler, &spec)?;
+    let (macflow, _) = train_macflow(base.clone(), opts, &spec, &sampler, |_, _, _| Ok(()))?;
+    let no_igm_cfg = MacFlowConfig { q_max: false, ..base };
+    let (no_igm, _) = train_macflow(no_igm_cfg, opts, &spec, &sampler, |_, _, _| Ok(()))?;
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed + 2);
     let flow = macflow.sample_joint_flow(&obs, opts.samples, &mut rng);
     let joint_flow = table(flow.chunks(4).map(|s| (argmax(&s[..2]), argmax(&s[2..]))));

@@ -5,16 +5,13 @@
 //! the distilled factorized policies, each seeing only its own noise, lose them: their
 //! independent draws spread over the square (aligned corners and centre alike), with
 //! actions pulled toward the centre.
-use super::ExperimentOptions;
-use crate::algo::Algorithm;
-use crate::algo::macflow::{MacFlow, MacFlowConfig};
+use super::{ExperimentOptions, train_macflow};
+use crate::algo::macflow::MacFlowConfig;
 use crate::data::batch::DatasetSampler;
 use crate::data::collect::collect;
 use crate::env::MultiAgentEnv;
 use crate::env::didactic::xor::{Xor, XorModes, xor_mode_masses};
 use anyhow::Result;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 /// Distance from a mode within which a joint action counts for it.
@@ -55,12 +52,7 @@ pub fn run(opts: &ExperimentOptions) -> Result<XorReport> {
         sampler.rows().iter().map(|&t| [ds.actions[t * 2] as f64, ds.actions[t * 2 + 1] as f64]).collect();
     let spec = env.spec().clone();
     let cfg = MacFlowConfig { hidden: opts.hidden.clone(), ..MacFlowConfig::default() };
-    let mut algo = MacFlow::new(&spec, cfg, opts.device, opts.seed)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed + 1);
-    for _ in 0..opts.steps {
-        let batch = sampler.sample(opts.batch_size, &mut rng);
-        algo.update(&batch, &mut rng)?;
-    }
+    let (algo, mut rng) = train_macflow(cfg, opts, &spec, &sampler, |_, _, _| Ok(()))?;
     let obs = env.reset(0);
     let flow = algo.sample_joint_flow(&obs, opts.samples, &mut rng);
     let joint: Vec<[f64; 2]> = flow.chunks(2).map(|p| [p[0] as f64, p[1] as f64]).collect();
