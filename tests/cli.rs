@@ -198,3 +198,23 @@ fn train_eval_and_collect_with_the_checkpoint() {
     assert!(ok, "{err}");
     assert!(out.contains("behaviour policy  checkpoint run/checkpoint.safetensors (macflow)"), "{out}");
 }
+
+#[test]
+fn experiment_payoff_writes_a_report_per_zeta_and_unknown_names_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, _, err) =
+        macflow(&["experiment", "payoff", "--steps", "3", "--hidden", "8", "--report", "p.json"], dir.path());
+    assert!(ok, "{err}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("p.json")).unwrap()).unwrap();
+    let keys: Vec<&String> = r["by_zeta"].as_object().unwrap().keys().collect();
+    assert_eq!(keys, ["0", "0.25", "0.5", "0.75", "1"]);
+    for k in ["w2", "w2_coupling_bound", "w2_best_product", "distill_loss", "returns"] {
+        assert!(!r["by_zeta"]["0.5"][k].is_null(), "{k} missing");
+    }
+    assert!(r["outcome"]["w2_within_coupling_bound"].as_bool().unwrap());
+    assert_eq!(r["options"]["steps"], 3);
+    let (ok, _, err) = macflow(&["experiment", "nope", "--report", "n.json"], dir.path());
+    assert!(!ok && err.contains("known: pure-coordination, xor, payoff, landmark"), "{err}");
+    assert!(!dir.path().join("n.json").exists());
+}

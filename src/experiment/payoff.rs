@@ -83,6 +83,12 @@ pub struct ZetaResult {
     /// Exact W2 between the joint flow's and the factorized policies' empirical
     /// joint-action distributions (one-hot embedding).
     pub w2: f64,
+    /// The smallest W2 from the joint flow's table that *any* product of two per-agent
+    /// distributions reaches (grid search over both marginals, step 0.005): the mismatch
+    /// no factorized policy can remove (≈ 0.911 for a fully coupled table, 0 for a product). Flipping agent 1's action maps the ζ table onto the
+    /// 1−ζ one and products onto products, so this is symmetric in ζ ↔ 1−ζ up to how
+    /// well the flow fits.
+    pub w2_best_product: f64,
     /// Proposition 3.1's same-noise bound on `w2`: `sqrt(E_z ‖a_w(z) − a_φ(z)‖²)` over the
     /// deployed one-hot actions of the same draws.
     pub w2_coupling_bound: f64,
@@ -150,6 +156,20 @@ pub fn w2_joint_binary(p: &[[f64; 2]; 2], q: &[[f64; 2]; 2]) -> f64 {
     (2.0 * w1).max(0.0).sqrt()
 }
 
+/// min over per-agent marginals (p0, p1) of W2(product, t), on a grid of step 1/200.
+pub fn best_product_w2(t: &[[f64; 2]; 2]) -> f64 {
+    const GRID: usize = 200;
+    let mut best = f64::INFINITY;
+    for i in 0..=GRID {
+        for j in 0..=GRID {
+            let (p0, p1) = (i as f64 / GRID as f64, j as f64 / GRID as f64);
+            let product = [[(1.0 - p0) * (1.0 - p1), (1.0 - p0) * p1], [p0 * (1.0 - p1), p0 * p1]];
+            best = best.min(w2_joint_binary(&product, t));
+        }
+    }
+    best
+}
+
 /// Mutual information (nats) of a joint table.
 pub fn mutual_information(t: &[[f64; 2]; 2]) -> f64 {
     let row = [t[0][0] + t[0][1], t[1][0] + t[1][1]];
@@ -199,6 +219,7 @@ fn one_zeta(zeta: f64, opts: &ExperimentOptions) -> Result<ZetaResult> {
             macflow: expected_payoff(&macflow)?,
         },
         w2: w2_joint_binary(&joint_flow, &macflow),
+        w2_best_product: best_product_w2(&joint_flow),
         // ‖one-hot difference‖² is 2 per disagreeing agent.
         w2_coupling_bound: (2.0 * disagreements).sqrt(),
         distill_loss,
@@ -316,6 +337,20 @@ mod tests {
             let w2 = w2_joint_binary(&t(p), &t(q));
             assert!((w2 * w2 - ot).abs() < 1e-9, "{p:?} vs {q:?}: closed form {} vs OT {ot}", w2 * w2);
         }
+    }
+
+    #[test]
+    fn best_product_is_zero_for_products_and_symmetric_in_zeta() {
+        // A product table is its own best product.
+        assert!(best_product_w2(&[[0.06, 0.14], [0.24, 0.56]]) < 1e-6);
+        // ζ ↔ 1−ζ give the same irreducible mismatch; the uniform ζ = 0.5 table has none,
+        // and the fully coupled ends the most (≈ 0.911: no product gets closer).
+        let w = |z: f64| best_product_w2(&ZetaMixture::new(z).unwrap().table());
+        assert!(w(0.5) < 1e-6);
+        for (a, b) in [(0.0, 1.0), (0.25, 0.75)] {
+            assert!((w(a) - w(b)).abs() < 1e-9, "zeta {a}: {} vs {b}: {}", w(a), w(b));
+        }
+        assert!(w(0.0) > 0.9 && w(0.25) > 0.1 && w(0.25) < w(0.0) - 0.1, "{} {}", w(0.0), w(0.25));
     }
 
     #[test]
