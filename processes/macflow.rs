@@ -110,6 +110,12 @@ enum Command {
         hidden: Vec<usize>,
         #[arg(long, default_value = "flex")]
         device: macflow::nn::DeviceKind,
+        /// Landmark only: agent counts to run [default: 3,40].
+        #[arg(long, value_delimiter = ',')]
+        agents: Option<Vec<usize>>,
+        /// Landmark only: updates between checkpoints [default: 100].
+        #[arg(long)]
+        checkpoint_every: Option<usize>,
     },
     /// Benchmarks (figures for the README).
     Bench {
@@ -330,7 +336,7 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&r)?);
             Ok(())
         }
-        Some(Command::Experiment { name, report, steps, seed, hidden, device }) => {
+        Some(Command::Experiment { name, report, steps, seed, hidden, device, agents, checkpoint_every }) => {
             let defaults = macflow::experiment::ExperimentOptions::for_experiment(&name);
             let opts = macflow::experiment::ExperimentOptions {
                 steps: steps.unwrap_or(defaults.steps),
@@ -339,7 +345,20 @@ fn main() -> Result<()> {
                 device,
                 ..defaults
             };
-            let value = macflow::experiment::run(&name, &opts)?;
+            let value = if name == "landmark" {
+                let defaults = macflow::experiment::landmark::LandmarkSettings::default();
+                let settings = macflow::experiment::landmark::LandmarkSettings {
+                    agents: agents.unwrap_or(defaults.agents),
+                    checkpoint_every: checkpoint_every.unwrap_or(defaults.checkpoint_every),
+                    ..defaults
+                };
+                serde_json::to_value(macflow::experiment::landmark::run_with(&opts, &settings)?)?
+            } else {
+                if agents.is_some() || checkpoint_every.is_some() {
+                    bail!("--agents and --checkpoint-every are options of the landmark experiment");
+                }
+                macflow::experiment::run(&name, &opts)?
+            };
             println!("{}", serde_json::to_string_pretty(&value)?);
             write_json(&report, &value)
         }

@@ -200,7 +200,7 @@ fn train_eval_and_collect_with_the_checkpoint() {
 }
 
 #[test]
-fn experiment_payoff_writes_a_report_per_zeta_and_unknown_names_are_refused() {
+fn experiments_payoff_and_landmark_write_their_reports_and_unknown_names_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let (ok, _, err) =
         macflow(&["experiment", "payoff", "--steps", "3", "--hidden", "8", "--report", "p.json"], dir.path());
@@ -214,6 +214,35 @@ fn experiment_payoff_writes_a_report_per_zeta_and_unknown_names_are_refused() {
     }
     assert!(r["outcome"]["w2_within_coupling_bound"].as_bool().unwrap());
     assert_eq!(r["options"]["steps"], 3);
+    let (ok, _, err) = macflow(
+        &[
+            "experiment",
+            "landmark",
+            "--agents",
+            "3",
+            "--steps",
+            "4",
+            "--checkpoint-every",
+            "2",
+            "--hidden",
+            "8",
+            "--report",
+            "l.json",
+        ],
+        dir.path(),
+    );
+    assert!(ok, "{err}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("l.json")).unwrap()).unwrap();
+    let checkpoints = r["by_agents"]["3"]["checkpoints"].as_array().unwrap();
+    let steps: Vec<u64> = checkpoints.iter().map(|c| c["step"].as_u64().unwrap()).collect();
+    assert_eq!(steps, [2, 4]);
+    for k in ["gap", "distill_loss", "l_q", "bound"] {
+        assert!(checkpoints[1][k].as_f64().unwrap().is_finite(), "{k}");
+    }
+    assert_eq!(r["options"]["dataset_episodes"], 50, "appendix H.1's dataset size is the default");
+    let (ok, _, err) = macflow(&["experiment", "xor", "--agents", "3", "--report", "x.json"], dir.path());
+    assert!(!ok && err.contains("options of the landmark experiment"), "{err}");
     let (ok, _, err) = macflow(&["experiment", "nope", "--report", "n.json"], dir.path());
     assert!(!ok && err.contains("known: pure-coordination, xor, payoff, landmark"), "{err}");
     assert!(!dir.path().join("n.json").exists());

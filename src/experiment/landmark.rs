@@ -342,6 +342,7 @@ fn one_run(n: usize, opts: &ExperimentOptions, settings: &LandmarkSettings) -> R
 }
 
 pub fn run_with(opts: &ExperimentOptions, settings: &LandmarkSettings) -> Result<LandmarkReport> {
+    ensure!(!settings.agents.is_empty(), "the landmark experiment needs at least one agent count");
     ensure!(opts.steps >= 1, "the landmark experiment needs at least one update");
     ensure!(settings.checkpoint_every >= 1, "checkpoint_every must be at least 1");
     ensure!(

@@ -273,7 +273,7 @@ pub fn run_zetas(opts: &ExperimentOptions, zetas: &[f64]) -> Result<PayoffReport
     let interior = least_coupled.zeta != lo.zeta && least_coupled.zeta != hi.zeta;
     let outcome = PayoffOutcome {
         w2_lowest_where_the_data_factorizes: interior
-            .then(|| lo.w2 > least_coupled.w2 + RISE_MARGIN && hi.w2 > least_coupled.w2 + RISE_MARGIN),
+            .then_some(lo.w2 > least_coupled.w2 + RISE_MARGIN && hi.w2 > least_coupled.w2 + RISE_MARGIN),
         joint_flow_reproduces_dataset: results.iter().all(|r| {
             r.joint_flow
                 .iter()
