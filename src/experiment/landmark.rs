@@ -30,6 +30,10 @@
 //!   pairing is one feasible assignment, so `w2 ≤ sqrt(distill_loss)` always), averaged;
 //! * **bound** is `l_q·sqrt(distill_loss)` and **bound_w2** `l_q·w2`.
 //!
+//! The paper's panel (a) also has the distillation loss and the gap falling together over
+//! training; [`LandmarkOutcome`] reports that trend and the gap–W2 correlation of panel
+//! (d) as figures, and checks only what Proposition 3.2 states.
+//!
 //! Each checkpoint also rolls both policies out in the env from the same reset seeds
 //! (joint flow acting centrally vs. one-step policies acting per agent) and reports their
 //! mean episode returns, for context; those are not what the bound is about.
@@ -110,8 +114,12 @@ pub struct LandmarkOutcome {
     pub gap_below_w2_bound_at_every_checkpoint: bool,
     /// The L_Q estimate is at least every observed secant ratio at every checkpoint.
     pub l_q_dominates_secants: bool,
-    /// The distillation loss at the last checkpoint is below the first's.
+    /// The distillation loss at the last checkpoint is below the first's (the paper's
+    /// panel (a) shows it falling; a trend figure, not a check of Proposition 3.2).
     pub distill_loss_decreased: bool,
+    /// Pearson correlation of `gap` and `w2` across checkpoints (panel (d)'s "monotonic
+    /// trend"; a figure, not a check).
+    pub gap_w2_correlation: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -187,6 +195,8 @@ fn q_and_grad_norms(
     Ok((q, norms))
 }
 
+/// The Q_tot terms of Proposition 3.2 (see the module docs) at `s` joint observations
+/// `eval_obs` (`[S, N, O]` flat) with `draws` joint noise draws each.
 fn measure(
     algo: &MacFlow,
     eval_obs: &[f32],
@@ -196,6 +206,7 @@ fn measure(
     draws: usize,
     rng: &mut ChaCha8Rng,
 ) -> Result<QTerms> {
+    // Landmark actions are 2-d movement vectors.
     let (no, na) = (n * o, n * 2);
     let b = s * draws;
     // Row r = (state r / draws, draw r % draws).
@@ -330,6 +341,10 @@ fn one_run(n: usize, opts: &ExperimentOptions, settings: &LandmarkSettings) -> R
         gap_below_w2_bound_at_every_checkpoint: checkpoints.iter().all(|c| c.gap <= c.bound_w2),
         l_q_dominates_secants: checkpoints.iter().all(|c| c.max_secant_ratio <= c.l_q),
         distill_loss_decreased: last.distill_loss < first.distill_loss,
+        gap_w2_correlation: correlation(
+            &checkpoints.iter().map(|c| c.gap).collect::<Vec<_>>(),
+            &checkpoints.iter().map(|c| c.w2).collect::<Vec<_>>(),
+        ),
     };
     Ok(LandmarkRun {
         agents: n,
@@ -339,6 +354,16 @@ fn one_run(n: usize, opts: &ExperimentOptions, settings: &LandmarkSettings) -> R
         outcome,
         seconds: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// Pearson correlation of two equally long series (0 when either is constant).
+fn correlation(x: &[f64], y: &[f64]) -> f64 {
+    let n = x.len() as f64;
+    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
+    let cov: f64 = x.iter().zip(y).map(|(a, b)| (a - mx) * (b - my)).sum();
+    let (vx, vy): (f64, f64) =
+        (x.iter().map(|a| (a - mx).powi(2)).sum(), y.iter().map(|b| (b - my).powi(2)).sum());
+    if vx > 0.0 && vy > 0.0 { cov / (vx * vy).sqrt() } else { 0.0 }
 }
 
 pub fn run_with(opts: &ExperimentOptions, settings: &LandmarkSettings) -> Result<LandmarkReport> {
