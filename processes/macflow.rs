@@ -97,18 +97,25 @@ enum Command {
     },
     /// Run one of the paper's didactic experiments and write its report.
     Experiment {
-        /// pure-coordination or xor
+        /// pure-coordination, xor, payoff or landmark
         name: String,
         #[arg(long)]
         report: PathBuf,
-        #[arg(long, default_value_t = 3000)]
-        steps: usize,
+        /// Updates per trained model [default: 3000; landmark 1000, as in appendix H.1].
+        #[arg(long)]
+        steps: Option<usize>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long, value_delimiter = ',', default_value = "256,256")]
         hidden: Vec<usize>,
         #[arg(long, default_value = "flex")]
         device: macflow::nn::DeviceKind,
+        /// Landmark only: agent counts to run [default: 3,40].
+        #[arg(long, value_delimiter = ',')]
+        agents: Option<Vec<usize>>,
+        /// Landmark only: updates between checkpoints [default: 100].
+        #[arg(long)]
+        checkpoint_every: Option<usize>,
     },
     /// Benchmarks (figures for the README).
     Bench {
@@ -387,15 +394,28 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&r)?);
             Ok(())
         }
-        Some(Command::Experiment { name, report, steps, seed, hidden, device }) => {
-            let opts =
-                macflow::experiment::ExperimentOptions { steps, seed, hidden, device, ..Default::default() };
-            let value = match name.as_str() {
-                "pure-coordination" => {
-                    serde_json::to_value(macflow::experiment::pure_coordination::run(&opts)?)?
+        Some(Command::Experiment { name, report, steps, seed, hidden, device, agents, checkpoint_every }) => {
+            let defaults = macflow::experiment::ExperimentOptions::for_experiment(&name);
+            let opts = macflow::experiment::ExperimentOptions {
+                steps: steps.unwrap_or(defaults.steps),
+                seed,
+                hidden,
+                device,
+                ..defaults
+            };
+            let value = if name == "landmark" {
+                let defaults = macflow::experiment::landmark::LandmarkSettings::default();
+                let settings = macflow::experiment::landmark::LandmarkSettings {
+                    agents: agents.unwrap_or(defaults.agents),
+                    checkpoint_every: checkpoint_every.unwrap_or(defaults.checkpoint_every),
+                    ..defaults
+                };
+                serde_json::to_value(macflow::experiment::landmark::run_with(&opts, &settings)?)?
+            } else {
+                if agents.is_some() || checkpoint_every.is_some() {
+                    bail!("--agents and --checkpoint-every are options of the landmark experiment");
                 }
-                "xor" => serde_json::to_value(macflow::experiment::xor::run(&opts)?)?,
-                other => bail!("unknown experiment '{other}'; known: pure-coordination, xor"),
+                macflow::experiment::run(&name, &opts)?
             };
             println!("{}", serde_json::to_string_pretty(&value)?);
             write_json(&report, &value)
