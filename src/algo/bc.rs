@@ -3,7 +3,9 @@
 //! log-likelihood is `½‖a − μ(o_i)‖²` up to a constant; it acts with its mean. Discrete: a
 //! categorical over the (legal-masked) logits, trained by cross-entropy; it acts with the
 //! argmax.
-use super::nets::{AgentMlp, Sharing, output_to_action, pad_observations, tensor2, to_vec};
+use super::nets::{
+    AgentMlp, Sharing, check_batch, output_to_action, pad_observations, padded_agent_obs, tensor2, to_vec,
+};
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
@@ -94,11 +96,7 @@ impl Algorithm for Bc {
 
     fn update(&mut self, batch: &Batch, _rng: &mut ChaCha8Rng) -> Result<Metrics> {
         let (n, o, a, b) = (self.n, self.o, self.a, batch.size);
-        ensure!(
-            batch.dims.n == n && batch.dims.o == o && batch.dims.a == a,
-            "batch does not fit {}",
-            self.spec.id
-        );
+        check_batch(batch, n, o, a, self.discrete, &self.spec.id)?;
         let dev = &self.train_device;
         let policy = self.policy.take().expect("policy present");
         let out = policy.forward(tensor2(batch.obs.clone(), b * n, o, dev));
@@ -116,9 +114,7 @@ impl Algorithm for Bc {
     }
 
     fn act(&self, agent: usize, obs: &[f32], _noise: &[f32], legal: Option<&[bool]>) -> Result<Action> {
-        ensure!(agent < self.n, "agent {agent} out of range");
-        let mut padded = obs.to_vec();
-        padded.resize(self.o, 0.0);
+        let padded = padded_agent_obs(&self.spec, agent, obs, self.o)?;
         let policy = self.policy().valid();
         let row = to_vec(policy.forward_agent(agent, tensor2(padded, 1, self.o, &self.infer_device)));
         output_to_action(&self.spec, agent, &row, legal)

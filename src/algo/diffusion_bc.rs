@@ -31,7 +31,8 @@
 //! continuous space"): the chain denoises the one-hot action and the agent takes the
 //! argmax of the result over its legal actions.
 use super::nets::{
-    AgentMlp, Sharing, check_action_spaces, normal, output_to_action, pad_observations, tensor2, to_vec,
+    AgentMlp, Sharing, check_action_spaces, check_batch, normal, output_to_action, pad_observations,
+    padded_agent_obs, tensor2, to_vec,
 };
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
@@ -294,21 +295,6 @@ impl DiffusionBc {
             e,
         })
     }
-
-    fn check_batch(&self, batch: &Batch) -> Result<()> {
-        let (n, o, a, d) = (self.n, self.o, self.a, batch.dims);
-        ensure!(
-            d.n == n && d.o == o && d.a == a && (d.k > 0) == self.discrete,
-            "batch has [N, O, A] = [{}, {}, {}] ({}), diffusion-bc was built for [{n}, {o}, {a}] ({}, {})",
-            d.n,
-            d.o,
-            d.a,
-            if d.k > 0 { "discrete" } else { "continuous" },
-            if self.discrete { "discrete" } else { "continuous" },
-            self.spec.id
-        );
-        Ok(())
-    }
 }
 
 impl Algorithm for DiffusionBc {
@@ -321,7 +307,7 @@ impl Algorithm for DiffusionBc {
     }
 
     fn update(&mut self, batch: &Batch, rng: &mut ChaCha8Rng) -> Result<Metrics> {
-        self.check_batch(batch)?;
+        check_batch(batch, self.n, self.o, self.a, self.discrete, &self.spec.id)?;
         let (n, o, a, b, e) = (self.n, self.o, self.a, batch.size, self.cfg.time_embedding_dim);
         let rows = b * n;
         let dev = &self.train_device;
@@ -345,14 +331,8 @@ impl Algorithm for DiffusionBc {
     }
 
     fn act(&self, agent: usize, obs: &[f32], noise: &[f32], legal: Option<&[bool]>) -> Result<Action> {
-        ensure!(agent < self.n, "agent {agent} out of range ({} agents)", self.n);
         let (o, want) = (self.o, self.noise_dim(agent));
-        let true_o = self.spec.agents[agent].obs_dim;
-        ensure!(
-            obs.len() == true_o || obs.len() == o,
-            "agent {agent} observation has {} values, expected {true_o}",
-            obs.len()
-        );
+        let padded = padded_agent_obs(&self.spec, agent, obs, o)?;
         ensure!(
             noise.len() == want,
             "agent {agent} noise has {} values, expected {want} (x_K and {} steps of {} each)",
@@ -360,8 +340,6 @@ impl Algorithm for DiffusionBc {
             self.cfg.diffusion_steps - 1,
             self.a
         );
-        let mut padded = obs.to_vec();
-        padded.resize(o, 0.0);
         let row =
             self.with_deploy(|net| self.denoise(|x| net.forward_agent(agent, x), padded, noise.to_vec(), 1));
         output_to_action(&self.spec, agent, &row, legal)

@@ -15,8 +15,8 @@
 //! to the one-hot action, and the agent takes the argmax of the integrated flow over its
 //! legal actions.
 use super::nets::{
-    AgentMlp, OneAgent, Sharing, check_action_spaces, euler, flow_matching_loss, normal, output_to_action,
-    pad_observations, tensor2, to_vec, uniform,
+    AgentMlp, OneAgent, Sharing, check_action_spaces, check_batch, euler, flow_matching_loss, normal,
+    output_to_action, pad_observations, padded_agent_obs, tensor2, to_vec, uniform,
 };
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
@@ -141,21 +141,6 @@ impl FlowBc {
         }
         Ok(DeployedFlow { net, input, x: vec![0.0; a], o, a, steps: self.cfg.flow_steps })
     }
-
-    fn check_batch(&self, batch: &Batch) -> Result<()> {
-        let (n, o, a, d) = (self.n, self.o, self.a, batch.dims);
-        ensure!(
-            d.n == n && d.o == o && d.a == a && (d.k > 0) == self.discrete,
-            "batch has [N, O, A] = [{}, {}, {}] ({}), flow-bc was built for [{n}, {o}, {a}] ({}, {})",
-            d.n,
-            d.o,
-            d.a,
-            if d.k > 0 { "discrete" } else { "continuous" },
-            if self.discrete { "discrete" } else { "continuous" },
-            self.spec.id
-        );
-        Ok(())
-    }
 }
 
 impl Algorithm for FlowBc {
@@ -168,7 +153,7 @@ impl Algorithm for FlowBc {
     }
 
     fn update(&mut self, batch: &Batch, rng: &mut ChaCha8Rng) -> Result<Metrics> {
-        self.check_batch(batch)?;
+        check_batch(batch, self.n, self.o, self.a, self.discrete, &self.spec.id)?;
         let (n, o, a, b) = (self.n, self.o, self.a, batch.size);
         let dev = &self.train_device;
         // Independent flows: each agent row draws its own x_0 and t.
@@ -189,16 +174,8 @@ impl Algorithm for FlowBc {
 
     fn act(&self, agent: usize, obs: &[f32], noise: &[f32], legal: Option<&[bool]>) -> Result<Action> {
         let (o, a) = (self.o, self.a);
-        ensure!(agent < self.n, "agent {agent} out of range ({} agents)", self.n);
-        let true_o = self.spec.agents[agent].obs_dim;
-        ensure!(
-            obs.len() == true_o || obs.len() == o,
-            "agent {agent} observation has {} values, expected {true_o}",
-            obs.len()
-        );
+        let padded = padded_agent_obs(&self.spec, agent, obs, o)?;
         ensure!(noise.len() == a, "agent {agent} noise has {} values, expected {a}", noise.len());
-        let mut padded = obs.to_vec();
-        padded.resize(o, 0.0);
         let d = &self.infer_device;
         let row = self.with_deploy(|flow| {
             to_vec(euler(

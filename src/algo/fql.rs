@@ -21,8 +21,8 @@
 //!   (FQL takes one joint step at the old parameters).
 //! * Continuous actions only.
 use super::nets::{
-    AgentMlp, OneAgent, Sharing, TwinCritic, check_continuous_batch, euler, flow_matching_loss, normal,
-    pad_observations, require_unit_box, tensor2, to_vec, uniform,
+    AgentMlp, OneAgent, Sharing, TwinCritic, check_batch, euler, flow_matching_loss, normal,
+    pad_observations, padded_agent_obs, require_unit_box, tensor2, to_vec, uniform,
 };
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
@@ -260,7 +260,7 @@ impl Algorithm for MaFql {
 
     fn update(&mut self, batch: &Batch, rng: &mut ChaCha8Rng) -> Result<Metrics> {
         let (n, o, a, b) = (self.n, self.o, self.a, batch.size);
-        check_continuous_batch(batch, n, o, a, &self.spec.id)?;
+        check_batch(batch, n, o, a, false, &self.spec.id)?;
         let cfg = self.cfg.clone();
         let dev = self.train_device.clone();
         let rows = b * n;
@@ -331,17 +331,9 @@ impl Algorithm for MaFql {
     }
 
     fn act(&self, agent: usize, obs: &[f32], noise: &[f32], _legal: Option<&[bool]>) -> Result<Action> {
-        let (n, o, a) = (self.n, self.o, self.a);
-        ensure!(agent < n, "agent {agent} out of range ({n} agents)");
-        let true_o = self.spec.agents[agent].obs_dim;
-        ensure!(
-            obs.len() == true_o || obs.len() == o,
-            "agent {agent} observation has {} values, expected {true_o}",
-            obs.len()
-        );
+        let (o, a) = (self.o, self.a);
+        let padded = padded_agent_obs(&self.spec, agent, obs, o)?;
         ensure!(noise.len() == a, "agent {agent} noise has {} values, expected {a}", noise.len());
-        let mut padded = obs.to_vec();
-        padded.resize(o, 0.0);
         let d = &self.infer_device;
         let out = self.with_deploy(|nets| {
             let x = Tensor::cat(vec![tensor2(padded, 1, o, d), tensor2(noise.to_vec(), 1, a, d)], 1);

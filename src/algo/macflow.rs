@@ -33,8 +33,8 @@
 //!   `1 / mean|Q_tot|` (stop-gradient), as in FQL.
 //! * Actor networks have no LayerNorm by default (FQL's default); every critic has it.
 use super::nets::{
-    AgentMlp, Sharing, TwinCritic, TwinJoint, check_action_spaces, euler, flow_matching_loss, normal,
-    output_to_action, pad_observations, tensor2, to_vec, uniform,
+    AgentMlp, Sharing, TwinCritic, TwinJoint, check_action_spaces, check_batch, euler, flow_matching_loss,
+    normal, output_to_action, pad_observations, padded_agent_obs, tensor2, to_vec, uniform,
 };
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
@@ -509,27 +509,6 @@ impl MacFlow {
     pub fn individual_flow_inference(&self) -> AgentMlp {
         self.nets().individual_flow.as_ref().expect("flow = individual").valid()
     }
-
-    fn check_batch(&self, batch: &Batch) -> Result<()> {
-        let Shape { n, o, a, discrete } = self.shape;
-        let d = batch.dims;
-        ensure!(
-            d.n == n && d.o == o && d.a == a,
-            "batch has [N, O, A] = [{}, {}, {}], the algorithm was built for [{n}, {o}, {a}] ({})",
-            d.n,
-            d.o,
-            d.a,
-            self.spec.id
-        );
-        ensure!(
-            discrete == (d.k > 0),
-            "batch is {} but {} is {}",
-            if d.k > 0 { "discrete" } else { "continuous" },
-            self.spec.id,
-            if discrete { "discrete" } else { "continuous" }
-        );
-        Ok(())
-    }
 }
 
 impl Algorithm for MacFlow {
@@ -542,8 +521,8 @@ impl Algorithm for MacFlow {
     }
 
     fn update(&mut self, batch: &Batch, rng: &mut ChaCha8Rng) -> Result<Metrics> {
-        self.check_batch(batch)?;
         let Shape { n, o, a, discrete } = self.shape;
+        check_batch(batch, n, o, a, discrete, &self.spec.id)?;
         let b = batch.size;
         let dev = self.train_device.clone();
         let mut m = Metrics::new();
@@ -721,18 +700,10 @@ impl Algorithm for MacFlow {
     }
 
     fn act(&self, agent: usize, obs: &[f32], noise: &[f32], legal: Option<&[bool]>) -> Result<Action> {
-        let Shape { n, o, a, .. } = self.shape;
-        ensure!(agent < n, "agent {agent} out of range ({n} agents)");
+        let Shape { o, a, .. } = self.shape;
+        let padded = padded_agent_obs(&self.spec, agent, obs, o)?;
         ensure!(self.cfg.distill, "without distillation the joint flow acts (centralized): use act_all");
-        let true_o = self.spec.agents[agent].obs_dim;
-        ensure!(
-            obs.len() == true_o || obs.len() == o,
-            "agent {agent} observation has {} values, expected {true_o}",
-            obs.len()
-        );
         ensure!(noise.len() == a, "agent {agent} noise has {} values, expected {a}", noise.len());
-        let mut padded = obs.to_vec();
-        padded.resize(o, 0.0);
         let d = &self.infer_device;
         let out = self.with_deploy(|nets| {
             let x = Tensor::cat(vec![tensor2(padded, 1, o, d), tensor2(noise.to_vec(), 1, a, d)], 1);

@@ -24,7 +24,7 @@
 //! * λ also scales the `bc_weight = 0` actor loss: a positive stop-gradient factor that
 //!   Adam mostly cancels.
 use super::nets::{
-    AgentMlp, Sharing, TwinCritic, check_continuous_batch, normal, pad_observations, require_unit_box,
+    AgentMlp, Sharing, TwinCritic, check_batch, normal, pad_observations, padded_agent_obs, require_unit_box,
     tensor2, to_vec,
 };
 use super::{Algorithm, Metrics, checkpoint};
@@ -264,7 +264,7 @@ impl Algorithm for Matd3Bc {
 
     fn update(&mut self, batch: &Batch, rng: &mut ChaCha8Rng) -> Result<Metrics> {
         let (n, o, a, b) = (self.n, self.o, self.a, batch.size);
-        check_continuous_batch(batch, n, o, a, &self.spec.id)?;
+        check_batch(batch, n, o, a, false, &self.spec.id)?;
         let cfg = self.cfg.clone();
         let (dev, d) = (self.train_device.clone(), self.infer_device.clone());
         let obs = || tensor2(batch.obs.clone(), b * n, o, &dev);
@@ -328,16 +328,8 @@ impl Algorithm for Matd3Bc {
     /// draw of the action's width ([`Algorithm::noise_dim`]), ignored when
     /// `exploration_noise` is 0 (offline evaluation).
     fn act(&self, agent: usize, obs: &[f32], noise: &[f32], _legal: Option<&[bool]>) -> Result<Action> {
-        ensure!(agent < self.n, "agent {agent} out of range ({} agents)", self.n);
-        let true_o = self.spec.agents[agent].obs_dim;
-        ensure!(
-            obs.len() == true_o || obs.len() == self.o,
-            "agent {agent} observation has {} values, expected {true_o}",
-            obs.len()
-        );
+        let padded = padded_agent_obs(&self.spec, agent, obs, self.o)?;
         ensure!(noise.len() == self.a, "agent {agent} noise has {} values, expected {}", noise.len(), self.a);
-        let mut padded = obs.to_vec();
-        padded.resize(self.o, 0.0);
         Ok(self.explore(agent, &self.actions(padded, 1, Some(agent)), noise))
     }
 

@@ -199,18 +199,35 @@ pub fn require_unit_box(spec: &EnvSpec, algo: &str) -> Result<()> {
     Ok(())
 }
 
-/// Checks that `batch` has the `[N, O, A]` an algorithm was built for (continuous).
-pub fn check_continuous_batch(batch: &Batch, n: usize, o: usize, a: usize, env: &str) -> Result<()> {
+/// Checks that `batch` has the `[N, O, A]` and the action kind an algorithm was built for.
+pub fn check_batch(batch: &Batch, n: usize, o: usize, a: usize, discrete: bool, env: &str) -> Result<()> {
     let d = batch.dims;
+    let kind = |k: bool| if k { "discrete" } else { "continuous" };
     ensure!(
-        d.n == n && d.o == o && d.a == a && d.k == 0,
-        "batch has [N, O, A] = [{}, {}, {}]{}, the algorithm was built for continuous [{n}, {o}, {a}] ({env})",
+        d.n == n && d.o == o && d.a == a && (d.k > 0) == discrete,
+        "batch has [N, O, A] = [{}, {}, {}] ({}), the algorithm was built for [{n}, {o}, {a}] ({}, {env})",
         d.n,
         d.o,
         d.a,
-        if d.k > 0 { " (discrete)" } else { "" }
+        kind(d.k > 0),
+        kind(discrete)
     );
     Ok(())
+}
+
+/// Agent `agent`'s own observation (its true size, or already padded to `o`), checked
+/// against `spec` and zero-padded to `o`: the input every per-agent `act` starts from.
+pub fn padded_agent_obs(spec: &EnvSpec, agent: usize, obs: &[f32], o: usize) -> Result<Vec<f32>> {
+    ensure!(agent < spec.n_agents(), "agent {agent} out of range ({} agents)", spec.n_agents());
+    let true_o = spec.agents[agent].obs_dim;
+    ensure!(
+        obs.len() == true_o || obs.len() == o,
+        "agent {agent} observation has {} values, expected {true_o}",
+        obs.len()
+    );
+    let mut padded = obs.to_vec();
+    padded.resize(o, 0.0);
+    Ok(padded)
 }
 
 /// The velocity field of a flow: `v(t, cond, x)`, input `[cond, x, t]`.

@@ -112,6 +112,7 @@ pub fn run(run_dir: &Path) -> Result<EnvReport> {
     while (seq as usize) < p.online_steps {
         // Pacing: wait for the learner to catch up with the updates this step is owed.
         let owed = (seq as f64 - p.learning_starts as f64 - p.max_lead as f64).max(0.0) * p.updates_per_step;
+        let mut last_connect = Instant::now();
         loop {
             while let Some(s) = ix(learner_sub.receive(), "learner status")? {
                 learner = *s;
@@ -122,7 +123,10 @@ pub fn run(run_dir: &Path) -> Result<EnvReport> {
             }
             // A restarted learner's subscriber is connected (and handed the history of
             // transitions) only by a send or an explicit update.
-            ix(trans_pub.update_connections(), "update transition connections")?;
+            if last_connect.elapsed() >= CONNECT_EVERY {
+                ix(trans_pub.update_connections(), "update transition connections")?;
+                last_connect = Instant::now();
+            }
             if ports::stop_requested(&node, Duration::from_micros(200)) {
                 interrupted = true;
                 break;
