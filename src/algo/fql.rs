@@ -307,8 +307,13 @@ impl Algorithm for MaFql {
         let target = tensor2(self.flow_actions(&before, &batch.obs, z.clone(), rows), rows, a, &dev);
         let out = nets.one_step_policy.forward(Tensor::cat(vec![obs(), tensor2(z, rows, a, &dev)], 1));
         let distill = (out.clone() - target).square().mean() * n as f64;
-        let q_pi =
-            nets.critic.forward_mean(Tensor::cat(vec![obs(), out.clamp(-1.0, 1.0)], 1)).reshape([b, n]);
+        // A frozen copy of the critic: the loss needs ∂Q/∂a, not the critic's weight gradients.
+        let q_pi = nets
+            .critic
+            .clone()
+            .no_grad()
+            .forward_mean(Tensor::cat(vec![obs(), out.clamp(-1.0, 1.0)], 1))
+            .reshape([b, n]);
         let q_agent = q_pi.clone().mean_dim(0); // [1, N]: mean_b Q_i
         let q_loss = if cfg.normalize_q {
             // λ_i = 1 / mean_b |Q_i|, each agent's own scale (FQL's `normalize_q_loss`).

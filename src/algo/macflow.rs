@@ -650,12 +650,16 @@ impl Algorithm for MacFlow {
             } else {
                 let distill = (out.clone() - target).square().sum() / b as f64;
                 let a_pi = out.clamp(-1.0, 1.0);
+                // Frozen copies (`no_grad`): the actor loss needs ∂Q/∂a only; tracking the
+                // critics' weights would make backward compute their gradients for nothing.
                 let q_tot = match (&nets.igm_critic, &nets.central_critic) {
                     (Some(critic), _) => critic
+                        .clone()
+                        .no_grad()
                         .forward_mean(Tensor::cat(vec![obs_agent(), a_pi], 1))
                         .reshape([b, n])
                         .mean_dim(1),
-                    (None, Some(critic)) => critic.forward_mean(Tensor::cat(
+                    (None, Some(critic)) => critic.clone().no_grad().forward_mean(Tensor::cat(
                         vec![tensor2(batch.obs.clone(), b, n * o, &dev), a_pi.reshape([b, n * a])],
                         1,
                     )),
@@ -810,5 +814,11 @@ impl DeployedPolicy {
 
     pub fn is_discrete(&self) -> bool {
         self.discrete
+    }
+
+    /// Holds the weights in `precision` (see [`crate::nn::Precision`]).
+    pub fn with_precision(mut self, precision: crate::nn::Precision) -> Self {
+        self.net = self.net.with_precision(precision);
+        self
     }
 }

@@ -303,7 +303,10 @@ impl Algorithm for Matd3Bc {
         // 2. Delayed actor step (TD3 counts from 1: the first actor step is update 2).
         if self.updates.is_multiple_of(cfg.policy_delay) {
             let pi = nets.actor.forward(obs()).tanh();
+            // A frozen copy of Q_1: the loss needs ∂Q/∂a, not the critic's weight gradients.
             let q = nets.critic.heads[0]
+                .clone()
+                .no_grad()
                 .forward(Tensor::cat(vec![obs(), pi.clone()], 1))
                 .reshape([b, n])
                 .mean_dim(1);

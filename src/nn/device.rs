@@ -35,6 +35,7 @@ impl DeviceKind {
 
     /// The plain (inference) device: tensors made on it record no autodiff graph.
     pub fn device(self) -> Device {
+        init_thread_pool();
         match self {
             DeviceKind::Flex => Device::flex(),
             // burn 0.22 marks `Device::ndarray` deprecated (burn-ndarray is being retired in
@@ -48,6 +49,24 @@ impl DeviceKind {
     pub fn autodiff_device(self) -> Device {
         self.device().autodiff()
     }
+}
+
+/// Sizes rayon's global pool, on which burn-flex runs its large matrix products, to one
+/// thread unless `RAYON_NUM_THREADS` says otherwise (rayon reads that variable itself).
+///
+/// One is the measured choice on this project's 2-vCPU machines: `macflow bench train`
+/// took 268 and 274 ms per update with one thread against 396 and 343 ms with two
+/// (alternating runs), because the two vCPUs give about 1.4x one's throughput and rayon's
+/// hand-offs eat the rest. The runtime's processes share the cores as well. On a machine
+/// with real cores to spare, `RAYON_NUM_THREADS=N` parallelizes the matrix products.
+pub fn init_thread_pool() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+            // Fails only if the pool was already built (then it has its size already).
+            let _ = rayon::ThreadPoolBuilder::new().num_threads(1).build_global();
+        }
+    });
 }
 
 impl fmt::Display for DeviceKind {

@@ -7,8 +7,14 @@
 //! approximations accurate to a few f32 ulps; libm's scalar `tanhf`/`erff` would cost more
 //! than the matrix products at this size). The whole forward pass is compiled three times,
 //! for AVX-512, AVX2+FMA and baseline x86-64, and picked at run time.
+//!
+//! Weights can also be held as IEEE half floats ([`Precision::F16`], converted to f32 in
+//! registers as they are read): a 512x4 policy is 3.2 MB in f32, more than this project's
+//! CPUs' 2 MB of L2 per core, so a batch-1 pass streams its weights from L3; in f16 they
+//! are 1.6 MB. The arithmetic stays f32.
 use crate::nn::{GeluKind, LayerWeights, Mlp};
 use anyhow::{Result, ensure};
+use half::f16;
 
 /// How the lean path multiplies a vector by a weight matrix.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -18,6 +24,53 @@ pub enum MatVec {
     Loop,
     /// The `gemm` crate (what burn-flex uses) with `m = 1`.
     Gemm,
+}
+
+/// How the lean path stores the weights it evaluates.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Precision {
+    /// As trained.
+    #[default]
+    F32,
+    /// Rounded to the nearest IEEE half float ([`to_f16_bits`]); arithmetic in f32.
+    F16,
+}
+
+/// Rounds f32 parameters to IEEE half floats (nearest, ties to even), as bit patterns.
+pub fn to_f16_bits(flat: &[f32]) -> Vec<u16> {
+    flat.iter().map(|&v| f16::from_f32(v).to_bits()).collect()
+}
+
+/// The parameters a pass reads: the trained f32 ones, or their half-float bit patterns.
+#[derive(Clone, Copy)]
+enum Flat<'a> {
+    F32(&'a [f32]),
+    F16(&'a [u16]),
+}
+
+impl<'a> Flat<'a> {
+    fn len(&self) -> usize {
+        match self {
+            Flat::F32(f) => f.len(),
+            Flat::F16(f) => f.len(),
+        }
+    }
+
+    /// `len` parameters from `at` as f32: borrowed, or converted into `scratch`.
+    fn f32s<'s>(&self, at: usize, len: usize, scratch: &'s mut [f32]) -> &'s [f32]
+    where
+        'a: 's,
+    {
+        match *self {
+            Flat::F32(f) => &f[at..at + len],
+            Flat::F16(f) => {
+                for (d, &h) in scratch[..len].iter_mut().zip(&f[at..at + len]) {
+                    *d = f16::from_bits(h).to_f32();
+                }
+                &scratch[..len]
+            }
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -91,10 +144,14 @@ pub struct InferenceMlp {
     layers: Vec<Layer>,
     layout: MlpLayout,
     flat: Vec<f32>,
+    /// `flat` rounded to half floats when [`Precision::F16`] is chosen, else empty.
+    flat16: Vec<u16>,
     gelu: GeluKind,
     eps: f32,
     a: Vec<f32>,
     b: Vec<f32>,
+    /// Bias, gamma and beta of one layer converted from f16.
+    params: Vec<f32>,
     kernel: MatVec,
     isa: Isa,
     out_in_a: bool,
@@ -189,11 +246,13 @@ impl InferenceMlp {
         Ok(Self {
             layers,
             flat: vec![0.0; layout.len()],
+            flat16: Vec::new(),
             layout,
             gelu,
             eps: layer_norm_eps as f32,
             a: vec![0.0; widest],
             b: vec![0.0; widest],
+            params: vec![0.0; 3 * widest],
             kernel: MatVec::Loop,
             isa: Isa::detect(),
             out_in_a: false,
@@ -223,6 +282,19 @@ impl InferenceMlp {
         self
     }
 
+    /// Chooses how [`forward`](Self::forward) stores this network's own weights.
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        self.flat16 = match precision {
+            Precision::F32 => Vec::new(),
+            Precision::F16 => to_f16_bits(&self.flat),
+        };
+        self
+    }
+
+    pub fn precision(&self) -> Precision {
+        if self.flat16.is_empty() { Precision::F32 } else { Precision::F16 }
+    }
+
     /// Input features.
     pub fn input_len(&self) -> usize {
         self.layers[0].input
@@ -235,9 +307,15 @@ impl InferenceMlp {
 
     /// Evaluates the network on one input vector; the result lives until the next call.
     pub fn forward(&mut self, x: &[f32]) -> &[f32] {
-        let flat = std::mem::take(&mut self.flat);
-        self.run(&flat, x);
-        self.flat = flat;
+        if self.flat16.is_empty() {
+            let flat = std::mem::take(&mut self.flat);
+            self.run(Flat::F32(&flat), x);
+            self.flat = flat;
+        } else {
+            let flat = std::mem::take(&mut self.flat16);
+            self.run(Flat::F16(&flat), x);
+            self.flat16 = flat;
+        }
         self.output()
     }
 
@@ -245,7 +323,14 @@ impl InferenceMlp {
     /// [`MlpLayout`]) instead of its own, reading them where they are.
     pub fn forward_with(&mut self, flat: &[f32], x: &[f32]) -> &[f32] {
         assert_eq!(flat.len(), self.layout.len(), "InferenceMlp parameter count");
-        self.run(flat, x);
+        self.run(Flat::F32(flat), x);
+        self.output()
+    }
+
+    /// [`forward_with`](Self::forward_with) for half-float parameters ([`to_f16_bits`]).
+    pub fn forward_with_f16(&mut self, flat: &[u16], x: &[f32]) -> &[f32] {
+        assert_eq!(flat.len(), self.layout.len(), "InferenceMlp parameter count");
+        self.run(Flat::F16(flat), x);
         self.output()
     }
 
@@ -254,10 +339,11 @@ impl InferenceMlp {
         if self.out_in_a { &self.a[..n_out] } else { &self.b[..n_out] }
     }
 
-    fn run(&mut self, flat: &[f32], x: &[f32]) {
+    fn run(&mut self, flat: Flat<'_>, x: &[f32]) {
         assert_eq!(x.len(), self.input_len(), "InferenceMlp input length");
-        let Self { layers, gelu, eps, a, b, kernel, isa, .. } = self;
-        let args = Args { layers, flat, gelu: *gelu, eps: *eps, kernel: *kernel, x, a, b };
+        debug_assert_eq!(flat.len(), self.layout.len());
+        let Self { layers, gelu, eps, a, b, params, kernel, isa, .. } = self;
+        let args = Args { layers, flat, gelu: *gelu, eps: *eps, kernel: *kernel, isa: *isa, x, a, b, params };
         let in_a = match isa {
             // SAFETY: the features these functions are compiled for were detected at run time.
             #[cfg(target_arch = "x86_64")]
@@ -277,13 +363,15 @@ impl InferenceMlp {
 
 struct Args<'a> {
     layers: &'a [Layer],
-    flat: &'a [f32],
+    flat: Flat<'a>,
     gelu: GeluKind,
     eps: f32,
     kernel: MatVec,
+    isa: Isa,
     x: &'a [f32],
     a: &'a mut [f32],
     b: &'a mut [f32],
+    params: &'a mut [f32],
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -301,7 +389,7 @@ fn forward_avx2(args: Args<'_>) -> bool {
 /// Runs every layer, ping-ponging between `a` and `b`; returns whether the output is in `a`.
 #[inline(always)]
 fn forward_body<const FMA: bool>(args: Args<'_>) -> bool {
-    let Args { layers, flat, gelu, eps, kernel, x, a, b } = args;
+    let Args { layers, flat, gelu, eps, kernel, isa, x, a, b, params } = args;
     let last = layers.len() - 1;
     let mut in_a = false; // where the current input lives (initially `x`)
     for (i, layer) in layers.iter().enumerate() {
@@ -312,11 +400,14 @@ fn forward_body<const FMA: bool>(args: Args<'_>) -> bool {
         } else {
             (&b[..layer.input], &mut a[..layer.output])
         };
-        let weight = &flat[layer.weight..layer.weight + layer.input * layer.output];
-        let bias = &flat[layer.bias..layer.bias + layer.output];
-        match kernel {
-            MatVec::Loop => matvec::<FMA>(src, weight, bias, dst),
-            MatVec::Gemm => matvec_gemm(src, weight, bias, dst),
+        let (bias_buf, rest) = params.split_at_mut(layer.output);
+        let (gamma_buf, beta_buf) = rest.split_at_mut(layer.output);
+        let bias = flat.f32s(layer.bias, layer.output, bias_buf);
+        let (w_at, w_len) = (layer.weight, layer.input * layer.output);
+        match (flat, kernel) {
+            (Flat::F32(f), MatVec::Loop) => matvec::<FMA>(src, &f[w_at..w_at + w_len], bias, dst),
+            (Flat::F32(f), MatVec::Gemm) => matvec_gemm(src, &f[w_at..w_at + w_len], bias, dst),
+            (Flat::F16(f), _) => matvec_f16(isa, src, &f[w_at..w_at + w_len], bias, dst),
         }
         if i < last {
             match gelu {
@@ -324,7 +415,8 @@ fn forward_body<const FMA: bool>(args: Args<'_>) -> bool {
                 GeluKind::Erf => dst.iter_mut().for_each(|v| *v = gelu_erf::<FMA>(*v)),
             }
             if let Some((g, be)) = layer.norm {
-                let (gamma, beta) = (&flat[g..g + layer.output], &flat[be..be + layer.output]);
+                let gamma = flat.f32s(g, layer.output, gamma_buf);
+                let beta = flat.f32s(be, layer.output, beta_buf);
                 layer_norm::<FMA>(dst, gamma, beta, eps);
             }
         }
@@ -332,6 +424,105 @@ fn forward_body<const FMA: bool>(args: Args<'_>) -> bool {
     }
     in_a
 }
+
+/// `y = x W + bias` with `W` as half-float bit patterns, widened to f32 as it is loaded.
+fn matvec_f16(isa: Isa, x: &[f32], w: &[u16], bias: &[f32], y: &mut [f32]) {
+    assert_eq!(w.len(), x.len() * y.len());
+    match isa {
+        // SAFETY: `isa` was detected at run time (AVX-512F implies F16C's zmm form).
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { matvec_f16_avx512(x, w, bias, y) },
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 if is_x86_feature_detected!("f16c") => {
+            // SAFETY: AVX2, FMA (by `Isa::Avx2`) and F16C were detected at run time.
+            unsafe { matvec_f16_avx2(x, w, bias, y) }
+        }
+        _ => {
+            y.copy_from_slice(bias);
+            for (&xi, wi) in x.iter().zip(w.chunks_exact(y.len())) {
+                for (yj, &h) in y.iter_mut().zip(wi) {
+                    *yj += xi * f16::from_bits(h).to_f32();
+                }
+            }
+        }
+    }
+}
+
+/// One shape for both widths: four weight rows per pass over `y`, `LANES` outputs per
+/// register, the ragged end of each row in scalar code.
+macro_rules! matvec_f16_simd {
+    ($name:ident, $features:literal, $lanes:literal, $load:expr, $splat:expr, $fma:expr, $loadf:expr, $store:expr) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        fn $name(x: &[f32], w: &[u16], bias: &[f32], y: &mut [f32]) {
+            let n = y.len();
+            y.copy_from_slice(bias);
+            let vec_n = n / $lanes * $lanes;
+            let full = x.len() / 4 * 4;
+            let yp = y.as_mut_ptr();
+            let wp = w.as_ptr();
+            let tail = |y: &mut [f32], r: usize, xr: f32| {
+                for j in vec_n..n {
+                    y[j] += xr * f16::from_bits(w[r * n + j]).to_f32();
+                }
+            };
+            for r in (0..full).step_by(4) {
+                let xs = [$splat(x[r]), $splat(x[r + 1]), $splat(x[r + 2]), $splat(x[r + 3])];
+                let mut j = 0;
+                while j < vec_n {
+                    // SAFETY: rows r..r+4 exist (r + 3 < full <= x.len()) and j + LANES <= n,
+                    // so every read is inside `w` (x.len() * n values) and `y` (n values).
+                    unsafe {
+                        let mut acc = $loadf(yp.add(j));
+                        for (k, &xk) in xs.iter().enumerate() {
+                            acc = $fma(xk, $load(wp.add((r + k) * n + j)), acc);
+                        }
+                        $store(yp.add(j), acc);
+                    }
+                    j += $lanes;
+                }
+                for k in 0..4 {
+                    tail(y, r + k, x[r + k]);
+                }
+            }
+            for r in full..x.len() {
+                let xr = $splat(x[r]);
+                let mut j = 0;
+                while j < vec_n {
+                    // SAFETY: as above, for the single row r < x.len().
+                    unsafe { $store(yp.add(j), $fma(xr, $load(wp.add(r * n + j)), $loadf(yp.add(j)))) };
+                    j += $lanes;
+                }
+                tail(y, r, x[r]);
+            }
+        }
+    };
+}
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64 as x86;
+
+matvec_f16_simd!(
+    matvec_f16_avx512,
+    "avx512f",
+    16,
+    |p: *const u16| x86::_mm512_cvtph_ps(x86::_mm256_loadu_si256(p as *const x86::__m256i)),
+    |v: f32| x86::_mm512_set1_ps(v),
+    |a, b, c| x86::_mm512_fmadd_ps(a, b, c),
+    |p: *const f32| x86::_mm512_loadu_ps(p),
+    |p: *mut f32, v| x86::_mm512_storeu_ps(p, v)
+);
+
+matvec_f16_simd!(
+    matvec_f16_avx2,
+    "avx2,fma,f16c",
+    8,
+    |p: *const u16| x86::_mm256_cvtph_ps(x86::_mm_loadu_si128(p as *const x86::__m128i)),
+    |v: f32| x86::_mm256_set1_ps(v),
+    |a, b, c| x86::_mm256_fmadd_ps(a, b, c),
+    |p: *const f32| x86::_mm256_loadu_ps(p),
+    |p: *mut f32, v| x86::_mm256_storeu_ps(p, v)
+);
 
 #[inline(always)]
 fn fma<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
@@ -600,6 +791,56 @@ mod tests {
         assert_eq!(erf_f32::<false>(10.0), 1.0);
         assert!(gelu_tanh::<false>(-50.0).abs() < 1e-30);
         assert_eq!(gelu_tanh::<false>(50.0), 50.0);
+    }
+
+    /// Every instruction set this machine runs, portable first.
+    fn isas() -> Vec<Isa> {
+        let mut all = vec![Isa::Portable];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                all.push(Isa::Avx2);
+            }
+            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
+                all.push(Isa::Avx512);
+            }
+        }
+        all
+    }
+
+    #[test]
+    fn f16_weights_compute_what_f32_does_on_the_rounded_weights() {
+        // Odd widths exercise the scalar ends of the SIMD rows (16 and 8 lanes) and the
+        // rows left over after groups of four.
+        for (cfg, seed) in [
+            (MlpConfig::new(20, &[512, 512, 512, 512], 6, true), 4),
+            (MlpConfig::new(7, &[37, 19], 3, true), 5),
+            (MlpConfig::new(5, &[], 2, false), 6),
+        ] {
+            let mlp = perturbed(&cfg, seed);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
+            let x: Vec<f32> = (0..cfg.input).map(|_| rng.random_range(-3.0..3.0)).collect();
+            for isa in isas() {
+                let mut half = InferenceMlp::from_mlp(&mlp).with_precision(Precision::F16);
+                half.isa = isa;
+                assert_eq!(half.precision(), Precision::F16);
+                let mut rounded = InferenceMlp::from_mlp(&mlp);
+                rounded.isa = isa;
+                rounded.flat = rounded.flat.iter().map(|&v| f16::from_f32(v).to_f32()).collect();
+                let want = rounded.forward(&x).to_vec();
+                let got = half.forward(&x).to_vec();
+                let from_bits = half.clone().forward_with_f16(&to_f16_bits(&rounded.flat), &x).to_vec();
+                let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                for ((g, b), w) in got.iter().zip(&from_bits).zip(&want) {
+                    assert!((g - w).abs() <= 1e-5 * scale, "{cfg:?} {isa:?}: {g} vs {w}");
+                    assert_eq!(g, b, "{cfg:?} {isa:?}: own weights vs the same bits passed in");
+                }
+                // Against the f32 network itself, the rounding shows: ~2^-11 per weight.
+                let exact = InferenceMlp::from_mlp(&mlp).forward(&x).to_vec();
+                let err = got.iter().zip(&exact).fold(0.0f32, |m, (g, e)| m.max((g - e).abs()));
+                assert!(err > 0.0 && err <= 2e-2 * scale, "{cfg:?} {isa:?}: f16 error {err} (scale {scale})");
+            }
+        }
     }
 
     #[test]

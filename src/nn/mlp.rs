@@ -6,12 +6,13 @@
 //! (`x = self.activations(x); if self.layer_norm: x = nn.LayerNorm()(x)`), and so do we.
 //!
 //! Defaults follow the JAX/Flax code: GELU is `jax.nn.gelu`'s default tanh approximation
-//! ([`GeluKind::Tanh`]; burn's [`Gelu`] can do both), LayerNorm epsilon is Flax's 1e-6
+//! ([`GeluKind::Tanh`], evaluated by [`gelu`]), LayerNorm epsilon is Flax's 1e-6
 //! (burn's own default is 1e-5), kernels are `variance_scaling(1, "fan_avg", "uniform")` and
 //! biases zero.
 use anyhow::{Result, ensure};
 use burn::module::{Module, Param};
-use burn::nn::{Gelu, LayerNorm, LayerNormConfig, Linear};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear};
+use burn::tensor::activation;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -120,11 +121,27 @@ impl MlpConfig {
         } else {
             Vec::new()
         };
-        let gelu = match self.gelu {
-            GeluKind::Tanh => Gelu::new_approximate(),
-            GeluKind::Erf => Gelu::new(),
-        };
-        Ok(Mlp { layers, norms, gelu, config: self.clone() })
+        Ok(Mlp { layers, norms, config: self.clone() })
+    }
+}
+
+/// GELU of either form.
+///
+/// The tanh form is evaluated as `x σ(2u)`, `u = sqrt(2/π) (x + 0.044715 x³)`, which is the
+/// same function (`(1 + tanh u) / 2 = σ(2u)`) written in the operations burn-flex runs fast:
+/// burn's own `gelu_approximate` computes `x³` with a scalar `powf` and `tanh` with libm's
+/// scalar `tanhf`, and the two took 47% of a MAC-Flow update under `perf`; `sigmoid` has a
+/// one-pass backward in burn-flex. The erf form is burn's, whose backward is one pass too.
+pub fn gelu<const D: usize>(x: Tensor<D>, kind: GeluKind) -> Tensor<D> {
+    match kind {
+        GeluKind::Tanh => {
+            const TWO_SQRT_2_OVER_PI: f64 =
+                2.0 * std::f64::consts::FRAC_2_SQRT_PI * std::f64::consts::FRAC_1_SQRT_2;
+            let inner =
+                (x.clone() * x.clone() * (TWO_SQRT_2_OVER_PI * 0.044715) + TWO_SQRT_2_OVER_PI) * x.clone();
+            activation::sigmoid(inner) * x
+        }
+        GeluKind::Erf => activation::gelu(x),
     }
 }
 
@@ -163,8 +180,6 @@ pub struct Mlp {
     pub layers: Vec<Linear>,
     /// One LayerNorm per hidden layer, or none.
     pub norms: Vec<LayerNorm>,
-    /// The activation (tanh or erf form per the config).
-    pub gelu: Gelu,
     /// The config the network was built from.
     #[module(skip)]
     pub config: MlpConfig,
@@ -178,7 +193,7 @@ impl Mlp {
         for (i, layer) in self.layers.iter().enumerate() {
             x = layer.forward(x);
             if i < last {
-                x = self.gelu.forward(x);
+                x = gelu(x, self.config.gelu);
                 if let Some(norm) = self.norms.get(i) {
                     x = norm.forward(x);
                 }
