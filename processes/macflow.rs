@@ -243,7 +243,7 @@ enum BenchCommand {
 
 fn parse_strategy(s: &str) -> Result<macflow::runtime::wait::WaitStrategy> {
     serde_json::from_value(serde_json::Value::String(s.to_string()))
-        .map_err(|_| anyhow::anyhow!("--strategy '{s}': expected spin, yield, event or hybrid"))
+        .map_err(|_| anyhow::anyhow!("--strategy '{s}': expected spin, yield, event, hybrid or futex"))
 }
 
 fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {

@@ -343,7 +343,8 @@ fn uds_recv(
         }
         let blocking = match strategy {
             WaitStrategy::Spin | WaitStrategy::Yield => false,
-            WaitStrategy::Event => true,
+            // The socket is its own wake-up: both blocking strategies are a blocking recv.
+            WaitStrategy::Event | WaitStrategy::Futex => true,
             WaitStrategy::Hybrid => now >= spin_until,
         };
         sock.set_nonblocking(!blocking)?;

@@ -12,6 +12,7 @@
 pub mod actor_node;
 pub mod bench_ipc;
 pub mod env_node;
+pub mod futex;
 pub mod graph;
 pub mod latency;
 pub mod learner_node;

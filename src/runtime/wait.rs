@@ -1,9 +1,11 @@
 //! How a process waits for its next message: busy-polling, polling with
-//! `sched_yield`, blocking on an iceoryx2 event, or spinning briefly before blocking.
+//! `sched_yield`, blocking on an iceoryx2 event, spinning briefly before blocking, or
+//! sleeping on a futex word in shared memory ([`super::futex`]).
 //!
 //! With 6 actors, the env and the learner on 2 cores, pure spinning starves whoever is not
 //! scheduled; `macflow bench ipc` measures every strategy in that oversubscribed setting,
 //! and the default is the one its numbers pick (see the README).
+use super::futex::WakeWord;
 use anyhow::{Context, Result};
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
@@ -25,11 +27,19 @@ pub enum WaitStrategy {
     Event,
     /// Spin for `spin_us`, then block on the event.
     Hybrid,
+    /// Sleep on a futex word in shared memory that the sender bumps after publishing
+    /// ([`super::futex`]): the kernel's cheapest cross-process wake-up.
+    Futex,
 }
 
 impl WaitStrategy {
-    pub const ALL: [WaitStrategy; 4] =
-        [WaitStrategy::Spin, WaitStrategy::Yield, WaitStrategy::Event, WaitStrategy::Hybrid];
+    pub const ALL: [WaitStrategy; 5] = [
+        WaitStrategy::Spin,
+        WaitStrategy::Yield,
+        WaitStrategy::Event,
+        WaitStrategy::Hybrid,
+        WaitStrategy::Futex,
+    ];
 
     /// Whether senders must raise an event after publishing.
     pub fn uses_events(self) -> bool {
@@ -42,6 +52,7 @@ impl WaitStrategy {
             WaitStrategy::Yield => "yield",
             WaitStrategy::Event => "event",
             WaitStrategy::Hybrid => "hybrid",
+            WaitStrategy::Futex => "futex",
         }
     }
 }
@@ -63,6 +74,7 @@ pub struct Waiter {
     strategy: WaitStrategy,
     spin: Duration,
     listener: Option<Listener<ipc::Service>>,
+    word: Option<WakeWord>,
 }
 
 impl Waiter {
@@ -85,7 +97,8 @@ impl Waiter {
         } else {
             None
         };
-        Ok(Waiter { strategy, spin, listener })
+        let word = (strategy == WaitStrategy::Futex).then(|| WakeWord::open(event)).transpose()?;
+        Ok(Waiter { strategy, spin, listener, word })
     }
 
     /// Calls `poll` until it yields a value or `deadline` passes (then `None`).
@@ -96,6 +109,8 @@ impl Waiter {
     ) -> Result<Option<T>> {
         let spin_until = Instant::now() + self.spin;
         loop {
+            // Read before polling: a wake after this read makes the sleep below return.
+            let seen = self.word.as_ref().map(WakeWord::seq);
             if let Some(v) = poll()? {
                 return Ok(Some(v));
             }
@@ -107,6 +122,11 @@ impl Waiter {
                 WaitStrategy::Spin => std::hint::spin_loop(),
                 WaitStrategy::Yield => std::thread::yield_now(),
                 WaitStrategy::Hybrid if now < spin_until => std::hint::spin_loop(),
+                WaitStrategy::Futex => {
+                    let word = self.word.as_ref().expect("the futex strategy has a word");
+                    // A signal ends the sleep early; the caller's loop sees the stop.
+                    word.sleep(seen.unwrap_or(0), (deadline - now).min(Duration::from_millis(20)));
+                }
                 WaitStrategy::Event | WaitStrategy::Hybrid => {
                     // Pending notifications are kept by the listener, so one raised between
                     // `poll` and here returns at once; the cap bounds a lost wake-up.
@@ -129,6 +149,7 @@ impl Waiter {
 /// The sending side: raises the event a [`Waiter`] blocks on (a no-op for polling).
 pub struct Waker {
     notifier: Option<Notifier<ipc::Service>>,
+    word: Option<WakeWord>,
 }
 
 impl Waker {
@@ -144,10 +165,14 @@ impl Waker {
         } else {
             None
         };
-        Ok(Waker { notifier })
+        let word = (strategy == WaitStrategy::Futex).then(|| WakeWord::open(event)).transpose()?;
+        Ok(Waker { notifier, word })
     }
 
     pub fn wake(&self) -> Result<()> {
+        if let Some(w) = &self.word {
+            w.wake();
+        }
         if let Some(n) = &self.notifier {
             n.notify().map_err(|e| anyhow::anyhow!("notify: {e:?}"))?;
         }
