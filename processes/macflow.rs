@@ -205,7 +205,7 @@ enum BenchCommand {
         #[arg(long, default_value_t = 50)]
         spin_us: u64,
         /// The strategy whose figures go under the top-level keys.
-        #[arg(long, default_value = "event")]
+        #[arg(long, default_value = "futex")]
         strategy: String,
         #[arg(long)]
         report: Option<PathBuf>,

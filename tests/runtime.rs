@@ -242,6 +242,14 @@ fn ctrl_c_stops_the_graph_cleanly() {
     let published = env["transitions_published"].as_u64().unwrap();
     assert!(published > 0 && published < 100_000);
     assert!(pids(&[&run.display().to_string()]).is_empty(), "no orphan processes");
+    let run_id = json(&run.join("run.json"))["run_id"].as_u64().unwrap();
+    let ours = format!("macflow-wake.macflow.{run_id:016x}.");
+    let left: Vec<_> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&ours))
+        .collect();
+    assert!(left.is_empty(), "the run's wake-up words were left behind: {left:?}");
 }
 
 #[test]
@@ -280,9 +288,19 @@ fn resources_of_a_crashed_run_are_cleaned_at_the_next_launch() {
     std::thread::sleep(Duration::from_millis(1500));
     actor.kill().unwrap();
     actor.wait().unwrap();
+    // The futex wait strategy's wake-up word, in /dev/shm, outlives the actor too.
+    let words = || {
+        std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with("macflow-wake.macflow.000000000000dead."))
+            .count()
+    };
+    assert!(words() >= 1, "the crashed actor left no wake-up word to clean");
     finish(launch(&g));
     let report = json(&run_dir(dir.path()).join("report.json"));
     assert!(report["dead_nodes_cleaned"].as_u64().unwrap() >= 1, "{report}");
+    assert_eq!(words(), 0, "the crashed run's wake-up words survived the next launch");
 }
 
 #[test]

@@ -42,7 +42,7 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
         &node,
         g.runtime.wait,
         Duration::from_micros(g.runtime.spin_us),
-        &topics.observation_ready(agent),
+        &topics.observations_ready(),
     )?;
     let act_pub = ix(ports::action(&node, &topics, agent)?.publisher_builder().create(), "action publisher")?;
     let waker = Waker::new(&node, g.runtime.wait, &topics.action_ready())?;

@@ -104,6 +104,8 @@ pub fn run(opts: &IpcBenchOptions) -> Result<IpcReport> {
             strategies.entry(transport.name().to_string()).or_default().insert(strategy.name(), fig);
         }
     }
+    // The echo processes are gone; their wake-up words are unheld now.
+    super::futex::remove_stale();
     let pick = |t: &str| strategies[t][opts.default_strategy.name()].clone();
     let (weights_bytes, weights_publish_us) = weights_publish(opts.agents)?;
     Ok(IpcReport {
@@ -203,7 +205,7 @@ enum EnvSide {
     Ice {
         _node: iceoryx2::node::Node<ports::Ipc>,
         obs: Vec<iceoryx2::port::publisher::Publisher<ports::Ipc, Observation, ()>>,
-        wake: Vec<Waker>,
+        wake: Waker,
         act: Vec<iceoryx2::port::subscriber::Subscriber<ports::Ipc, ActionMsg, ()>>,
         waiter: Box<Waiter>,
         run_id: u64,
@@ -225,14 +227,13 @@ impl EnvSide {
                 let node = ports::node(&format!("macflow-{run_id:x}-bench-env"))?;
                 let topics = Topics::new(run_id);
                 let mut obs = vec![];
-                let mut wake = vec![];
+                let wake = Waker::new(&node, s, &topics.observations_ready())?;
                 let mut act = vec![];
                 for i in 0..n {
                     obs.push(ix(
                         ports::observation(&node, &topics, i)?.publisher_builder().create(),
                         "publisher",
                     )?);
-                    wake.push(Waker::new(&node, s, &topics.observation_ready(i))?);
                     act.push(ix(
                         ports::action(&node, &topics, i)?.subscriber_builder().create(),
                         "subscriber",
@@ -263,8 +264,8 @@ impl EnvSide {
                     m.stamp.sent_ns = now_ns();
                     sent[i] = m.stamp.sent_ns;
                     ix(obs[i].send_copy(m), "send")?;
-                    wake[i].wake()?;
                 }
+                wake.wake()?;
                 let mut missing = n;
                 let mut got = vec![false; n];
                 let done = waiter.wait_until(until, || {
@@ -402,7 +403,7 @@ pub fn echo(
             let topics = Topics::new(run_id);
             let sub =
                 ix(ports::observation(&node, &topics, agent)?.subscriber_builder().create(), "subscriber")?;
-            let waiter = Waiter::new(&node, s, spin, &topics.observation_ready(agent))?;
+            let waiter = Waiter::new(&node, s, spin, &topics.observations_ready())?;
             let publ = ix(ports::action(&node, &topics, agent)?.publisher_builder().create(), "publisher")?;
             let waker = Waker::new(&node, s, &topics.action_ready())?;
             while !ports::stop_requested(&node, Duration::ZERO) {

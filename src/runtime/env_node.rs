@@ -53,17 +53,16 @@ pub fn run(run_dir: &Path) -> Result<EnvReport> {
     let strategy = g.runtime.wait;
 
     let mut obs_pub = Vec::with_capacity(n);
-    let mut obs_wake = Vec::with_capacity(n);
     let mut act_sub = Vec::with_capacity(n);
     for i in 0..n {
         obs_pub.push(ix(
             ports::observation(&node, &topics, i)?.publisher_builder().create(),
             "observation publisher",
         )?);
-        obs_wake.push(Waker::new(&node, strategy, &topics.observation_ready(i))?);
         act_sub
             .push(ix(ports::action(&node, &topics, i)?.subscriber_builder().create(), "action subscriber")?);
     }
+    let obs_wake = Waker::new(&node, strategy, &topics.observations_ready())?;
     let action_waiter =
         Waiter::new(&node, strategy, Duration::from_micros(g.runtime.spin_us), &topics.action_ready())?;
     let history = transition_history(g.phases.online_steps);
@@ -148,8 +147,8 @@ pub fn run(run_dir: &Path) -> Result<EnvReport> {
             m.stamp.sent_ns = now_ns();
             sent_ns[i] = m.stamp.sent_ns;
             ix(obs_pub[i].send_copy(m), "send observation")?;
-            obs_wake[i].wake()?;
         }
+        obs_wake.wake()?;
         let mut joint: Vec<Option<Action>> = vec![None; n];
         let mut missing = n;
         let until = Instant::now() + deadline;

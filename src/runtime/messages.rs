@@ -10,8 +10,9 @@
 //! consumer checks order and detects loss or duplication.
 use iceoryx2::prelude::*;
 
-/// Bumped whenever a payload layout below changes; checked on every received header.
-pub const PROTOCOL_VERSION: u32 = 1;
+/// Bumped whenever a payload layout or a topic below changes; checked on every received
+/// header.
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Widest observation a message holds (MA-MuJoCo Ant 2x4 with k = 1 has 63).
 pub const MAX_OBS: usize = 128;
@@ -278,13 +279,19 @@ impl Topics {
         Topics { prefix: format!("macflow/{run_id:016x}") }
     }
 
+    /// What every service name of the run starts with.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
     /// Agent i's observations (publish-subscribe, [`Observation`]).
     pub fn observation(&self, agent: usize) -> String {
         format!("{}/agent/{agent}/observation", self.prefix)
     }
-    /// Wakes actor i when its observation is out (event).
-    pub fn observation_ready(&self, agent: usize) -> String {
-        format!("{}/agent/{agent}/observation_ready", self.prefix)
+    /// Wakes every actor once all agents' observations of a step are out (event): one
+    /// wake-up per step instead of one per agent; each actor then polls its own topic.
+    pub fn observations_ready(&self) -> String {
+        format!("{}/observations_ready", self.prefix)
     }
     /// Agent i's actions (publish-subscribe, [`ActionMsg`]).
     pub fn action(&self, agent: usize) -> String {

@@ -97,6 +97,8 @@ pub fn prepare(graph_file: &Path, progress: bool) -> Result<Prepared> {
     }
     let dataset = ensure_dataset(&graph, progress)?;
     let dead_nodes_cleaned = ports::cleanup_dead_nodes();
+    // Wake-up words no live process holds are a crashed run's (see `futex`).
+    super::futex::remove_stale();
     let run_id: u64 = rand::random::<u64>() ^ std::process::id() as u64;
     let run_dir = graph.out.join(format!("{}-{run_id:016x}", graph.name));
     std::fs::create_dir_all(run_dir.join("logs")).with_context(|| format!("create {}", run_dir.display()))?;
@@ -218,6 +220,7 @@ pub fn run(graph_file: &Path, progress: bool) -> Result<RunReport> {
     bar.finish_and_clear();
     // Stop whoever is left (actors wait for observations forever; the env may be paced).
     stop_all(&mut procs);
+    super::futex::remove_run(super::messages::Topics::new(info.run_id).prefix());
     if let Some(e) = failure {
         return Err(e);
     }

@@ -20,15 +20,16 @@ pub enum WaitStrategy {
     Spin,
     /// Poll, yielding the core between polls.
     Yield,
-    /// Block on an iceoryx2 event the sender raises after publishing. The default:
-    /// `macflow bench ipc` on 2 cores with 6 actors and a busy learner gives it the best
-    /// p99 of the four (spinning starves the other processes; see the README).
-    #[default]
+    /// Block on an iceoryx2 event the sender raises after publishing (iceoryx2 wakes the
+    /// listener through a Unix datagram socket).
     Event,
     /// Spin for `spin_us`, then block on the event.
     Hybrid,
     /// Sleep on a futex word in shared memory that the sender bumps after publishing
-    /// ([`super::futex`]): the kernel's cheapest cross-process wake-up.
+    /// ([`super::futex`]). The default: `macflow bench ipc` on 2 cores with 6 actors and a
+    /// busy learner gives it the lowest p50 and p99 of the blocking strategies, below the
+    /// Unix-socket baseline (spinning and yielding starve the other processes; README).
+    #[default]
     Futex,
 }
 
@@ -65,6 +66,8 @@ fn event_service(
     node.service_builder(&event.try_into().with_context(|| format!("service name {event}"))?)
         .event()
         .max_notifiers(256)
+        // All actors listen on one observation event; restarted ones briefly twice.
+        .max_listeners(256)
         .open_or_create()
         .map_err(|e| anyhow::anyhow!("event service {event}: {e:?}"))
 }
