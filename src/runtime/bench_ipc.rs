@@ -205,7 +205,7 @@ enum EnvSide {
     Ice {
         _node: iceoryx2::node::Node<ports::Ipc>,
         obs: Vec<iceoryx2::port::publisher::Publisher<ports::Ipc, Observation, ()>>,
-        wake: Waker,
+        wake: Box<Waker>,
         act: Vec<iceoryx2::port::subscriber::Subscriber<ports::Ipc, ActionMsg, ()>>,
         waiter: Box<Waiter>,
         run_id: u64,
@@ -240,7 +240,7 @@ impl EnvSide {
                     )?);
                 }
                 let waiter = Waiter::new(&node, s, spin, &topics.action_ready())?;
-                EnvSide::Ice { _node: node, obs, wake, act, waiter: Box::new(waiter), run_id }
+                EnvSide::Ice { _node: node, obs, wake: Box::new(wake), act, waiter: Box::new(waiter), run_id }
             }
             Transport::Uds => {
                 let path = dir.join(format!("{run_id:x}-env.sock"));
