@@ -282,6 +282,10 @@ pub struct TrainBench {
     /// One 10-step Euler rollout of the joint flow at this batch size (an update has two
     /// with the paper's TD actions).
     pub ms_per_flow_rollout: f64,
+    /// Where `ms_per_update` goes: mean milliseconds per update of each phase (flow BC,
+    /// the TD target's next actions and target critics, the critic step, the distillation
+    /// target's flow rollout, the actor step, Polyak), over all measured updates.
+    pub phases_ms: BTreeMap<String, f64>,
     pub updates_per_round: usize,
     pub rounds: usize,
     pub machine: String,
@@ -318,6 +322,7 @@ pub fn bench_train(
             algo.update(&sampler.sample(batch_size, &mut rng), &mut rng)?;
         }
     }
+    paper.record_phases();
     let (mut a, mut b, mut f) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..rounds {
         for (algo, out) in [(&mut paper, &mut a), (&mut one_step, &mut b)] {
@@ -338,6 +343,7 @@ pub fn bench_train(
         ms_per_update: median(a),
         ms_per_update_td_one_step: median(b),
         ms_per_flow_rollout: median(f),
+        phases_ms: paper.phase_times().map(|p| p.mean_ms()).unwrap_or_default(),
         updates_per_round: updates,
         rounds,
         machine: machine(),

@@ -292,6 +292,20 @@ fn lean_deployment_path_matches_act() {
 fn benchmarks_run_at_tiny_size() {
     let b = macflow::bench::bench_train("hopper-3x1", &[16], 8, 2, 1).unwrap();
     assert!(b.ms_per_update > 0.0 && b.ms_per_update_td_one_step > 0.0 && b.ms_per_flow_rollout > 0.0);
+    // Every phase of Algorithm 1's update is accounted for.
+    let phases: Vec<&str> = b.phases_ms.keys().map(String::as_str).collect();
+    assert_eq!(
+        phases,
+        [
+            "actor_step",
+            "critic_step",
+            "distill_flow_rollout",
+            "flow_bc",
+            "polyak",
+            "td_next_actions",
+            "td_target_critics"
+        ]
+    );
     let i = macflow::bench::bench_inference("hopper-3x1", &[16], 5).unwrap();
     assert!(i.one_step_us_p50 > 0.0 && i.flow10_us_p50 > 0.0 && i.ddpm200_us_p50 > 0.0);
     // 200 network evaluations cost more than 10, which cost more than one.

@@ -36,6 +36,7 @@ use super::nets::{
     AgentMlp, Sharing, TwinCritic, TwinJoint, check_action_spaces, check_batch, euler, flow_matching_loss,
     normal, output_to_action, pad_observations, padded_agent_obs, tensor2, to_vec, uniform,
 };
+use super::phases::{Laps, PhaseTimes};
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
@@ -197,6 +198,8 @@ pub struct MacFlow {
     /// Inference copies (no autodiff), rebuilt after each update when first needed.
     deploy: RefCell<Option<MacFlowNets>>,
     updates: u64,
+    /// Wall time per phase of `update`, once [`MacFlow::record_phases`] is called.
+    phases: Option<PhaseTimes>,
 }
 
 fn build_nets(cfg: &MacFlowConfig, s: Shape, seed: u64, device: &Device) -> Result<MacFlowNets> {
@@ -288,6 +291,7 @@ impl MacFlow {
             infer_device: device_kind.device(),
             nets: Some(nets),
             deploy: RefCell::new(None),
+            phases: None,
             updates: 0,
         })
     }
@@ -493,6 +497,16 @@ impl MacFlow {
 
     /// One Euler rollout of the joint flow (Algorithm 2) for a batch of `b` joint
     /// observations: the unit of work the TD target and the distillation target cost.
+    /// Starts summing the wall time of each phase of [`Algorithm::update`] (benchmarks).
+    pub fn record_phases(&mut self) {
+        self.phases = Some(PhaseTimes::default());
+    }
+
+    /// The phase times since [`record_phases`](Self::record_phases).
+    pub fn phase_times(&self) -> Option<&PhaseTimes> {
+        self.phases.as_ref()
+    }
+
     pub fn time_flow_rollout(&self, b: usize, rng: &mut ChaCha8Rng) -> std::time::Duration {
         let Shape { n, o, a, .. } = self.shape;
         let obs = vec![0.1f32; b * n * o];
@@ -532,6 +546,7 @@ impl Algorithm for MacFlow {
 
         // Inference copies of the networks as they are before this update: the TD target
         // uses them (the flow and target critics), as Algorithm 1 does.
+        let mut laps = Laps::new(self.phases.is_some());
         let before = self.nets().valid();
         let mut nets = self.nets.take().expect("networks present");
 
@@ -568,6 +583,7 @@ impl Algorithm for MacFlow {
             }
         };
         m.insert("flow_loss".into(), flow_loss);
+        laps.lap("flow_bc");
 
         // 2. Critic: TD on Q_tot with next actions from the flow (or the one-step policy).
         let z_next = normal(rng, b * n * a);
@@ -581,7 +597,9 @@ impl Algorithm for MacFlow {
                 self.to_actions(&out, batch.next_legal.as_deref())
             }
         };
+        laps.lap("td_next_actions");
         let q_next = self.target_q_tot(&before, &batch.next_obs, &next_actions, b);
+        laps.lap("td_target_critics");
         let targets: Vec<f32> = (0..b)
             .map(|i| {
                 let r = batch.rewards[i * n..(i + 1) * n].iter().sum::<f32>() / n as f32;
@@ -629,12 +647,15 @@ impl Algorithm for MacFlow {
             }
         }
 
+        laps.lap("critic_step");
+
         // 3. Distillation with Q maximization (eq. 9), same noise z for both policies.
         if cfg.distill {
             let z = normal(rng, b * n * a);
             let flow_out = self.sample_flow(&before, &batch.obs, z.clone(), b);
             let target = if discrete { self.to_actions(&flow_out, batch.legal.as_deref()) } else { flow_out };
             let target = tensor2(target, b * n, a, &dev);
+            laps.lap("distill_flow_rollout");
             let out =
                 nets.one_step_policy.forward(Tensor::cat(vec![obs_agent(), tensor2(z, b * n, a, &dev)], 1));
             let (distill, q_tot) = if discrete {
@@ -684,6 +705,8 @@ impl Algorithm for MacFlow {
             nets.one_step_policy = self.actor_opt.step(nets.one_step_policy, actor_loss);
         }
 
+        laps.lap("actor_step");
+
         // Polyak-averaged target critics.
         match cfg.critic {
             CriticKind::Igm => {
@@ -696,6 +719,10 @@ impl Algorithm for MacFlow {
                 nets.target_central_critic =
                     Some(polyak_update(nets.target_central_critic.take().expect("target"), online, cfg.tau)?);
             }
+        }
+        laps.lap("polyak");
+        if let Some(p) = &mut self.phases {
+            p.add(laps);
         }
         self.nets = Some(nets);
         *self.deploy.borrow_mut() = None;

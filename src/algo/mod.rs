@@ -13,6 +13,7 @@ pub mod fql;
 pub mod macflow;
 pub mod matd3bc;
 pub mod nets;
+pub mod phases;
 
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};

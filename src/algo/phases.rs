@@ -1,0 +1,72 @@
+//! Wall time per phase of an update (flow BC, TD target, critic step, ...), summed over
+//! updates: what `macflow bench train` reports as `phases_ms`. Off unless asked for, and
+//! then only `Instant::now()` at each phase boundary.
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+/// The laps of one update; does nothing when disabled.
+pub struct Laps {
+    last: Option<Instant>,
+    laps: Vec<(&'static str, Duration)>,
+}
+
+impl Laps {
+    pub fn new(enabled: bool) -> Self {
+        Laps { last: enabled.then(Instant::now), laps: Vec::new() }
+    }
+
+    /// Ends the phase `name` (it began at the previous lap, or at `new`).
+    pub fn lap(&mut self, name: &'static str) {
+        if let Some(last) = self.last {
+            let now = Instant::now();
+            self.laps.push((name, now - last));
+            self.last = Some(now);
+        }
+    }
+}
+
+/// Phase times summed over updates.
+#[derive(Clone, Debug, Default)]
+pub struct PhaseTimes {
+    totals: BTreeMap<&'static str, Duration>,
+    updates: u64,
+}
+
+impl PhaseTimes {
+    pub fn add(&mut self, laps: Laps) {
+        for (name, d) in laps.laps {
+            *self.totals.entry(name).or_default() += d;
+        }
+        self.updates += 1;
+    }
+
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// Mean milliseconds per update of each phase.
+    pub fn mean_ms(&self) -> BTreeMap<String, f64> {
+        let n = self.updates.max(1) as f64;
+        self.totals.iter().map(|(k, d)| (k.to_string(), d.as_secs_f64() * 1e3 / n)).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn disabled_laps_record_nothing_and_enabled_ones_every_phase() {
+        let mut off = Laps::new(false);
+        off.lap("a");
+        let mut on = Laps::new(true);
+        on.lap("a");
+        on.lap("b");
+        let mut t = PhaseTimes::default();
+        t.add(off);
+        assert!(t.mean_ms().is_empty());
+        t.add(on);
+        assert_eq!(t.updates(), 2);
+        assert_eq!(t.mean_ms().keys().collect::<Vec<_>>(), ["a", "b"]);
+    }
+}
