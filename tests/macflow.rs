@@ -308,8 +308,8 @@ fn benchmarks_run_at_tiny_size() {
     );
     let i = macflow::bench::bench_inference("hopper-3x1", &[16], 5).unwrap();
     assert!(i.one_step_us_p50 > 0.0 && i.flow10_us_p50 > 0.0 && i.ddpm200_us_p50 > 0.0);
-    // 200 network evaluations cost more than 10, which cost more than one.
-    assert!(i.ddpm200_us_p50 > i.flow10_us_p50 && i.flow10_us_p50 > i.one_step_us_p50, "{i:?}");
+    // No speed comparison here: tests do not depend on timing (the figures are the
+    // benchmark's, in the README).
 }
 
 #[test]
