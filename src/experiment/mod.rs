@@ -114,3 +114,15 @@ pub fn table(pairs: impl Iterator<Item = (usize, usize)>) -> [[f64; 2]; 2] {
 pub fn argmax(row: &[f32]) -> usize {
     (0..row.len()).max_by(|&i, &j| row[i].total_cmp(&row[j])).unwrap_or(0)
 }
+
+/// The joint action of a two-agent, two-action game from one row of per-agent one-hot
+/// actions (or logits, or flow outputs): each agent's argmax.
+pub fn action_pair(row: &[f32]) -> (usize, usize) {
+    (argmax(&row[..2]), argmax(&row[2..4]))
+}
+
+/// The joint-action frequency table of a two-agent, two-action game's dataset, over the
+/// transitions `sampler` draws from.
+pub fn dataset_table(ds: &crate::data::Dataset, sampler: &DatasetSampler) -> [[f64; 2]; 2] {
+    table(sampler.rows().iter().map(|&t| action_pair(&ds.actions[t * 4..t * 4 + 4])))
+}

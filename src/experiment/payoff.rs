@@ -28,7 +28,7 @@
 //! (appendix E), so two joint actions are `sqrt(2·h)` apart when `h` agents differ. The
 //! same pairs give Proposition 3.1's bound `sqrt(E_z ‖a_w(z) − a_φ(z)‖²)`, which the exact
 //! W2 can never exceed.
-use super::{ExperimentOptions, argmax, table, train_macflow};
+use super::{ExperimentOptions, action_pair, dataset_table, table, train_macflow};
 use crate::algo::macflow::{MacFlow, MacFlowConfig};
 use crate::algo::nets::{normal, pad_observations};
 use crate::data::batch::DatasetSampler;
@@ -195,10 +195,7 @@ fn one_zeta(zeta: f64, opts: &ExperimentOptions) -> Result<ZetaResult> {
     let mut behaviour = ZetaMixture::new(zeta)?;
     let ds = collect(&mut env, &mut behaviour, opts.dataset_episodes, opts.seed, 1, |_, _| {})?;
     let sampler = DatasetSampler::new(&ds)?;
-    let dataset = table(sampler.rows().iter().map(|&t| {
-        let a = &ds.actions[t * 4..t * 4 + 4];
-        (argmax(&a[..2]), argmax(&a[2..]))
-    }));
+    let dataset = dataset_table(&ds, &sampler);
     let spec = env.spec().clone();
     let cfg = MacFlowConfig { hidden: opts.hidden.clone(), ..MacFlowConfig::default() };
     let mut distill = Vec::with_capacity(opts.steps);
@@ -249,7 +246,7 @@ fn same_noise_draws(
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed + 2);
     let z = normal(&mut rng, s * 2 * 2);
     let (flow, logits) = algo.joint_and_factorized(&obs, &z, s)?;
-    let pairs = |v: &[f32]| -> Pairs { v.chunks(4).map(|r| (argmax(&r[..2]), argmax(&r[2..]))).collect() };
+    let pairs = |v: &[f32]| -> Pairs { v.chunks(4).map(action_pair).collect() };
     let (f, w) = (pairs(&flow), pairs(&logits));
     let disagree =
         f.iter().zip(&w).map(|(x, y)| (x.0 != y.0) as usize + (x.1 != y.1) as usize).sum::<usize>();

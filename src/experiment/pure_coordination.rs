@@ -11,7 +11,7 @@
 //! of the Euler-integrated one-hot relaxation, and for factorized policies the product of
 //! the agents' marginals of the deployed action (argmax of the logits), since their noise
 //! draws are independent.
-use super::{ExperimentOptions, argmax, table, train_macflow};
+use super::{ExperimentOptions, action_pair, argmax, dataset_table, table, train_macflow};
 use crate::algo::macflow::{MacFlow, MacFlowConfig};
 use crate::data::batch::DatasetSampler;
 use crate::data::collect::collect;
@@ -62,10 +62,7 @@ pub fn run(opts: &ExperimentOptions) -> Result<PureCoordinationReport> {
     let mut behaviour = BiasedCoordination::new(BIASED_DEFAULT)?;
     let ds = collect(&mut env, &mut behaviour, opts.dataset_episodes, opts.seed, 1, |_, _| {})?;
     let sampler = DatasetSampler::new(&ds)?;
-    let dataset = table(sampler.rows().iter().map(|&t| {
-        let a = &ds.actions[t * 4..t * 4 + 4];
-        (argmax(&a[..2]), argmax(&a[2..]))
-    }));
+    let dataset = dataset_table(&ds, &sampler);
     let spec = env.spec().clone();
     let obs = env.reset(0);
     let base = MacFlowConfig { hidden: opts.hidden.clone(), ..MacFlowConfig::default() };
@@ -74,7 +71,7 @@ pub fn run(opts: &ExperimentOptions) -> Result<PureCoordinationReport> {
     let (no_igm, _) = train_macflow(no_igm_cfg, opts, &spec, &sampler, |_, _, _| Ok(()))?;
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed + 2);
     let flow = macflow.sample_joint_flow(&obs, opts.samples, &mut rng);
-    let joint_flow = table(flow.chunks(4).map(|s| (argmax(&s[..2]), argmax(&s[2..]))));
+    let joint_flow = table(flow.chunks(4).map(action_pair));
     let macflow_t = factorized_table(&macflow, &obs, opts.samples, &mut rng);
     let no_igm_t = factorized_table(&no_igm, &obs, opts.samples, &mut rng);
     Ok(PureCoordinationReport {

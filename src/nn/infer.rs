@@ -89,7 +89,11 @@ impl Isa {
             if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
                 return Isa::Avx512;
             }
-            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            // F16C too, for the half-float weights (every AVX2 CPU has it in practice).
+            if is_x86_feature_detected!("avx2")
+                && is_x86_feature_detected!("fma")
+                && is_x86_feature_detected!("f16c")
+            {
                 return Isa::Avx2;
             }
         }
@@ -432,12 +436,10 @@ fn matvec_f16(isa: Isa, x: &[f32], w: &[u16], bias: &[f32], y: &mut [f32]) {
         // SAFETY: `isa` was detected at run time (AVX-512F implies F16C's zmm form).
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 => unsafe { matvec_f16_avx512(x, w, bias, y) },
+        // SAFETY: AVX2, FMA and F16C were detected at run time (`Isa::detect`).
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 if is_x86_feature_detected!("f16c") => {
-            // SAFETY: AVX2, FMA (by `Isa::Avx2`) and F16C were detected at run time.
-            unsafe { matvec_f16_avx2(x, w, bias, y) }
-        }
-        _ => {
+        Isa::Avx2 => unsafe { matvec_f16_avx2(x, w, bias, y) },
+        Isa::Portable => {
             y.copy_from_slice(bias);
             for (&xi, wi) in x.iter().zip(w.chunks_exact(y.len())) {
                 for (yj, &h) in y.iter_mut().zip(wi) {
@@ -798,7 +800,10 @@ mod tests {
         let mut all = vec![Isa::Portable];
         #[cfg(target_arch = "x86_64")]
         {
-            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            if is_x86_feature_detected!("avx2")
+                && is_x86_feature_detected!("fma")
+                && is_x86_feature_detected!("f16c")
+            {
                 all.push(Isa::Avx2);
             }
             if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
