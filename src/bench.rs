@@ -136,6 +136,11 @@ pub struct InferenceBench {
     pub one_step_f16: Percentiles,
     /// `one_step_f16`, back to back.
     pub one_step_f16_back_to_back: Percentiles,
+    /// `one_step_lean` with the hidden-to-hidden layers in int8 ([`crate::nn::Precision::Int8`]):
+    /// 0.8 MB of weights for the paper's network.
+    pub one_step_int8: Percentiles,
+    /// `one_step_int8`, back to back.
+    pub one_step_int8_back_to_back: Percentiles,
     /// Diffusion BC's policy, `diffusion_steps` DDPM reverse steps on the lean path
     /// (`DeployedDiffusion`, `InferenceMlp`). Not measured through burn: that would be
     /// about `diffusion_steps` times `one_step_burn` and would dominate the run.
@@ -188,6 +193,7 @@ pub fn bench_inference(env_id: &str, hidden: &[usize], calls: usize) -> Result<I
     let (mut one_step_lean, mut flow_lean, mut ddpm_lean) =
         (macflow.deployed_policy(0)?, flow.deployed_policy(0)?, ddpm.deployed_policy(0)?);
     let mut one_step_f16 = macflow.deployed_policy(0)?.with_precision(crate::nn::Precision::F16);
+    let mut one_step_int8 = macflow.deployed_policy(0)?.with_precision(crate::nn::Precision::Int8);
     let o = spec.agents[0].obs_dim;
     let obs: Vec<f32> = (0..o).map(|i| (i as f32 * 0.3).sin()).collect();
     let noise = |len: usize| -> Vec<f32> { (0..len).map(|j| (j as f32 * 0.7).sin()).collect() };
@@ -202,7 +208,7 @@ pub fn bench_inference(env_id: &str, hidden: &[usize], calls: usize) -> Result<I
     let mut sink = first(macflow.act(0, &obs, &z_one, None)?)
         + first(flow.act(0, &obs, &z_flow, None)?)
         + ddpm_lean.sample(&obs, &z_ddpm)[0] as f64;
-    let mut times: [Vec<f64>; 6] = Default::default();
+    let mut times: [Vec<f64>; 7] = Default::default();
     let mut time = |slot: usize, f: &mut dyn FnMut() -> Result<f64>| -> Result<()> {
         let t = Instant::now();
         sink += f()?;
@@ -216,11 +222,13 @@ pub fn bench_inference(env_id: &str, hidden: &[usize], calls: usize) -> Result<I
         time(3, &mut || Ok(first(flow.act(0, &obs, &z_flow, None)?)))?;
         time(4, &mut || Ok(ddpm_lean.sample(&obs, &z_ddpm)[0] as f64))?;
         time(5, &mut || Ok(one_step_f16.forward(&obs, &z_one)[0] as f64))?;
+        time(6, &mut || Ok(one_step_int8.forward(&obs, &z_one)[0] as f64))?;
     }
     // Back to back, one policy at a time: its weights stay in cache, as in an actor that
     // has a core to itself.
-    let mut back_to_back: [Vec<f64>; 2] = Default::default();
-    for (slot, policy) in [&mut one_step_lean, &mut one_step_f16].into_iter().enumerate() {
+    let mut back_to_back: [Vec<f64>; 3] = Default::default();
+    let policies = [&mut one_step_lean, &mut one_step_f16, &mut one_step_int8];
+    for (slot, policy) in policies.into_iter().enumerate() {
         for _ in 0..calls {
             let t = Instant::now();
             sink += policy.forward(&obs, &z_one)[0] as f64;
@@ -228,8 +236,9 @@ pub fn bench_inference(env_id: &str, hidden: &[usize], calls: usize) -> Result<I
         }
     }
     assert!(sink.is_finite());
-    let [one_step_burn, one_step, flow10, flow10_burn, ddpm200, one_step_f16] = times.map(percentiles);
-    let [back_to_back, back_to_back_f16] = back_to_back.map(percentiles);
+    let [one_step_burn, one_step, flow10, flow10_burn, ddpm200, one_step_f16, one_step_int8] =
+        times.map(percentiles);
+    let [back_to_back, back_to_back_f16, back_to_back_int8] = back_to_back.map(percentiles);
     Ok(InferenceBench {
         env: env_id.into(),
         hidden,
@@ -238,6 +247,8 @@ pub fn bench_inference(env_id: &str, hidden: &[usize], calls: usize) -> Result<I
         one_step_lean_back_to_back: back_to_back,
         one_step_f16,
         one_step_f16_back_to_back: back_to_back_f16,
+        one_step_int8,
+        one_step_int8_back_to_back: back_to_back_int8,
         flow10,
         flow10_burn,
         ddpm200,
@@ -255,6 +266,11 @@ pub fn bench_inference(env_id: &str, hidden: &[usize], calls: usize) -> Result<I
             ("one_step_lean_back_to_back", "DeployedPolicy (InferenceMlp), weights cached"),
             ("one_step_f16", "DeployedPolicy (InferenceMlp, f16 weights)"),
             ("one_step_f16_back_to_back", "DeployedPolicy (InferenceMlp, f16 weights), weights cached"),
+            ("one_step_int8", "DeployedPolicy (InferenceMlp, int8 hidden layers)"),
+            (
+                "one_step_int8_back_to_back",
+                "DeployedPolicy (InferenceMlp, int8 hidden layers), weights cached",
+            ),
             ("flow10 / flow10_us_*", "FlowBc::deployed_policy -> DeployedFlow (InferenceMlp, Euler)"),
             ("flow10_burn", "FlowBc::act (burn-flex, Euler)"),
             (

@@ -256,7 +256,9 @@ fn ctrl_c_stops_the_graph_cleanly() {
 fn two_graphs_on_one_machine_never_cross() {
     let _g = serial();
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let (ga, gb) = (graph(a.path(), "left", 120, ""), graph(b.path(), "right", 80, ""));
+    // The second graph's actors also evaluate int8 copies of the weights.
+    let int8 = "[runtime]\nactor_precision = \"int8\"";
+    let (ga, gb) = (graph(a.path(), "left", 120, ""), graph(b.path(), "right", 80, int8));
     let (ca, cb) = (launch(&ga), launch(&gb));
     finish(ca);
     finish(cb);
@@ -264,6 +266,13 @@ fn two_graphs_on_one_machine_never_cross() {
     let (eb, _) = assert_transitions(&run_dir(b.path()), 80);
     assert_eq!(ea["stale_actions"], 0);
     assert_eq!(eb["stale_actions"], 0);
+    for (dir, precision) in [(a.path(), "f32"), (b.path(), "int8")] {
+        let actor = json(&run_dir(dir).join("actor_0_report.json"));
+        assert_eq!(actor["precision"], precision);
+        assert!(
+            actor["decisions"].as_u64().unwrap() > 0 && actor["weights_versions_used"].as_u64().unwrap() > 0
+        );
+    }
 }
 
 #[test]
@@ -360,5 +369,36 @@ fn deployed_weights_act_as_the_algorithm_does() {
                 (g, w) => assert_eq!(g, w, "{name} agent {agent}"),
             }
         }
+    }
+}
+
+/// An actor in f16 or int8 acts from its own reduced copy, made by `load_weights`, and
+/// stays close to the f32 policy given the same noise.
+#[test]
+fn reduced_precision_actors_act_close_to_f32() {
+    use macflow::nn::Precision;
+    let over = serde_json::json!({"hidden": [64, 64, 64]});
+    let mut env = make_env("halfcheetah-6x1", &EnvOptions::default()).unwrap();
+    let spec = env.spec().clone();
+    let algo = algo::make("macflow", &spec, DeviceKind::Flex, 7, Some(&over)).unwrap();
+    let w = algo.deployed_weights().unwrap();
+    let obs = env.reset(5);
+    let o: Vec<f32> = obs[2].iter().map(|&x| x as f32).collect();
+    let act =
+        |p: &mut AgentPolicy| match p.act(&w.flat, &o, None, &mut ChaCha8Rng::seed_from_u64(11)).unwrap() {
+            Action::Continuous(v) => v,
+            a => panic!("{a:?}"),
+        };
+    let want = act(&mut AgentPolicy::new(&w.spec, &spec, 2).unwrap());
+    for precision in [Precision::F16, Precision::Int8] {
+        let mut policy = AgentPolicy::new(&w.spec, &spec, 2).unwrap().with_precision(precision);
+        let err = policy.act(&w.flat, &o, None, &mut ChaCha8Rng::seed_from_u64(11)).unwrap_err();
+        assert!(err.to_string().contains("load_weights"), "{err}");
+        policy.load_weights(&w.flat).unwrap();
+        let got = act(&mut policy);
+        for (g, x) in got.iter().zip(&want) {
+            assert!((g - x).abs() < 0.03, "{precision:?}: {got:?} vs {want:?}");
+        }
+        assert!(policy.load_weights(&w.flat[1..]).is_err(), "a wrong-sized version is refused");
     }
 }

@@ -7,7 +7,7 @@
 //! [-1, 1] after optional additive Gaussian exploration noise (MATD3); discrete outputs are logits, masked by
 //! the legal actions and taken by argmax or sampled at a temperature.
 use crate::env::{Action, EnvSpec};
-use crate::nn::{GeluKind, InferenceMlp, Mlp, MlpLayout};
+use crate::nn::{GeluKind, InferenceMlp, Mlp, MlpLayout, Precision};
 use anyhow::{Context, Result, ensure};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -82,12 +82,17 @@ impl DeployedWeights {
     }
 }
 
-/// Agent `agent`'s policy evaluator with its input buffer preallocated. It owns no
+/// Agent `agent`'s policy evaluator with its input buffer preallocated. In f32 it owns no
 /// weights: every call takes the flat parameters of all nets (a [`DeployedWeights::flat`]
-/// or a weights sample) and reads agent `agent`'s net in place.
+/// or a weights sample) and reads agent `agent`'s net in place. In f16 or int8
+/// ([`with_precision`](Self::with_precision)) it evaluates its own reduced copy of its
+/// net, which [`load_weights`](Self::load_weights) builds once per weights version.
 pub struct AgentPolicy {
     spec: DeploySpec,
     net: InferenceMlp,
+    precision: Precision,
+    /// Whether `net` holds weights ([`load_weights`](Self::load_weights) was called).
+    loaded: bool,
     agent: usize,
     input: Vec<f32>,
     action_dim: usize,
@@ -118,10 +123,50 @@ impl AgentPolicy {
         Ok(AgentPolicy {
             spec: spec.clone(),
             net,
+            precision: Precision::F32,
+            loaded: false,
             agent,
             input,
             action_dim: env.agents[agent].action.width(),
         })
+    }
+
+    /// Evaluates a reduced copy of the weights (see the type's doc); `F32` reads in place.
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        self.precision = precision;
+        self.net = self.net.with_precision(precision);
+        self.loaded = false;
+        self
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// Takes a new weights version (every net's parameters back to back). Needed before
+    /// [`act`](Self::act) in f16 or int8, where it builds this agent's reduced copy; in f32,
+    /// where the weights are read in place at every call, it only checks their length.
+    pub fn load_weights(&mut self, all_nets: &[f32]) -> Result<()> {
+        let net = self.net_range(all_nets)?;
+        if self.precision != Precision::F32 {
+            self.net.set_weights(&all_nets[net]);
+            self.loaded = true;
+        }
+        Ok(())
+    }
+
+    /// Where this agent's net lies in `all_nets`.
+    fn net_range(&self, all_nets: &[f32]) -> Result<std::ops::Range<usize>> {
+        let s = &self.spec;
+        let per_net = s.layout.len();
+        ensure!(
+            all_nets.len() == per_net * s.n_nets,
+            "weights hold {} values, expected {}",
+            all_nets.len(),
+            per_net * s.n_nets
+        );
+        let net = if s.n_nets == 1 { 0 } else { self.agent };
+        Ok(net * per_net..(net + 1) * per_net)
     }
 
     pub fn spec(&self) -> &DeploySpec {
@@ -133,7 +178,8 @@ impl AgentPolicy {
     }
 
     /// This agent's action from its own observation; `rng` draws z_i and any exploration
-    /// noise. `all_nets` holds every net's parameters back to back.
+    /// noise. `all_nets` holds every net's parameters back to back (in f16 or int8, the
+    /// copy from the last [`load_weights`](Self::load_weights) is evaluated instead).
     pub fn act(
         &mut self,
         all_nets: &[f32],
@@ -141,23 +187,22 @@ impl AgentPolicy {
         legal: Option<&[bool]>,
         rng: &mut ChaCha8Rng,
     ) -> Result<Action> {
+        let net = self.net_range(all_nets)?;
         let s = &self.spec;
         ensure!(obs.len() <= s.obs_width, "observation of {} values, expected ≤ {}", obs.len(), s.obs_width);
-        let per_net = s.layout.len();
-        ensure!(
-            all_nets.len() == per_net * s.n_nets,
-            "weights hold {} values, expected {}",
-            all_nets.len(),
-            per_net * s.n_nets
-        );
-        let net = if s.n_nets == 1 { 0 } else { self.agent };
         let (o, z) = (s.obs_width, s.noise_width);
         self.input[..obs.len()].copy_from_slice(obs);
         self.input[obs.len()..o].fill(0.0);
         for v in &mut self.input[o..o + z] {
             *v = rng.sample(StandardNormal);
         }
-        let out = self.net.forward_with(&all_nets[net * per_net..(net + 1) * per_net], &self.input);
+        let out = match self.precision {
+            Precision::F32 => self.net.forward_with(&all_nets[net], &self.input),
+            _ => {
+                ensure!(self.loaded, "a {:?} policy needs load_weights before act", self.precision);
+                self.net.forward(&self.input)
+            }
+        };
         Ok(if s.discrete {
             let legal_ok = |k: usize| legal.is_none_or(|m| m.get(k).copied().unwrap_or(false));
             let best = if s.temperature > 0.0 {

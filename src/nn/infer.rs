@@ -11,7 +11,9 @@
 //! Weights can also be held as IEEE half floats ([`Precision::F16`], converted to f32 in
 //! registers as they are read): a 512x4 policy is 3.2 MB in f32, more than this project's
 //! CPUs' 2 MB of L2 per core, so a batch-1 pass streams its weights from L3; in f16 they
-//! are 1.6 MB. The arithmetic stays f32.
+//! are 1.6 MB. The arithmetic stays f32. [`Precision::Int8`] goes further for the hidden
+//! layers ([`crate::nn::int8`]).
+use crate::nn::int8::{self, Int8Layer};
 use crate::nn::{GeluKind, LayerWeights, Mlp};
 use anyhow::{Result, ensure};
 use half::f16;
@@ -26,14 +28,18 @@ pub enum MatVec {
     Gemm,
 }
 
-/// How the lean path stores the weights it evaluates.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+/// How the lean path stores the weights it evaluates (in configs: `"f32"`, `"f16"`, `"int8"`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Precision {
     /// As trained.
     #[default]
     F32,
     /// Rounded to the nearest IEEE half float ([`to_f16_bits`]); arithmetic in f32.
     F16,
+    /// Hidden-to-hidden layers in int8 with per-column scales, their inputs quantized per
+    /// call (see [`crate::nn::int8`]); input and output layers in f32.
+    Int8,
 }
 
 /// Rounds f32 parameters to IEEE half floats (nearest, ties to even), as bit patterns.
@@ -150,6 +156,9 @@ pub struct InferenceMlp {
     flat: Vec<f32>,
     /// `flat` rounded to half floats when [`Precision::F16`] is chosen, else empty.
     flat16: Vec<u16>,
+    /// Per layer, its int8 kernel when [`Precision::Int8`] is chosen; else empty.
+    int8: Vec<Option<Int8Layer>>,
+    vnni: bool,
     gelu: GeluKind,
     eps: f32,
     a: Vec<f32>,
@@ -251,6 +260,8 @@ impl InferenceMlp {
             layers,
             flat: vec![0.0; layout.len()],
             flat16: Vec::new(),
+            int8: Vec::new(),
+            vnni: int8::vnni_detected(),
             layout,
             gelu,
             eps: layer_norm_eps as f32,
@@ -288,15 +299,53 @@ impl InferenceMlp {
 
     /// Chooses how [`forward`](Self::forward) stores this network's own weights.
     pub fn with_precision(mut self, precision: Precision) -> Self {
-        self.flat16 = match precision {
-            Precision::F32 => Vec::new(),
-            Precision::F16 => to_f16_bits(&self.flat),
-        };
+        self.derive(precision);
         self
     }
 
+    /// Builds `flat`'s form in `precision`.
+    fn derive(&mut self, precision: Precision) {
+        self.flat16 = match precision {
+            Precision::F16 => to_f16_bits(&self.flat),
+            Precision::F32 | Precision::Int8 => Vec::new(),
+        };
+        self.int8 = match precision {
+            Precision::Int8 => {
+                let n = self.layers.len();
+                let flat = &self.flat;
+                let layers = self.layers.iter().enumerate();
+                layers
+                    .map(|(i, l)| {
+                        int8::quantizes(i, n).then(|| {
+                            Int8Layer::quantize(
+                                &flat[l.weight..l.weight + l.input * l.output],
+                                l.input,
+                                l.output,
+                            )
+                        })
+                    })
+                    .collect()
+            }
+            Precision::F32 | Precision::F16 => Vec::new(),
+        };
+    }
+
+    /// Replaces this network's own parameters (in its [`MlpLayout`]) and re-derives their
+    /// reduced-precision form, if one was chosen.
+    pub fn set_weights(&mut self, flat: &[f32]) {
+        assert_eq!(flat.len(), self.layout.len(), "InferenceMlp parameter count");
+        self.flat.copy_from_slice(flat);
+        self.derive(self.precision());
+    }
+
     pub fn precision(&self) -> Precision {
-        if self.flat16.is_empty() { Precision::F32 } else { Precision::F16 }
+        if !self.flat16.is_empty() {
+            Precision::F16
+        } else if !self.int8.is_empty() {
+            Precision::Int8
+        } else {
+            Precision::F32
+        }
     }
 
     /// Input features.
@@ -313,11 +362,12 @@ impl InferenceMlp {
     pub fn forward(&mut self, x: &[f32]) -> &[f32] {
         if self.flat16.is_empty() {
             let flat = std::mem::take(&mut self.flat);
-            self.run(Flat::F32(&flat), x);
-            self.flat = flat;
+            let mut int8 = std::mem::take(&mut self.int8);
+            self.run(Flat::F32(&flat), &mut int8, x);
+            (self.flat, self.int8) = (flat, int8);
         } else {
             let flat = std::mem::take(&mut self.flat16);
-            self.run(Flat::F16(&flat), x);
+            self.run(Flat::F16(&flat), &mut [], x);
             self.flat16 = flat;
         }
         self.output()
@@ -327,14 +377,14 @@ impl InferenceMlp {
     /// [`MlpLayout`]) instead of its own, reading them where they are.
     pub fn forward_with(&mut self, flat: &[f32], x: &[f32]) -> &[f32] {
         assert_eq!(flat.len(), self.layout.len(), "InferenceMlp parameter count");
-        self.run(Flat::F32(flat), x);
+        self.run(Flat::F32(flat), &mut [], x);
         self.output()
     }
 
     /// [`forward_with`](Self::forward_with) for half-float parameters ([`to_f16_bits`]).
     pub fn forward_with_f16(&mut self, flat: &[u16], x: &[f32]) -> &[f32] {
         assert_eq!(flat.len(), self.layout.len(), "InferenceMlp parameter count");
-        self.run(Flat::F16(flat), x);
+        self.run(Flat::F16(flat), &mut [], x);
         self.output()
     }
 
@@ -343,11 +393,13 @@ impl InferenceMlp {
         if self.out_in_a { &self.a[..n_out] } else { &self.b[..n_out] }
     }
 
-    fn run(&mut self, flat: Flat<'_>, x: &[f32]) {
+    /// One pass; `int8` holds the layers evaluated in int8 (empty: none).
+    fn run(&mut self, flat: Flat<'_>, int8: &mut [Option<Int8Layer>], x: &[f32]) {
         assert_eq!(x.len(), self.input_len(), "InferenceMlp input length");
         debug_assert_eq!(flat.len(), self.layout.len());
-        let Self { layers, gelu, eps, a, b, params, kernel, isa, .. } = self;
-        let args = Args { layers, flat, gelu: *gelu, eps: *eps, kernel: *kernel, isa: *isa, x, a, b, params };
+        let Self { layers, gelu, eps, a, b, params, kernel, isa, vnni, .. } = self;
+        let (gelu, eps, kernel, isa, vnni) = (*gelu, *eps, *kernel, *isa, *vnni);
+        let args = Args { layers, flat, int8, vnni, gelu, eps, kernel, isa, x, a, b, params };
         let in_a = match isa {
             // SAFETY: the features these functions are compiled for were detected at run time.
             #[cfg(target_arch = "x86_64")]
@@ -368,6 +420,8 @@ impl InferenceMlp {
 struct Args<'a> {
     layers: &'a [Layer],
     flat: Flat<'a>,
+    int8: &'a mut [Option<Int8Layer>],
+    vnni: bool,
     gelu: GeluKind,
     eps: f32,
     kernel: MatVec,
@@ -393,7 +447,7 @@ fn forward_avx2(args: Args<'_>) -> bool {
 /// Runs every layer, ping-ponging between `a` and `b`; returns whether the output is in `a`.
 #[inline(always)]
 fn forward_body<const FMA: bool>(args: Args<'_>) -> bool {
-    let Args { layers, flat, gelu, eps, kernel, isa, x, a, b, params } = args;
+    let Args { layers, flat, int8, vnni, gelu, eps, kernel, isa, x, a, b, params } = args;
     let last = layers.len() - 1;
     let mut in_a = false; // where the current input lives (initially `x`)
     for (i, layer) in layers.iter().enumerate() {
@@ -409,6 +463,9 @@ fn forward_body<const FMA: bool>(args: Args<'_>) -> bool {
         let bias = flat.f32s(layer.bias, layer.output, bias_buf);
         let (w_at, w_len) = (layer.weight, layer.input * layer.output);
         match (flat, kernel) {
+            _ if int8.get(i).is_some_and(Option::is_some) => {
+                int8[i].as_mut().expect("checked").matvec(vnni, src, bias, dst)
+            }
             (Flat::F32(f), MatVec::Loop) => matvec::<FMA>(src, &f[w_at..w_at + w_len], bias, dst),
             (Flat::F32(f), MatVec::Gemm) => matvec_gemm(src, &f[w_at..w_at + w_len], bias, dst),
             (Flat::F16(f), _) => matvec_f16(isa, src, &f[w_at..w_at + w_len], bias, dst),
@@ -845,6 +902,39 @@ mod tests {
                 let err = got.iter().zip(&exact).fold(0.0f32, |m, (g, e)| m.max((g - e).abs()));
                 assert!(err > 0.0 && err <= 2e-2 * scale, "{cfg:?} {isa:?}: f16 error {err} (scale {scale})");
             }
+        }
+    }
+
+    #[test]
+    fn int8_hidden_layers_stay_close_to_f32() {
+        for (cfg, seed) in [
+            (MlpConfig::new(20, &[512, 512, 512, 512], 6, true), 8),
+            (MlpConfig::new(7, &[37, 19], 3, true), 9),
+        ] {
+            let mlp = perturbed(&cfg, seed);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
+            let mut exact = InferenceMlp::from_mlp(&mlp);
+            let mut quant = InferenceMlp::from_mlp(&mlp).with_precision(Precision::Int8);
+            assert_eq!(quant.precision(), Precision::Int8);
+            let quantized = quant.int8.iter().filter(|l| l.is_some()).count();
+            assert_eq!(quantized, cfg.hidden.len() - 1, "hidden-to-hidden layers only");
+            for _ in 0..5 {
+                let x: Vec<f32> = (0..cfg.input).map(|_| rng.random_range(-3.0..3.0)).collect();
+                let want = exact.forward(&x).to_vec();
+                quant.vnni = false;
+                let portable = quant.forward(&x).to_vec();
+                if int8::vnni_detected() {
+                    quant.vnni = true;
+                    assert_eq!(quant.forward(&x), &portable[..], "{cfg:?}: VNNI vs portable");
+                }
+                let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                let err = portable.iter().zip(&want).fold(0.0f32, |m, (g, e)| m.max((g - e).abs()));
+                assert!(err > 0.0 && err <= 3e-2 * scale, "{cfg:?}: int8 error {err} (scale {scale})");
+            }
+            // Parameters passed in are f32 and evaluated as such.
+            let flat = exact.flat_weights().to_vec();
+            let x: Vec<f32> = (0..cfg.input).map(|_| rng.random_range(-3.0..3.0)).collect();
+            assert_eq!(quant.forward_with(&flat, &x), exact.forward(&x));
         }
     }
 

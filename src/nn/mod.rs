@@ -4,11 +4,13 @@
 //! * [`mlp`]: the [`Mlp`] all networks are built from, with JAX-matching init and layers.
 //! * [`train`]: [`Adam`] with the paper's defaults, gradient steps, [`polyak_update`].
 //! * [`store`]: safetensors save/load, atomic.
-//! * [`infer`]: the lean batch-1 deployment path ([`InferenceMlp`]).
+//! * [`infer`]: the lean batch-1 deployment path ([`InferenceMlp`]); [`int8`]: its int8
+//!   hidden layers.
 //! * [`bench`]: [`bench_forward`], latency of all of the above.
 pub mod bench;
 pub mod device;
 pub mod infer;
+pub mod int8;
 pub mod mlp;
 pub mod store;
 pub mod train;

@@ -2,8 +2,9 @@
 //! weights topic, acts with μ_wi(o_i, z_i) alone (it never sees another agent's
 //! observation: decentralized execution), and publishes the action.
 //!
-//! Weights are evaluated in place in the shared-memory sample; a newer version is
-//! taken only between decisions, so one action never mixes two versions.
+//! Weights are evaluated in place in the shared-memory sample (or, with
+//! `runtime.actor_precision` f16 or int8, in a reduced copy made when a version is taken);
+//! a newer version is taken only between decisions, so one action never mixes two versions.
 use super::graph::RunInfo;
 use super::latency::Recorder as Latency;
 use super::messages::{ActionMsg, MAX_ACTION, Observation, Stamp, Topics, now_ns};
@@ -25,6 +26,8 @@ pub struct ActorReport {
     pub decisions: u64,
     pub weights_versions_used: u64,
     pub last_weights_version: u64,
+    /// How this actor held the weights (`runtime.actor_precision`).
+    pub precision: crate::nn::Precision,
 }
 
 pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
@@ -55,7 +58,13 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
     let mut rng =
         ChaCha8Rng::seed_from_u64(g.seed ^ (agent as u64 + 1).wrapping_mul(0x9E37_79B9) ^ (restarts << 48));
     let mut policy: Option<AgentPolicy> = None;
-    let mut report = ActorReport { agent, decisions: 0, weights_versions_used: 0, last_weights_version: 0 };
+    let mut report = ActorReport {
+        agent,
+        decisions: 0,
+        weights_versions_used: 0,
+        last_weights_version: 0,
+        precision: g.runtime.actor_precision,
+    };
     let mut last_seq = None;
     loop {
         if ports::stop_requested(&node, Duration::ZERO) {
@@ -80,8 +89,10 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
             let (h, _) = weights.current().expect("just switched");
             let s = spec_of(h);
             if policy.as_ref().is_none_or(|p| p.spec() != &s) {
-                policy = Some(AgentPolicy::new(&s, &spec, agent)?);
+                policy = Some(AgentPolicy::new(&s, &spec, agent)?.with_precision(g.runtime.actor_precision));
             }
+            let (_, flat) = weights.current().expect("just switched");
+            policy.as_mut().expect("just made").load_weights(flat)?;
         }
         let (Some(p), Some((_, flat))) = (policy.as_mut(), weights.current()) else {
             // No weights yet: leave the round to the env's deadline policy.

@@ -102,6 +102,11 @@ pub struct RuntimeOptions {
     pub action_deadline_ms: u64,
     #[serde(default)]
     pub fallback: Fallback,
+    /// How actors hold the policy weights: `"f32"` reads the shared sample in place; `"f16"`
+    /// or `"int8"` evaluate a reduced copy that each actor builds per weights version
+    /// (faster at batch 1 for large networks; see `macflow bench inference`).
+    #[serde(default)]
+    pub actor_precision: crate::nn::Precision,
     /// Restarts of crashed processes the supervisor allows per run.
     #[serde(default = "restarts")]
     pub max_restarts: usize,
@@ -114,6 +119,7 @@ impl Default for RuntimeOptions {
             spin_us: spin_us(),
             action_deadline_ms: deadline(),
             fallback: Fallback::default(),
+            actor_precision: crate::nn::Precision::default(),
             max_restarts: restarts(),
         }
     }
