@@ -13,6 +13,7 @@
 //! CPUs' 2 MB of L2 per core, so a batch-1 pass streams its weights from L3; in f16 they
 //! are 1.6 MB. The arithmetic stays f32. [`Precision::Int8`] goes further for the hidden
 //! layers ([`crate::nn::int8`]).
+use crate::nn::elementwise::{fma, gelu_erf, gelu_tanh, layer_norm};
 use crate::nn::int8::{self, Int8Layer};
 use crate::nn::{GeluKind, LayerWeights, Mlp};
 use anyhow::{Result, ensure};
@@ -583,11 +584,6 @@ matvec_f16_simd!(
     |p: *mut f32, v| x86::_mm256_storeu_ps(p, v)
 );
 
-#[inline(always)]
-fn fma<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
-    if FMA { a.mul_add(b, c) } else { a * b + c }
-}
-
 /// `y = x W + bias`, `W` row-major `[x.len(), y.len()]`.
 #[inline(always)]
 fn matvec<const FMA: bool>(x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
@@ -639,86 +635,6 @@ fn matvec_gemm(x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32]) {
             gemm::Parallelism::None,
         );
     }
-}
-
-/// `exp(x)` for f32 without libm: Cody-Waite reduction by ln 2, degree-7 Taylor polynomial
-/// on `|r| <= ln2/2` (truncation error < 1e-8 relative), exponent by bit assembly. Inputs
-/// are clamped to [-87, 88] so the result stays a normal float.
-#[inline(always)]
-fn exp_f32<const FMA: bool>(x: f32) -> f32 {
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    let x = x.clamp(-87.0, 88.0);
-    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0; // round to nearest
-    let r = fma::<FMA>(-n, LN2_LO, fma::<FMA>(-n, LN2_HI, x));
-    let mut p = 1.0 / 5040.0;
-    p = fma::<FMA>(p, r, 1.0 / 720.0);
-    p = fma::<FMA>(p, r, 1.0 / 120.0);
-    p = fma::<FMA>(p, r, 1.0 / 24.0);
-    p = fma::<FMA>(p, r, 1.0 / 6.0);
-    p = fma::<FMA>(p, r, 0.5);
-    p = fma::<FMA>(p, r, 1.0);
-    p = fma::<FMA>(p, r, 1.0);
-    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
-}
-
-/// Tanh-approximate GELU, `0.5 x (1 + tanh(u)) = x / (1 + exp(-2u))`,
-/// `u = sqrt(2/pi) (x + 0.044715 x^3)`.
-#[inline(always)]
-fn gelu_tanh<const FMA: bool>(x: f32) -> f32 {
-    const K: f32 = 0.797_884_6; // sqrt(2/pi)
-    let u = K * fma::<FMA>(0.044_715 * x * x, x, x);
-    x / (1.0 + exp_f32::<FMA>(-2.0 * u))
-}
-
-/// `erf(x)` for f32: the rational approximation Eigen and XLA use for float erf
-/// (odd degree-13 numerator over even degree-8 denominator on [-4, 4]; erf(±4) rounds to ±1
-/// in f32), accurate to a few ulps.
-#[inline(always)]
-fn erf_f32<const FMA: bool>(x: f32) -> f32 {
-    let x = x.clamp(-4.0, 4.0);
-    let x2 = x * x;
-    let mut p = -2.726_142_3e-10;
-    p = fma::<FMA>(p, x2, 2.770_681_4e-8);
-    p = fma::<FMA>(p, x2, -2.101_024e-6);
-    p = fma::<FMA>(p, x2, -5.692_506_4e-5);
-    p = fma::<FMA>(p, x2, -7.349_906_3e-4);
-    p = fma::<FMA>(p, x2, -2.954_600_5e-3);
-    p = fma::<FMA>(p, x2, -1.609_603_3e-2);
-    let mut q = -1.456_607_2e-5;
-    q = fma::<FMA>(q, x2, -2.133_740_6e-4);
-    q = fma::<FMA>(q, x2, -1.682_827e-3);
-    q = fma::<FMA>(q, x2, -7.373_329_5e-3);
-    q = fma::<FMA>(q, x2, -1.426_474e-2);
-    x * p / q
-}
-
-/// Exact GELU, `0.5 x (1 + erf(x / sqrt 2))`.
-#[inline(always)]
-fn gelu_erf<const FMA: bool>(x: f32) -> f32 {
-    0.5 * x * (1.0 + erf_f32::<FMA>(x * std::f32::consts::FRAC_1_SQRT_2))
-}
-
-/// In-place LayerNorm over the whole vector (biased variance, as burn and Flax).
-#[inline(always)]
-fn layer_norm<const FMA: bool>(v: &mut [f32], gamma: &[f32], beta: &[f32], eps: f32) {
-    let n = v.len() as f32;
-    let mean = sum8(v.iter().copied()) / n;
-    let var = sum8(v.iter().map(|&x| (x - mean) * (x - mean))) / n;
-    let inv = 1.0 / (var + eps).sqrt();
-    for ((x, &g), &b) in v.iter_mut().zip(gamma).zip(beta) {
-        *x = fma::<FMA>((*x - mean) * inv, g, b);
-    }
-}
-
-/// Sum with 16 independent lanes, so the loop vectorizes without reassociation licence.
-#[inline(always)]
-fn sum8(it: impl Iterator<Item = f32>) -> f32 {
-    let mut acc = [0.0f32; 16];
-    for (i, x) in it.enumerate() {
-        acc[i % 16] += x;
-    }
-    acc.iter().sum()
 }
 
 #[cfg(test)]
@@ -806,50 +722,6 @@ mod tests {
                 check(&cfg, 3);
             }
         }
-    }
-
-    #[test]
-    fn elementwise_functions_are_accurate() {
-        // Reference values in f64.
-        let erf_ref = |x: f64| {
-            // Abramowitz-Stegun 7.1.28-free: use the series for |x| < 3 and 1 beyond 6.
-            let mut term = x;
-            let mut sum = x;
-            for n in 1..200 {
-                term *= -x * x / n as f64;
-                sum += term / (2 * n + 1) as f64;
-            }
-            sum * 2.0 / std::f64::consts::PI.sqrt()
-        };
-        let mut max_exp = 0.0f64;
-        let mut max_erf = 0.0f64;
-        let mut max_gelu = 0.0f64;
-        for i in -4000..=4000 {
-            let x = i as f32 / 1000.0;
-            for fma in [false, true] {
-                let (e, r, g) = if fma {
-                    (exp_f32::<true>(x * 20.0), erf_f32::<true>(x), gelu_tanh::<true>(x * 2.0))
-                } else {
-                    (exp_f32::<false>(x * 20.0), erf_f32::<false>(x), gelu_tanh::<false>(x * 2.0))
-                };
-                let ex = ((x * 20.0) as f64).exp();
-                max_exp = max_exp.max(((e as f64) - ex).abs() / ex);
-                if x.abs() < 3.0 {
-                    max_erf = max_erf.max((r as f64 - erf_ref(x as f64)).abs());
-                }
-                let z = (x * 2.0) as f64;
-                let gr = 0.5
-                    * z
-                    * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (z + 0.044715 * z * z * z)).tanh());
-                max_gelu = max_gelu.max((g as f64 - gr).abs() / gr.abs().max(1.0));
-            }
-        }
-        assert!(max_exp < 5e-7, "exp rel err {max_exp}");
-        assert!(max_erf < 5e-7, "erf abs err {max_erf}");
-        assert!(max_gelu < 5e-7, "gelu err {max_gelu}");
-        assert_eq!(erf_f32::<false>(10.0), 1.0);
-        assert!(gelu_tanh::<false>(-50.0).abs() < 1e-30);
-        assert_eq!(gelu_tanh::<false>(50.0), 50.0);
     }
 
     /// Every instruction set this machine runs, portable first.

@@ -9,6 +9,7 @@
 //! ([`GeluKind::Tanh`], evaluated by [`gelu`]), LayerNorm epsilon is Flax's 1e-6
 //! (burn's own default is 1e-5), kernels are `variance_scaling(1, "fan_avg", "uniform")` and
 //! biases zero.
+use crate::nn::fused;
 use anyhow::{Result, ensure};
 use burn::module::{Module, Param};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
@@ -193,10 +194,19 @@ impl Mlp {
         for (i, layer) in self.layers.iter().enumerate() {
             x = layer.forward(x);
             if i < last {
-                x = gelu(x, self.config.gelu);
-                if let Some(norm) = self.norms.get(i) {
-                    x = norm.forward(x);
-                }
+                // One fused op per hidden activation (`nn::fused`), same function as
+                // `gelu` then burn's `LayerNorm`.
+                x = match self.norms.get(i) {
+                    Some(norm) => {
+                        let gamma = norm.gamma.val();
+                        let beta = match &norm.beta {
+                            Some(b) => b.val(),
+                            None => gamma.zeros_like(),
+                        };
+                        fused::gelu_layer_norm(x, gamma, beta, self.config.layer_norm_eps, self.config.gelu)
+                    }
+                    None => fused::gelu(x, self.config.gelu),
+                };
             }
         }
         x

@@ -4,11 +4,15 @@
 //! * [`mlp`]: the [`Mlp`] all networks are built from, with JAX-matching init and layers.
 //! * [`train`]: [`Adam`] with the paper's defaults, gradient steps, [`polyak_update`].
 //! * [`store`]: safetensors save/load, atomic.
+//! * [`fused`]: GELU (+ LayerNorm) as one training op with its own backward;
+//!   [`elementwise`]: the scalar math it and [`infer`] share.
 //! * [`infer`]: the lean batch-1 deployment path ([`InferenceMlp`]); [`int8`]: its int8
 //!   hidden layers.
 //! * [`bench`]: [`bench_forward`], latency of all of the above.
 pub mod bench;
 pub mod device;
+pub mod elementwise;
+pub mod fused;
 pub mod infer;
 pub mod int8;
 pub mod mlp;
