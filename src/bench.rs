@@ -295,6 +295,12 @@ pub struct TrainBench {
     pub ms_per_update: f64,
     /// The same with `td_actions = one_step` (one Euler rollout fewer per update).
     pub ms_per_update_td_one_step: f64,
+    /// `ms_per_update` with burn's own LayerNorm, GELU composition and Adam instead of
+    /// this crate's fused ones (`nn::fused`, `nn::train::FusedAdam`), timed in the same
+    /// interleaved rounds.
+    pub ms_per_update_burn_ops: f64,
+    /// `ms_per_update_burn_ops / ms_per_update`.
+    pub fused_speedup: f64,
     /// One 10-step Euler rollout of the joint flow at this batch size (an update has two
     /// with the paper's TD actions).
     pub ms_per_flow_rollout: f64,
@@ -332,32 +338,45 @@ pub fn bench_train(
         DeviceKind::Flex,
         0,
     )?;
+    crate::nn::fused::set_enabled(false);
+    let burn_ops = MacFlow::new(&spec, cfg.clone(), DeviceKind::Flex, 0);
+    crate::nn::fused::set_enabled(true);
+    let mut burn_ops = burn_ops?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    for algo in [&mut paper, &mut one_step] {
+    for (algo, fused) in [(&mut paper, true), (&mut one_step, true), (&mut burn_ops, false)] {
+        crate::nn::fused::set_enabled(fused);
         for _ in 0..2 {
             algo.update(&sampler.sample(batch_size, &mut rng), &mut rng)?;
         }
     }
     paper.record_phases();
-    let (mut a, mut b, mut f) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut a, mut b, mut c, mut f) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for _ in 0..rounds {
-        for (algo, out) in [(&mut paper, &mut a), (&mut one_step, &mut b)] {
+        for (algo, out, fused) in
+            [(&mut paper, &mut a, true), (&mut one_step, &mut b, true), (&mut burn_ops, &mut c, false)]
+        {
             let batches: Vec<_> = (0..updates).map(|_| sampler.sample(batch_size, &mut rng)).collect();
+            crate::nn::fused::set_enabled(fused);
             let t = Instant::now();
             for batch in &batches {
                 algo.update(batch, &mut rng)?;
             }
             out.push(t.elapsed().as_secs_f64() * 1e3 / updates as f64);
         }
+        crate::nn::fused::set_enabled(true);
         f.push(paper.time_flow_rollout(batch_size, &mut rng).as_secs_f64() * 1e3);
     }
+    crate::nn::fused::set_enabled(true);
+    let (ms_per_update, ms_per_update_burn_ops) = (median(a), median(c));
     Ok(TrainBench {
         env: env_id.into(),
         hidden: hidden.to_vec(),
         batch_size,
         flow_steps: cfg.flow_steps,
-        ms_per_update: median(a),
+        ms_per_update,
         ms_per_update_td_one_step: median(b),
+        ms_per_update_burn_ops,
+        fused_speedup: ms_per_update_burn_ops / ms_per_update,
         ms_per_flow_rollout: median(f),
         phases_ms: paper.phase_times().map(|p| p.mean_ms()).unwrap_or_default(),
         updates_per_round: updates,

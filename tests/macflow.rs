@@ -154,6 +154,51 @@ fn checkpoint_round_trip_reproduces_actions() {
     assert!(format!("{:#}", fresh.load(&p).unwrap_err()).contains("not a valid safetensors checkpoint"));
 }
 
+/// A learner restarted from a checkpoint with its optimizer state takes exactly the step the
+/// uninterrupted one takes, for every algorithm; without the optimizer state (Adam moments
+/// at zero) it does not.
+#[test]
+fn resuming_with_the_optimizer_state_continues_the_same_optimization() {
+    use macflow::algo::checkpoint::{load_optimizers, save_optimizers};
+    let ds = hopper_data(2);
+    let sampler = DatasetSampler::new(&ds).unwrap();
+    let env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
+    let over = serde_json::json!({"hidden": [16, 16]});
+    for name in ["macflow", "bc", "flow-bc", "diffusion-bc", "matd3bc", "ma-fql"] {
+        let mut algo = make(name, env.spec(), DeviceKind::Flex, 0, Some(&over)).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        for _ in 0..3 {
+            algo.update(&sampler.sample(8, &mut rng), &mut rng).unwrap();
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let (ckpt, optim) = (dir.path().join("c.safetensors"), dir.path().join("o.safetensors"));
+        algo.save(&ckpt).unwrap();
+        save_optimizers(&algo.optimizers(), 3, &optim).unwrap();
+        let batch = sampler.sample(8, &mut rng);
+        let step = |a: &mut Box<dyn Algorithm>| {
+            a.update(&batch, &mut ChaCha8Rng::seed_from_u64(2)).unwrap();
+            let p = dir.path().join("after.safetensors");
+            a.save(&p).unwrap();
+            let bytes = std::fs::read(&p).unwrap();
+            let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+            let mut names: Vec<String> = st.names().into_iter().map(String::from).collect();
+            names.sort();
+            names.iter().flat_map(|n| st.tensor(n).unwrap().data().to_vec()).collect::<Vec<u8>>()
+        };
+        let want = step(&mut algo);
+        let mut resumed = make(name, env.spec(), DeviceKind::Flex, 5, Some(&over)).unwrap();
+        resumed.load(&ckpt).unwrap();
+        resumed.resume_at(3);
+        assert!(!load_optimizers(&mut resumed.optimizers_mut(), 4, &optim).unwrap(), "{name}: wrong tag");
+        assert!(load_optimizers(&mut resumed.optimizers_mut(), 3, &optim).unwrap(), "{name}");
+        assert!(step(&mut resumed) == want, "{name}: the resumed step differs");
+        let mut cold = make(name, env.spec(), DeviceKind::Flex, 5, Some(&over)).unwrap();
+        cold.load(&ckpt).unwrap();
+        cold.resume_at(3);
+        assert!(step(&mut cold) != want, "{name}: without moments the step should differ");
+    }
+}
+
 #[test]
 fn both_devices_train_and_agree_at_initialization() {
     let ds = hopper_data(1);
@@ -292,6 +337,8 @@ fn lean_deployment_path_matches_act() {
 fn benchmarks_run_at_tiny_size() {
     let b = macflow::bench::bench_train("hopper-3x1", &[16], 8, 2, 1).unwrap();
     assert!(b.ms_per_update > 0.0 && b.ms_per_update_td_one_step > 0.0 && b.ms_per_flow_rollout > 0.0);
+    assert!(b.ms_per_update_burn_ops > 0.0 && b.fused_speedup > 0.0);
+    assert!(macflow::nn::fused::enabled(), "the benchmark leaves the fused ops on");
     // Every phase of Algorithm 1's update is accounted for.
     let phases: Vec<&str> = b.phases_ms.keys().map(String::as_str).collect();
     assert_eq!(

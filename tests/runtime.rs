@@ -219,6 +219,7 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
     assert_eq!(report["restarts"][0]["process"], "learner", "{report}");
     let (_, learner) = assert_transitions(&run, 600);
     assert_eq!(learner["resumed"], true);
+    assert_eq!(learner["optimizer_state_restored"], true, "Adam moments survive the restart");
     assert_eq!(learner["offline_updates"], 20, "the offline phase is not repeated");
     assert!(learner["eval_before"].is_object(), "the pre-fine-tuning evaluation survives the restart");
 }

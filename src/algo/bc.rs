@@ -145,6 +145,14 @@ impl Algorithm for Bc {
         0
     }
 
+    fn optimizers(&self) -> Vec<&crate::nn::Adam> {
+        vec![&self.opt]
+    }
+
+    fn optimizers_mut(&mut self) -> Vec<&mut crate::nn::Adam> {
+        vec![&mut self.opt]
+    }
+
     fn save(&self, path: &Path) -> Result<()> {
         checkpoint::save(self.policy(), "bc", &self.spec, &self.cfg, self.device_kind, path)
     }

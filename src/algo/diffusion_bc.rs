@@ -373,6 +373,14 @@ impl Algorithm for DiffusionBc {
         self.cfg.diffusion_steps * self.a
     }
 
+    fn optimizers(&self) -> Vec<&crate::nn::Adam> {
+        vec![&self.opt]
+    }
+
+    fn optimizers_mut(&mut self) -> Vec<&mut crate::nn::Adam> {
+        vec![&mut self.opt]
+    }
+
     fn save(&self, path: &Path) -> Result<()> {
         checkpoint::save(self.denoiser(), "diffusion-bc", &self.spec, &self.cfg, self.device_kind, path)
     }

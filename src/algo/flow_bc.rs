@@ -218,6 +218,14 @@ impl Algorithm for FlowBc {
         self.a
     }
 
+    fn optimizers(&self) -> Vec<&crate::nn::Adam> {
+        vec![&self.opt]
+    }
+
+    fn optimizers_mut(&mut self) -> Vec<&mut crate::nn::Adam> {
+        vec![&mut self.opt]
+    }
+
     fn save(&self, path: &Path) -> Result<()> {
         checkpoint::save(self.flow(), "flow-bc", &self.spec, &self.cfg, self.device_kind, path)
     }

@@ -790,6 +790,14 @@ impl Algorithm for MacFlow {
         self.shape.a
     }
 
+    fn optimizers(&self) -> Vec<&crate::nn::Adam> {
+        vec![&self.flow_opt, &self.critic_opt, &self.actor_opt]
+    }
+
+    fn optimizers_mut(&mut self) -> Vec<&mut crate::nn::Adam> {
+        vec![&mut self.flow_opt, &mut self.critic_opt, &mut self.actor_opt]
+    }
+
     fn save(&self, path: &Path) -> Result<()> {
         checkpoint::save(self.nets(), "macflow", &self.spec, &self.cfg, self.device_kind, path)
     }

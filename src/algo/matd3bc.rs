@@ -364,6 +364,18 @@ impl Algorithm for Matd3Bc {
         super::deploy::DeployedWeights::from_mlps(&actor.nets, spec)
     }
 
+    fn resume_at(&mut self, updates: u64) {
+        self.updates = updates;
+    }
+
+    fn optimizers(&self) -> Vec<&crate::nn::Adam> {
+        vec![&self.critic_opt, &self.actor_opt]
+    }
+
+    fn optimizers_mut(&mut self) -> Vec<&mut crate::nn::Adam> {
+        vec![&mut self.critic_opt, &mut self.actor_opt]
+    }
+
     fn save(&self, path: &Path) -> Result<()> {
         checkpoint::save(self.nets(), "matd3bc", &self.spec, &self.cfg, self.device_kind, path)
     }

@@ -48,6 +48,18 @@ pub trait Algorithm {
     /// Writes a checkpoint (atomically) that [`Algorithm::load`] restores.
     fn save(&self, path: &Path) -> Result<()>;
     fn load(&mut self, path: &Path) -> Result<()>;
+    /// The optimizers, in a fixed order: their state (Adam moments) is checkpointed with
+    /// [`checkpoint::save_optimizers`] so that a resumed run continues the same optimization.
+    fn optimizers(&self) -> Vec<&crate::nn::Adam>;
+    fn optimizers_mut(&mut self) -> Vec<&mut crate::nn::Adam>;
+
+    /// Sets the count of updates done so far, for a run resumed from a checkpoint written
+    /// after `updates` updates. Only algorithms whose update depends on it override this
+    /// (MATD3's delayed actor steps).
+    fn resume_at(&mut self, updates: u64) {
+        let _ = updates;
+    }
+
     /// Every agent's decentralized policy as plain weights, for the runtime's actor
     /// processes (one forward pass per action). Algorithms whose action needs more than
     /// one pass (flows, diffusion) or a joint view are not deployable this way.

@@ -30,6 +30,24 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, NdArray, TensorMetadata, backend_extension};
 use burn::tensor::{Tensor, TensorData, read_sync};
 use std::borrow::Cow;
+use std::cell::Cell;
+
+thread_local! {
+    static ENABLED: Cell<bool> = const { Cell::new(true) };
+}
+
+/// Whether this thread uses the fused ops ([`crate::nn::Mlp::forward`] checks at every
+/// call, [`crate::nn::Adam::new`] when it builds an optimizer). On by default; off gives
+/// burn's own operations (`burn::nn::LayerNorm`, `burn::optim::Adam`), which `macflow bench
+/// train` times in the same run as a baseline. Per thread, so that a benchmark never
+/// changes what code on other threads (e.g. concurrent tests) computes.
+pub fn set_enabled(on: bool) {
+    ENABLED.with(|e| e.set(on));
+}
+
+pub fn enabled() -> bool {
+    ENABLED.with(Cell::get)
+}
 
 #[backend_extension(Flex, NdArray, Autodiff)]
 pub trait FusedActivation: Backend {
@@ -131,7 +149,7 @@ impl HostTensor for NdArray {
 
 fn copy_out<B: Backend>(t: FloatTensor<B>) -> Vec<f32> {
     let data = read_sync(B::float_into_data(t)).expect("reading a CPU tensor cannot fail");
-    data.convert::<f32>().into_vec::<f32>().expect("f32 after convert")
+    data.convert::<f32>().try_into_vec::<f32>().expect("f32 after convert")
 }
 
 /// The backward step of [`FusedActivation::fused_gelu`]; its state is `h`.

@@ -196,6 +196,13 @@ impl Mlp {
             if i < last {
                 // One fused op per hidden activation (`nn::fused`), same function as
                 // `gelu` then burn's `LayerNorm`.
+                if !fused::enabled() {
+                    x = gelu(x, self.config.gelu);
+                    if let Some(norm) = self.norms.get(i) {
+                        x = norm.forward(x);
+                    }
+                    continue;
+                }
                 x = match self.norms.get(i) {
                     Some(norm) => {
                         let gamma = norm.gamma.val();

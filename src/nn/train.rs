@@ -1,8 +1,10 @@
 //! Training helpers: Adam with the paper's defaults, one gradient step, Polyak averaging.
 use anyhow::{Result, ensure};
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::{Gradients, Tensor};
+use burn::optim::{
+    AdamState, AdaptiveMomentumState, GradientsParams, LearningRate, ModuleOptimizer, Optimizer,
+};
+use burn::tensor::{Device, Gradients, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 /// Adam hyperparameters. Defaults are the paper's (appendix E, "Hyperparameters"):
@@ -27,7 +29,8 @@ impl Default for AdamSettings {
     }
 }
 
-/// An Adam optimizer for one module (its per-parameter moments live inside).
+/// An Adam optimizer for one module (its per-parameter moments live inside), stepping
+/// with [`FusedAdam`] (or burn's `Adam`, see [`crate::nn::fused::set_enabled`]).
 #[derive(Clone)]
 pub struct Adam {
     optim: ModuleOptimizer,
@@ -38,11 +41,19 @@ pub struct Adam {
 impl Adam {
     /// A fresh optimizer (moments start at zero on the first step).
     pub fn new(settings: &AdamSettings) -> Self {
-        let optim = AdamConfig::new()
-            .with_beta_1(settings.beta_1)
-            .with_beta_2(settings.beta_2)
-            .with_epsilon(settings.eps)
-            .init();
+        let optim = if crate::nn::fused::enabled() {
+            ModuleOptimizer::from(FusedAdam {
+                beta_1: settings.beta_1,
+                beta_2: settings.beta_2,
+                epsilon: settings.eps,
+            })
+        } else {
+            burn::optim::AdamConfig::new()
+                .with_beta_1(settings.beta_1)
+                .with_beta_2(settings.beta_2)
+                .with_epsilon(settings.eps)
+                .init()
+        };
         Self { optim, lr: settings.lr }
     }
 
@@ -53,12 +64,86 @@ impl Adam {
         self.step_with(module, &mut grads)
     }
 
+    /// The optimizer's whole state (per parameter: moments and step count), as burnpack
+    /// bytes keyed by the parameters' ids ([`burn::module::ParamId`]).
+    pub fn state_bytes(&self) -> Result<Vec<u8>> {
+        let bytes = self.optim.into_bytes().map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
+        Ok(bytes.to_vec())
+    }
+
+    /// Restores a [`state_bytes`](Self::state_bytes) state. It applies to the parameters
+    /// with the ids it was saved for, so the module must carry those ids (checkpoints
+    /// restore them, `algo::checkpoint::load`).
+    pub fn load_state_bytes(&mut self, bytes: Vec<u8>) -> Result<()> {
+        let bytes = burn::tensor::Bytes::from_bytes_vec(bytes);
+        self.optim =
+            self.optim.clone().from_bytes(bytes).map_err(|e| anyhow::anyhow!("optimizer state: {e:?}"))?;
+        Ok(())
+    }
+
     /// Updates `module` with its parameters' gradients taken out of `grads` (computed once
     /// by `loss.backward()`); gradients of other modules stay in `grads` for their own
     /// optimizers. A module with no gradient in `grads` is returned unchanged.
     pub fn step_with<M: Module>(&mut self, module: M, grads: &mut Gradients) -> M {
         let params = GradientsParams::from_module(grads, &module);
         self.optim.step(self.lr, module, params)
+    }
+}
+
+/// burn's Adam update (`burn::optim::Adam` without weight decay or AMSGrad), computed
+/// per parameter tensor in one pass over its values instead of about twelve tensor
+/// operations, each of which reads and writes the whole tensor: at the paper's sizes
+/// (3.3 M parameters under three optimizers) those passes cost more than the arithmetic.
+/// The same f32 operations in the same order, so the parameters and moments it produces
+/// are burn's bit for bit (tested), and its state is burn's [`AdamState`]:
+///
+/// `m ← β1 m + (1-β1) g`, `v ← β2 v + (1-β2) g²`, `t ← t+1`,
+/// `p ← p - lr · m c / (sqrt v + ε b)` with `b = sqrt(1-β2^t)`, `c = b / (1-β1^t)`.
+#[derive(Clone, Debug)]
+pub struct FusedAdam {
+    pub beta_1: f32,
+    pub beta_2: f32,
+    pub epsilon: f32,
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 after convert")
+}
+
+impl Optimizer for FusedAdam {
+    type State<const D: usize> = AdamState<D>;
+
+    fn step<const D: usize>(
+        &self,
+        lr: LearningRate,
+        tensor: Tensor<D>,
+        grad: Tensor<D>,
+        state: Option<Self::State<D>>,
+    ) -> (Tensor<D>, Option<Self::State<D>>) {
+        let (device, shape) = (tensor.device(), tensor.shape());
+        let (mut p, g) = (values(tensor), values(grad));
+        // A fresh state is zero moments: β·0 + x is x exactly, as burn's first step.
+        let (time, mut m, mut v) = match state {
+            Some(s) => (s.momentum.time + 1, values(s.momentum.moment_1), values(s.momentum.moment_2)),
+            None => (1, vec![0.0; p.len()], vec![0.0; p.len()]),
+        };
+        let (b1, b2) = (self.beta_1, self.beta_2);
+        let b = (1.0 - b2.powi(time as i32)).sqrt();
+        let c = b / (1.0 - b1.powi(time as i32));
+        let (eps_b, lr) = (self.epsilon * b, lr as f32);
+        for (((p, &g), m), v) in p.iter_mut().zip(&g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            *m = *m * b1 + g * (1.0 - b1);
+            *v = *v * b2 + g * g * (1.0 - b2);
+            *p -= (*m * c) / (v.sqrt() + eps_b) * lr;
+        }
+        let tensor = |x: Vec<f32>| Tensor::<D>::from_data(TensorData::new(x, shape.clone()), &device);
+        let momentum = AdaptiveMomentumState::new(time, tensor(m), tensor(v));
+        (tensor(p), Some(AdamState::new(momentum)))
+    }
+
+    fn to_device<const D: usize>(mut state: Self::State<D>, device: &Device) -> Self::State<D> {
+        state.momentum = state.momentum.to_device(device);
+        state
     }
 }
 
@@ -170,6 +255,29 @@ mod tests {
             // (e.g. weights into a unit whose pre-activation gradient vanishes) may not.
             assert!(big as f64 > 0.9 * moved.len() as f64, "{kind}: {big}/{} moved by lr", moved.len());
             assert!(moved.iter().all(|&d| d <= 1e-2 + 1e-5), "{kind}: a weight moved more than lr");
+        }
+    }
+
+    #[test]
+    fn fused_adam_is_burns_adam_bit_for_bit() {
+        use burn::optim::AdamConfig;
+        let device = DeviceKind::Flex.autodiff_device();
+        let cfg = MlpConfig::new(3, &[16, 16], 2, true);
+        let x = Tensor::<2>::random([8, 3], Distribution::Normal(0.0, 1.0), &device);
+        let settings = AdamSettings { lr: 1e-2, ..Default::default() };
+        let mut burns = AdamConfig::new()
+            .with_beta_1(settings.beta_1)
+            .with_beta_2(settings.beta_2)
+            .with_epsilon(settings.eps)
+            .init();
+        let mut ours = Adam::new(&settings);
+        let (mut a, mut b) = (cfg.init(4, &device).unwrap(), cfg.init(4, &device).unwrap());
+        for step in 0..5 {
+            let mut grads = a.forward(x.clone()).powf_scalar(2.0).mean().backward();
+            let params = GradientsParams::from_module(&mut grads, &a);
+            a = burns.step(settings.lr, a, params);
+            b = ours.step(b.clone(), b.forward(x.clone()).powf_scalar(2.0).mean());
+            assert_eq!(flat(&a), flat(&b), "step {step}");
         }
     }
 

@@ -13,7 +13,7 @@ use super::messages::{LearnerStatus, PROTOCOL_VERSION, Topics, TransitionHeader,
 use super::ports::{self, ix};
 use super::replay::ReplayBuffer;
 use super::weights::WeightsPublisher;
-use crate::algo::{self, Algorithm};
+use crate::algo::{self, Algorithm, checkpoint};
 use crate::data::Dataset;
 use crate::data::batch::DatasetSampler;
 use crate::env::{EnvOptions, make_env};
@@ -53,6 +53,8 @@ pub struct LearnerReport {
     pub updates_per_second_online: f64,
     pub interrupted: bool,
     pub resumed: bool,
+    /// Whether a resumed learner found the optimizers' state of its checkpoint.
+    pub optimizer_state_restored: bool,
 }
 
 pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
@@ -66,13 +68,26 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
     let overrides = g.algo_overrides()?;
     let mut algo = algo::make(&g.algo, &spec, g.device()?, g.seed, overrides.as_ref())?;
     let ckpt = run_dir.join("checkpoint.safetensors");
+    let optim_path = run_dir.join("optimizer_state.safetensors");
     let state_path = run_dir.join("learner_state.json");
     let mut state = LearnerState::default();
     let resumed = resume && state_path.exists();
+    let mut optimizer_restored = false;
     if resumed {
         let text = std::fs::read_to_string(&state_path)?;
         state = serde_json::from_str(&text).with_context(|| format!("{}", state_path.display()))?;
         algo.load(&ckpt).context("resume from the last checkpoint")?;
+        let updates = (state.offline_updates + state.online_updates) as u64;
+        algo.resume_at(updates);
+        let restored = optim_path.exists()
+            && checkpoint::load_optimizers(&mut algo.optimizers_mut(), updates, &optim_path)?;
+        if !restored {
+            eprintln!(
+                "learner: no optimizer state for update {updates} in {}: Adam moments restart from zero",
+                optim_path.display()
+            );
+        }
+        optimizer_restored = restored;
     }
     let deployed = algo.deployed_weights()?;
     let mut weights =
@@ -90,7 +105,12 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
     let sampler = dataset.as_ref().map(DatasetSampler::new).transpose()?;
     let mut status = LearnerStatus { run_id: info.run_id, phase: phase::OFFLINE, ..Default::default() };
     let mut interrupted = false;
+    // Three atomic writes; the optimizer file is tagged with its update count, so a crash
+    // between them leaves at worst an unused optimizer file (moments restart), never a
+    // mismatched one.
     let checkpoint = |algo: &dyn Algorithm, state: &LearnerState| -> Result<()> {
+        let updates = (state.offline_updates + state.online_updates) as u64;
+        checkpoint::save_optimizers(&algo.optimizers(), updates, &optim_path)?;
         algo.save(&ckpt)?;
         atomic_write(&state_path, serde_json::to_string_pretty(state)?.as_bytes())
     };
@@ -243,6 +263,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
             / online_seconds.max(1e-9),
         interrupted,
         resumed,
+        optimizer_state_restored: optimizer_restored,
     };
     atomic_write(&run_dir.join("learner_report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     Ok(report)
