@@ -118,7 +118,7 @@ pub struct InferenceBench {
     pub hidden: Vec<usize>,
     /// MAC-Flow's one-step policy through burn (`Algorithm::act`).
     pub one_step_burn: Percentiles,
-    /// The same network on the lean batch-1 path (`DeployedPolicy`, `InferenceMlp`).
+    /// The same network on the lean batch-1 path (`deploy::AgentPolicy`, `InferenceMlp`).
     pub one_step_lean: Percentiles,
     /// Flow BC's policy, `flow_steps` Euler steps of its velocity network on the lean path
     /// (`DeployedFlow`, `InferenceMlp`).
@@ -217,12 +217,12 @@ pub fn bench_inference(env_id: &str, hidden: &[usize], calls: usize) -> Result<I
     };
     for _ in 0..calls {
         time(0, &mut || Ok(first(macflow.act(0, &obs, &z_one, None)?)))?;
-        time(1, &mut || Ok(one_step_lean.forward(&obs, &z_one)[0] as f64))?;
+        time(1, &mut || Ok(one_step_lean.forward(&obs, &z_one)?[0] as f64))?;
         time(2, &mut || Ok(flow_lean.sample(&obs, &z_flow)[0] as f64))?;
         time(3, &mut || Ok(first(flow.act(0, &obs, &z_flow, None)?)))?;
         time(4, &mut || Ok(ddpm_lean.sample(&obs, &z_ddpm)[0] as f64))?;
-        time(5, &mut || Ok(one_step_f16.forward(&obs, &z_one)[0] as f64))?;
-        time(6, &mut || Ok(one_step_int8.forward(&obs, &z_one)[0] as f64))?;
+        time(5, &mut || Ok(one_step_f16.forward(&obs, &z_one)?[0] as f64))?;
+        time(6, &mut || Ok(one_step_int8.forward(&obs, &z_one)?[0] as f64))?;
     }
     // Back to back, one policy at a time: its weights stay in cache, as in an actor that
     // has a core to itself.
@@ -231,7 +231,7 @@ pub fn bench_inference(env_id: &str, hidden: &[usize], calls: usize) -> Result<I
     for (slot, policy) in policies.into_iter().enumerate() {
         for _ in 0..calls {
             let t = Instant::now();
-            sink += policy.forward(&obs, &z_one)[0] as f64;
+            sink += policy.forward(&obs, &z_one)?[0] as f64;
             back_to_back[slot].push(t.elapsed().as_secs_f64() * 1e6);
         }
     }
@@ -262,15 +262,12 @@ pub fn bench_inference(env_id: &str, hidden: &[usize], calls: usize) -> Result<I
         ddpm200_over_one_step: ddpm200.p50_us / one_step.p50_us,
         paths: BTreeMap::from([
             ("one_step_burn", "MacFlow::act (burn-flex)"),
-            ("one_step_lean / one_step_us_*", "MacFlow::deployed_policy -> DeployedPolicy (InferenceMlp)"),
-            ("one_step_lean_back_to_back", "DeployedPolicy (InferenceMlp), weights cached"),
-            ("one_step_f16", "DeployedPolicy (InferenceMlp, f16 weights)"),
-            ("one_step_f16_back_to_back", "DeployedPolicy (InferenceMlp, f16 weights), weights cached"),
-            ("one_step_int8", "DeployedPolicy (InferenceMlp, int8 hidden layers)"),
-            (
-                "one_step_int8_back_to_back",
-                "DeployedPolicy (InferenceMlp, int8 hidden layers), weights cached",
-            ),
+            ("one_step_lean / one_step_us_*", "MacFlow::deployed_policy -> AgentPolicy (InferenceMlp)"),
+            ("one_step_lean_back_to_back", "AgentPolicy (InferenceMlp), weights cached"),
+            ("one_step_f16", "AgentPolicy (InferenceMlp, f16 weights)"),
+            ("one_step_f16_back_to_back", "AgentPolicy (InferenceMlp, f16 weights), weights cached"),
+            ("one_step_int8", "AgentPolicy (InferenceMlp, int8 hidden layers)"),
+            ("one_step_int8_back_to_back", "AgentPolicy (InferenceMlp, int8 hidden layers), weights cached"),
             ("flow10 / flow10_us_*", "FlowBc::deployed_policy -> DeployedFlow (InferenceMlp, Euler)"),
             ("flow10_burn", "FlowBc::act (burn-flex, Euler)"),
             (

@@ -324,7 +324,7 @@ fn lean_deployment_path_matches_act() {
                 _ => unreachable!(),
             };
             let mut lean = concrete.deployed_policy(agent).unwrap();
-            let out = lean.forward(&obs, &noise)[0].clamp(-1.0, 1.0) as f64;
+            let out = lean.forward(&obs, &noise).unwrap()[0].clamp(-1.0, 1.0) as f64;
             assert!(
                 (burn - out).abs() < 1e-5 * (1.0 + burn.abs()),
                 "{sharing} agent {agent}: burn {burn} lean {out}"

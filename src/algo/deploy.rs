@@ -131,11 +131,22 @@ impl AgentPolicy {
         })
     }
 
+    /// Agent `agent`'s policy holding its own copy of its net from `weights`, for
+    /// [`forward`](Self::forward) (benchmarks, tests, anything outside the runtime).
+    pub fn owning(weights: &DeployedWeights, env: &EnvSpec, agent: usize) -> Result<Self> {
+        let mut policy = Self::new(&weights.spec, env, agent)?;
+        let net = policy.net_range(&weights.flat)?;
+        policy.net.set_weights(&weights.flat[net]);
+        policy.loaded = true;
+        Ok(policy)
+    }
+
     /// Evaluates a reduced copy of the weights (see the type's doc); `F32` reads in place.
+    /// A copy already held ([`owning`](Self::owning), [`load_weights`](Self::load_weights))
+    /// is converted.
     pub fn with_precision(mut self, precision: Precision) -> Self {
         self.precision = precision;
         self.net = self.net.with_precision(precision);
-        self.loaded = false;
         self
     }
 
@@ -171,6 +182,19 @@ impl AgentPolicy {
 
     pub fn spec(&self) -> &DeploySpec {
         &self.spec
+    }
+
+    /// The raw output of the held copy of this agent's net for `obs` (padded with zeros to
+    /// the common width) and the given noise `z_i`: the action before tanh, exploration
+    /// noise and the clip to [-1, 1], or the logits of a discrete head.
+    pub fn forward(&mut self, obs: &[f32], noise: &[f32]) -> Result<&[f32]> {
+        ensure!(self.loaded, "forward needs a policy that holds its weights (owning or load_weights)");
+        let (o, z) = (self.spec.obs_width, self.spec.noise_width);
+        ensure!(obs.len() <= o && noise.len() == z, "observation ≤ {o} and noise of {z} values expected");
+        self.input[..obs.len()].copy_from_slice(obs);
+        self.input[obs.len()..o].fill(0.0);
+        self.input[o..o + z].copy_from_slice(noise);
+        Ok(self.net.forward(&self.input))
     }
 
     pub fn noise_width(&self) -> usize {

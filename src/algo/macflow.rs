@@ -481,18 +481,8 @@ impl MacFlow {
 
     /// Agent `agent`'s deployed one-step policy on the lean batch-1 inference path
     /// ([`crate::nn::InferenceMlp`]), numerically the same network as [`Algorithm::act`].
-    pub fn deployed_policy(&self, agent: usize) -> Result<DeployedPolicy> {
-        let Shape { n, o, a, discrete } = self.shape;
-        ensure!(agent < n, "agent {agent} out of range ({n} agents)");
-        let nets = &self.nets().one_step_policy;
-        let shared = nets.shared();
-        let net = crate::nn::InferenceMlp::from_mlp(&nets.nets[if shared { 0 } else { agent }]);
-        let id_width = if shared { n } else { 0 };
-        let mut input = vec![0.0f32; o + a + id_width];
-        if shared {
-            input[o + a + agent] = 1.0;
-        }
-        Ok(DeployedPolicy { net, input, o, a, discrete })
+    pub fn deployed_policy(&self, agent: usize) -> Result<super::deploy::AgentPolicy> {
+        super::deploy::AgentPolicy::owning(&self.deployed_weights()?, &self.spec, agent)
     }
 
     /// One Euler rollout of the joint flow (Algorithm 2) for a batch of `b` joint
@@ -822,38 +812,5 @@ impl Algorithm for MacFlow {
         self.nets = Some(checkpoint::load(fresh, "macflow", &self.spec, path)?);
         *self.deploy.borrow_mut() = None;
         Ok(())
-    }
-}
-
-/// One agent's one-step policy μ_wi(o_i, z_i) on the lean inference path, with its input
-/// buffer (observation, noise, and the one-hot agent id of shared networks) preallocated.
-pub struct DeployedPolicy {
-    net: crate::nn::InferenceMlp,
-    input: Vec<f32>,
-    o: usize,
-    a: usize,
-    discrete: bool,
-}
-
-impl DeployedPolicy {
-    /// The raw network output for `obs` (padded with zeros to the common width) and
-    /// `noise`: the action before its clip to [-1, 1] (which [`Algorithm::act`] applies),
-    /// or the logits of a discrete head.
-    pub fn forward(&mut self, obs: &[f32], noise: &[f32]) -> &[f32] {
-        let (o, a) = (self.o, self.a);
-        self.input[..obs.len()].copy_from_slice(obs);
-        self.input[obs.len()..o].fill(0.0);
-        self.input[o..o + a].copy_from_slice(noise);
-        self.net.forward(&self.input)
-    }
-
-    pub fn is_discrete(&self) -> bool {
-        self.discrete
-    }
-
-    /// Holds the weights in `precision` (see [`crate::nn::Precision`]).
-    pub fn with_precision(mut self, precision: crate::nn::Precision) -> Self {
-        self.net = self.net.with_precision(precision);
-        self
     }
 }
