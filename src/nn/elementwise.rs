@@ -128,6 +128,17 @@ pub(crate) fn gelu_erf_and_grad<const FMA: bool>(x: f32) -> (f32, f32) {
     (x * cdf, fma::<FMA>(x, pdf, cdf))
 }
 
+/// erf in f64 by its Maclaurin series (|z| ≤ 6 / sqrt 2 in the tests), the tests' reference.
+#[cfg(test)]
+pub(crate) fn erf_series(z: f64) -> f64 {
+    let (mut term, mut sum) = (z, z);
+    for n in 1..300 {
+        term *= -z * z / n as f64;
+        sum += term / (2 * n + 1) as f64;
+    }
+    sum * 2.0 / std::f64::consts::PI.sqrt()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -135,16 +146,7 @@ mod tests {
     #[test]
     fn elementwise_functions_are_accurate() {
         // Reference values in f64.
-        let erf_ref = |x: f64| {
-            // Abramowitz-Stegun 7.1.28-free: use the series for |x| < 3 and 1 beyond 6.
-            let mut term = x;
-            let mut sum = x;
-            for n in 1..200 {
-                term *= -x * x / n as f64;
-                sum += term / (2 * n + 1) as f64;
-            }
-            sum * 2.0 / std::f64::consts::PI.sqrt()
-        };
+        let erf_ref = erf_series;
         let mut max_exp = 0.0f64;
         let mut max_erf = 0.0f64;
         let mut max_gelu = 0.0f64;
@@ -196,15 +198,5 @@ mod tests {
                 assert!((d as f64 - want_d).abs() < 1e-5, "derivative at {x}: {d} vs {want_d}");
             }
         }
-    }
-
-    /// erf in f64 by its Taylor series (|z| ≤ 6 / sqrt 2 here), for the references.
-    fn erf_series(z: f64) -> f64 {
-        let (mut term, mut sum) = (z, z);
-        for n in 1..300 {
-            term *= -z * z / n as f64;
-            sum += term / (2 * n + 1) as f64;
-        }
-        sum * 2.0 / std::f64::consts::PI.sqrt()
     }
 }

@@ -85,35 +85,27 @@ pub fn gelu_layer_norm<const D: usize>(
     ))
 }
 
-impl FusedActivation for Flex {
-    fn fused_gelu(h: FloatTensor<Self>, erf: bool) -> FloatTensor<Self> {
-        forward::<Self>(h, None, erf)
-    }
-    fn fused_gelu_layer_norm(
-        h: FloatTensor<Self>,
-        gamma: FloatTensor<Self>,
-        beta: FloatTensor<Self>,
-        epsilon: f64,
-        erf: bool,
-    ) -> FloatTensor<Self> {
-        forward::<Self>(h, Some((gamma, beta, epsilon)), erf)
-    }
+/// The concrete CPU backends run the host kernels ([`forward`]).
+macro_rules! host_forward {
+    ($backend:ty) => {
+        impl FusedActivation for $backend {
+            fn fused_gelu(h: FloatTensor<Self>, erf: bool) -> FloatTensor<Self> {
+                forward::<Self>(h, None, erf)
+            }
+            fn fused_gelu_layer_norm(
+                h: FloatTensor<Self>,
+                gamma: FloatTensor<Self>,
+                beta: FloatTensor<Self>,
+                epsilon: f64,
+                erf: bool,
+            ) -> FloatTensor<Self> {
+                forward::<Self>(h, Some((gamma, beta, epsilon)), erf)
+            }
+        }
+    };
 }
-
-impl FusedActivation for NdArray {
-    fn fused_gelu(h: FloatTensor<Self>, erf: bool) -> FloatTensor<Self> {
-        forward::<Self>(h, None, erf)
-    }
-    fn fused_gelu_layer_norm(
-        h: FloatTensor<Self>,
-        gamma: FloatTensor<Self>,
-        beta: FloatTensor<Self>,
-        epsilon: f64,
-        erf: bool,
-    ) -> FloatTensor<Self> {
-        forward::<Self>(h, Some((gamma, beta, epsilon)), erf)
-    }
-}
+host_forward!(Flex);
+host_forward!(NdArray);
 
 /// How the kernels see a backend's tensors: as host f32 slices.
 pub trait HostTensor: Backend {

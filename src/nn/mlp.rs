@@ -329,7 +329,9 @@ mod tests {
                             * (1.0
                                 + ((2.0 / std::f64::consts::PI).sqrt() * (z + 0.044715 * z.powi(3))).tanh())
                     }
-                    GeluKind::Erf => 0.5 * z * (1.0 + erf_ref(z / std::f64::consts::SQRT_2)),
+                    GeluKind::Erf => {
+                        0.5 * z * (1.0 + crate::nn::elementwise::erf_series(z / std::f64::consts::SQRT_2))
+                    }
                 })
                 .collect();
             let mean = (h[0] + h[1]) / 2.0;
@@ -343,16 +345,5 @@ mod tests {
                 .unwrap();
             assert!((got[0] as f64 - want).abs() < 1e-5, "{gelu:?}: {} vs {want}", got[0]);
         }
-    }
-
-    /// erf by its Maclaurin series (converges fast for |x| < 3), as a reference.
-    fn erf_ref(x: f64) -> f64 {
-        let mut term = x;
-        let mut sum = x;
-        for n in 1..60 {
-            term *= -x * x / n as f64;
-            sum += term / (2 * n + 1) as f64;
-        }
-        sum * 2.0 / std::f64::consts::PI.sqrt()
     }
 }
