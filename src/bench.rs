@@ -292,12 +292,17 @@ pub struct TrainBench {
     pub ms_per_update: f64,
     /// The same with `td_actions = one_step` (one Euler rollout fewer per update).
     pub ms_per_update_td_one_step: f64,
-    /// `ms_per_update` with burn's own LayerNorm, GELU composition and Adam instead of
-    /// this crate's fused ones (`nn::fused`, `nn::train::FusedAdam`), timed in the same
-    /// interleaved rounds.
+    /// `ms_per_update_one_thread` with burn's own LayerNorm, GELU composition and Adam
+    /// instead of this crate's fused ones (`nn::fused`, `nn::train::FusedAdam`), timed in
+    /// the same interleaved rounds.
     pub ms_per_update_burn_ops: f64,
-    /// `ms_per_update_burn_ops / ms_per_update`.
+    /// `ms_per_update_burn_ops / ms_per_update_one_thread`: what the fused ops gain, on
+    /// one thread each.
     pub fused_speedup: f64,
+    /// `ms_per_update` run inside a 1-thread rayon pool, timed in the same rounds (the
+    /// default pool has a thread per core, over which burn-flex splits its large matrix
+    /// products and some element-wise operations; see `DeviceKind::device`).
+    pub ms_per_update_one_thread: f64,
     /// One 10-step Euler rollout of the joint flow at this batch size (an update has two
     /// with the paper's TD actions).
     pub ms_per_flow_rollout: f64,
@@ -339,29 +344,50 @@ pub fn bench_train(
     let burn_ops = MacFlow::new(&spec, cfg.clone(), DeviceKind::Flex, 0);
     crate::nn::fused::set_enabled(true);
     let mut burn_ops = burn_ops?;
+    let mut single = MacFlow::new(&spec, cfg.clone(), DeviceKind::Flex, 0)?;
+    let one_thread = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    for (algo, fused) in [(&mut paper, true), (&mut one_step, true), (&mut burn_ops, false)] {
+    for (algo, fused) in
+        [(&mut paper, true), (&mut one_step, true), (&mut burn_ops, false), (&mut single, true)]
+    {
         crate::nn::fused::set_enabled(fused);
         for _ in 0..2 {
             algo.update(&sampler.sample(batch_size, &mut rng), &mut rng)?;
         }
     }
     paper.record_phases();
-    let (mut a, mut b, mut c, mut f) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut a, mut b, mut c, mut d, mut f) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for _ in 0..rounds {
+        let batches: Vec<_> = (0..updates).map(|_| sampler.sample(batch_size, &mut rng)).collect();
+        let mut rng2 = rng.clone();
+        let t = Instant::now();
+        // On a pool thread: its fused-ops switch has the default (on).
+        one_thread
+            .install(|| batches.iter().try_for_each(|batch| single.update(batch, &mut rng2).map(drop)))?;
+        d.push(t.elapsed().as_secs_f64() * 1e3 / updates as f64);
         for (algo, out, fused) in
             [(&mut paper, &mut a, true), (&mut one_step, &mut b, true), (&mut burn_ops, &mut c, false)]
         {
             let batches: Vec<_> = (0..updates).map(|_| sampler.sample(batch_size, &mut rng)).collect();
-            crate::nn::fused::set_enabled(fused);
+            let run = |algo: &mut MacFlow, rng: &mut rand_chacha::ChaCha8Rng| {
+                // Per thread: set on the worker that runs the updates.
+                crate::nn::fused::set_enabled(fused);
+                let done = batches.iter().try_for_each(|b| algo.update(b, rng).map(drop));
+                crate::nn::fused::set_enabled(true);
+                done
+            };
             let t = Instant::now();
-            for batch in &batches {
-                algo.update(batch, &mut rng)?;
+            if fused {
+                crate::nn::on_compute_pool(|| run(algo, &mut rng))?;
+            } else {
+                // burn's own ops, on one thread as `ms_per_update_one_thread`.
+                one_thread.install(|| run(algo, &mut rng))?;
             }
             out.push(t.elapsed().as_secs_f64() * 1e3 / updates as f64);
         }
         crate::nn::fused::set_enabled(true);
-        f.push(paper.time_flow_rollout(batch_size, &mut rng).as_secs_f64() * 1e3);
+        let (p, r) = (&mut paper, &mut rng); // `&mut`: MacFlow is Send, not Sync
+        f.push(crate::nn::on_compute_pool(move || p.time_flow_rollout(batch_size, r)).as_secs_f64() * 1e3);
     }
     crate::nn::fused::set_enabled(true);
     let (ms_per_update, ms_per_update_burn_ops) = (median(a), median(c));
@@ -373,7 +399,8 @@ pub fn bench_train(
         ms_per_update,
         ms_per_update_td_one_step: median(b),
         ms_per_update_burn_ops,
-        fused_speedup: ms_per_update_burn_ops / ms_per_update,
+        fused_speedup: ms_per_update_burn_ops / median(d.clone()),
+        ms_per_update_one_thread: median(d),
         ms_per_flow_rollout: median(f),
         phases_ms: paper.phase_times().map(|p| p.mean_ms()).unwrap_or_default(),
         updates_per_round: updates,

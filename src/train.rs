@@ -109,7 +109,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
     for step in 1..=opts.steps {
         let batch = sampler.sample(opts.batch_size, &mut rng);
         let t0 = std::time::Instant::now();
-        last = algo.update(&batch, &mut rng)?;
+        last = crate::nn::on_compute_pool(|| algo.update(&batch, &mut rng))?;
         update_seconds += t0.elapsed().as_secs_f64();
         if let Some((k, v)) = last.iter().find(|(_, v)| !v.is_finite()) {
             bail!("training diverged at step {step}: {k} = {v}");

@@ -26,7 +26,7 @@ use std::path::Path;
 pub type Metrics = BTreeMap<String, f64>;
 
 /// A multi-agent learner.
-pub trait Algorithm {
+pub trait Algorithm: Send {
     /// Registry name, e.g. `macflow`.
     fn name(&self) -> &str;
     fn spec(&self) -> &EnvSpec;

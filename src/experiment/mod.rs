@@ -88,7 +88,7 @@ pub fn train_macflow(
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed + 1);
     for step in 1..=opts.steps {
         let batch = sampler.sample(opts.batch_size, &mut rng);
-        let m = algo.update(&batch, &mut rng)?;
+        let m = crate::nn::on_compute_pool(|| algo.update(&batch, &mut rng))?;
         on_update(step, &algo, &m)?;
     }
     Ok((algo, rng))

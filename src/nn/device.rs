@@ -34,8 +34,11 @@ impl DeviceKind {
     }
 
     /// The plain (inference) device: tensors made on it record no autodiff graph.
+    ///
+    /// burn-flex splits its large matrix products (and some element-wise operations)
+    /// over the rayon pool it is called from; run training steps through
+    /// [`on_compute_pool`].
     pub fn device(self) -> Device {
-        init_thread_pool();
         match self {
             DeviceKind::Flex => Device::flex(),
             // burn 0.22 marks `Device::ndarray` deprecated (burn-ndarray is being retired in
@@ -49,24 +52,6 @@ impl DeviceKind {
     pub fn autodiff_device(self) -> Device {
         self.device().autodiff()
     }
-}
-
-/// Sizes rayon's global pool, on which burn-flex runs its large matrix products, to one
-/// thread unless `RAYON_NUM_THREADS` says otherwise (rayon reads that variable itself).
-///
-/// One is the measured choice on this project's 2-vCPU machines: `macflow bench train`
-/// took 268 and 274 ms per update with one thread against 396 and 343 ms with two
-/// (alternating runs), because the two vCPUs give about 1.4x one's throughput and rayon's
-/// hand-offs eat the rest. The runtime's processes share the cores as well. On a machine
-/// with real cores to spare, `RAYON_NUM_THREADS=N` parallelizes the matrix products.
-pub fn init_thread_pool() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-            // Fails only if the pool was already built (then it has its size already).
-            let _ = rayon::ThreadPoolBuilder::new().num_threads(1).build_global();
-        }
-    });
 }
 
 impl fmt::Display for DeviceKind {
@@ -90,6 +75,33 @@ impl FromStr for DeviceKind {
             _ => Err(UnknownDevice(s.to_string())),
         }
     }
+}
+
+/// Runs `f` on a worker of the compute pool: one thread per core, or `RAYON_NUM_THREADS`.
+///
+/// burn-flex hands its parallel work to the rayon pool of the calling thread. Called from
+/// outside a pool (e.g. `main`), every such operation is injected into the global pool and
+/// the caller blocks until a worker has run it: a cross-thread hand-off per operation, which
+/// made two threads slower than one before the fused activations. From inside the pool the
+/// caller's thread works too. Measured with `macflow bench train` on this project's 2-vCPU
+/// machines (all variants in the same interleaved rounds): the paper-sized update inside a
+/// 2-thread pool against inside a 1-thread pool (`ms_per_update_one_thread`).
+pub fn on_compute_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    static POOL: std::sync::OnceLock<rayon::ThreadPool> = std::sync::OnceLock::new();
+    let pool = POOL.get_or_init(|| {
+        let threads = std::env::var("RAYON_NUM_THREADS")
+            .ok()
+            .and_then(|v| v.parse::<usize>().ok())
+            .filter(|&n| n > 0)
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("macflow-compute-{i}"))
+            .build()
+            .expect("building the compute thread pool")
+    });
+    // Already on one of its workers (nested calls): run in place.
+    if pool.current_thread_index().is_some() { f() } else { pool.install(f) }
 }
 
 #[cfg(test)]

@@ -124,7 +124,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
         let sampler = sampler.as_ref().context("offline_steps > 0 needs a dataset")?;
         let batch = sampler.sample(p.batch_size, &mut rng);
         let t0 = Instant::now();
-        let m = algo.update(&batch, &mut rng)?;
+        let m = crate::nn::on_compute_pool(|| algo.update(&batch, &mut rng))?;
         lat.record_ns("offline_update", t0.elapsed().as_nanos() as u64);
         if let Some((k, v)) = m.iter().find(|(_, v)| !v.is_finite()) {
             bail!("offline training diverged at update {}: {k} = {v}", state.offline_updates + 1);
@@ -211,7 +211,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
                 let batch =
                     replay.sample(p.batch_size, sampler.as_ref().map(|s| (s, p.offline_fraction)), &mut rng);
                 let t0 = Instant::now();
-                let m = algo.update(&batch, &mut rng)?;
+                let m = crate::nn::on_compute_pool(|| algo.update(&batch, &mut rng))?;
                 lat.record_ns("online_update", t0.elapsed().as_nanos() as u64);
                 if let Some((k, v)) = m.iter().find(|(_, v)| !v.is_finite()) {
                     bail!("online training diverged at update {}: {k} = {v}", state.online_updates + 1);
