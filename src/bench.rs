@@ -390,7 +390,7 @@ pub fn bench_train(
         f.push(crate::nn::on_compute_pool(move || p.time_flow_rollout(batch_size, r)).as_secs_f64() * 1e3);
     }
     crate::nn::fused::set_enabled(true);
-    let (ms_per_update, ms_per_update_burn_ops) = (median(a), median(c));
+    let (ms_per_update, ms_per_update_burn_ops, ms_per_update_one_thread) = (median(a), median(c), median(d));
     Ok(TrainBench {
         env: env_id.into(),
         hidden: hidden.to_vec(),
@@ -399,8 +399,8 @@ pub fn bench_train(
         ms_per_update,
         ms_per_update_td_one_step: median(b),
         ms_per_update_burn_ops,
-        fused_speedup: ms_per_update_burn_ops / median(d.clone()),
-        ms_per_update_one_thread: median(d),
+        fused_speedup: ms_per_update_burn_ops / ms_per_update_one_thread,
+        ms_per_update_one_thread,
         ms_per_flow_rollout: median(f),
         phases_ms: paper.phase_times().map(|p| p.mean_ms()).unwrap_or_default(),
         updates_per_round: updates,

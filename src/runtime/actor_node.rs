@@ -86,12 +86,11 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
         // Between decisions: switch to the newest weights, if any.
         if weights.refresh()? {
             report.weights_versions_used += 1;
-            let (h, _) = weights.current().expect("just switched");
+            let (h, flat) = weights.current().expect("just switched");
             let s = spec_of(h);
             if policy.as_ref().is_none_or(|p| p.spec() != &s) {
                 policy = Some(AgentPolicy::new(&s, &spec, agent)?.with_precision(g.runtime.actor_precision));
             }
-            let (_, flat) = weights.current().expect("just switched");
             policy.as_mut().expect("just made").load_weights(flat)?;
         }
         let (Some(p), Some((_, flat))) = (policy.as_mut(), weights.current()) else {
