@@ -292,6 +292,9 @@ pub struct TrainBench {
     pub ms_per_update: f64,
     /// The same with `td_actions = one_step` (one Euler rollout fewer per update).
     pub ms_per_update_td_one_step: f64,
+    /// The same with `actor_q = snapshot` (the released code's losses from one parameter
+    /// snapshot): the critic step and the flow BC + actor steps run concurrently.
+    pub ms_per_update_snapshot: f64,
     /// `ms_per_update_one_thread` with burn's own LayerNorm, GELU composition and Adam
     /// instead of this crate's fused ones (`nn::fused`, `nn::train::FusedAdam`), timed in
     /// the same interleaved rounds.
@@ -325,7 +328,7 @@ pub fn bench_train(
     rounds: usize,
 ) -> Result<TrainBench> {
     use crate::algo::Algorithm;
-    use crate::algo::macflow::{MacFlow, MacFlowConfig, TdActions};
+    use crate::algo::macflow::{ActorQ, MacFlow, MacFlowConfig, TdActions};
     use crate::data::batch::DatasetSampler;
     use crate::nn::DeviceKind;
     let mut env = crate::env::make_env(env_id, &crate::env::EnvOptions::default())?;
@@ -340,6 +343,8 @@ pub fn bench_train(
         DeviceKind::Flex,
         0,
     )?;
+    let mut snapshot =
+        MacFlow::new(&spec, MacFlowConfig { actor_q: ActorQ::Snapshot, ..cfg.clone() }, DeviceKind::Flex, 0)?;
     crate::nn::fused::set_enabled(false);
     let burn_ops = MacFlow::new(&spec, cfg.clone(), DeviceKind::Flex, 0);
     crate::nn::fused::set_enabled(true);
@@ -347,16 +352,21 @@ pub fn bench_train(
     let mut single = MacFlow::new(&spec, cfg.clone(), DeviceKind::Flex, 0)?;
     let one_thread = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    for (algo, fused) in
-        [(&mut paper, true), (&mut one_step, true), (&mut burn_ops, false), (&mut single, true)]
-    {
+    for (algo, fused) in [
+        (&mut paper, true),
+        (&mut one_step, true),
+        (&mut snapshot, true),
+        (&mut burn_ops, false),
+        (&mut single, true),
+    ] {
         crate::nn::fused::set_enabled(fused);
         for _ in 0..2 {
             algo.update(&sampler.sample(batch_size, &mut rng), &mut rng)?;
         }
     }
     paper.record_phases();
-    let (mut a, mut b, mut c, mut d, mut f) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut a, mut b, mut c, mut d, mut f, mut g) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for _ in 0..rounds {
         let batches: Vec<_> = (0..updates).map(|_| sampler.sample(batch_size, &mut rng)).collect();
         let mut rng2 = rng.clone();
@@ -365,9 +375,12 @@ pub fn bench_train(
         one_thread
             .install(|| batches.iter().try_for_each(|batch| single.update(batch, &mut rng2).map(drop)))?;
         d.push(t.elapsed().as_secs_f64() * 1e3 / updates as f64);
-        for (algo, out, fused) in
-            [(&mut paper, &mut a, true), (&mut one_step, &mut b, true), (&mut burn_ops, &mut c, false)]
-        {
+        for (algo, out, fused) in [
+            (&mut paper, &mut a, true),
+            (&mut one_step, &mut b, true),
+            (&mut snapshot, &mut g, true),
+            (&mut burn_ops, &mut c, false),
+        ] {
             let batches: Vec<_> = (0..updates).map(|_| sampler.sample(batch_size, &mut rng)).collect();
             let run = |algo: &mut MacFlow, rng: &mut rand_chacha::ChaCha8Rng| {
                 // Per thread: set on the worker that runs the updates.
@@ -398,6 +411,7 @@ pub fn bench_train(
         flow_steps: cfg.flow_steps,
         ms_per_update,
         ms_per_update_td_one_step: median(b),
+        ms_per_update_snapshot: median(g),
         ms_per_update_burn_ops,
         fused_speedup: ms_per_update_burn_ops / ms_per_update_one_thread,
         ms_per_update_one_thread,

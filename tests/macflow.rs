@@ -1,6 +1,7 @@
 //! MAC-Flow: update mechanics on small networks, what each loss may touch, checkpoints,
 //! and the pure-coordination outcome of appendix H.2 at small size.
-use macflow::algo::macflow::{MacFlow, MacFlowConfig, TdActions};
+use macflow::algo::macflow::{ActorQ, MacFlow, MacFlowConfig, TdActions};
+use macflow::algo::nets::{normal, uniform};
 use macflow::algo::{Algorithm, make};
 use macflow::data::batch::DatasetSampler;
 use macflow::data::collect::collect;
@@ -86,6 +87,56 @@ fn each_loss_updates_only_its_own_network() {
     // Without Stage II the one-step policies are untouched.
     assert_eq!(b.2, no_distill.2);
     assert_eq!(with_q.0, no_distill.0);
+}
+
+#[test]
+fn the_snapshot_order_scores_the_actor_with_the_critic_before_its_step() {
+    let ds = hopper_data(2);
+    let sampler = DatasetSampler::new(&ds).unwrap();
+    let env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
+    let spec = env.spec();
+    let make =
+        |actor_q| MacFlow::new(spec, MacFlowConfig { actor_q, ..small() }, DeviceKind::Flex, 3).unwrap();
+    let (mut in_order, mut snapshot) = (make(ActorQ::Updated), make(ActorQ::Snapshot));
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let (b, n, a) = (16, spec.n_agents(), spec.max_action_width());
+    let batch = sampler.sample(b, &mut rng);
+    // The noise the update draws: flow BC's x_0 and t, the TD target's z, then eq. (9)'s z.
+    let mut peek = rng.clone();
+    normal(&mut peek, b * n * a);
+    uniform(&mut peek, b);
+    normal(&mut peek, b * n * a);
+    let z = normal(&mut peek, b * n * a);
+    // Q_tot of the one-step policies' actions under the critic as it is before the update.
+    let (_, raw) = snapshot.joint_and_factorized(&batch.obs, &z, b).unwrap();
+    let actions: Vec<f32> = raw.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
+    let (q, _) = snapshot.q_tot_action_grad(&batch.obs, &actions, b).unwrap();
+    let q_before = q.iter().map(|&x| x as f64).sum::<f64>() / b as f64;
+
+    let m_snapshot = snapshot.update(&batch, &mut rng.clone()).unwrap();
+    let m_in_order = in_order.update(&batch, &mut rng.clone()).unwrap();
+    let tol = 1e-5 * (1.0 + q_before.abs());
+    assert!(
+        (m_snapshot["q_policy"] - q_before).abs() < tol,
+        "snapshot: the actor saw Q {} where the critic before its step gives {q_before}",
+        m_snapshot["q_policy"]
+    );
+    assert!(
+        (m_in_order["q_policy"] - q_before).abs() > 10.0 * tol,
+        "in order, the actor should see the critic after its step, not before ({q_before})"
+    );
+    // Flow BC and the critic step read nothing the actor step writes: both orders give
+    // them bit for bit; only the one-step policies differ.
+    for net in ["joint_flow", "igm_critic", "target_igm_critic"] {
+        assert_eq!(weights(&in_order, net), weights(&snapshot, net), "{net}");
+    }
+    assert_ne!(weights(&in_order, "one_step_policy"), weights(&snapshot, "one_step_policy"));
+    // The concurrent branches are reproducible: the same seed gives the same networks.
+    let mut again = make(ActorQ::Snapshot);
+    again.update(&batch, &mut rng.clone()).unwrap();
+    for net in ["joint_flow", "igm_critic", "one_step_policy"] {
+        assert_eq!(weights(&again, net), weights(&snapshot, net), "{net}");
+    }
 }
 
 #[test]

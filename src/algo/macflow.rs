@@ -16,6 +16,14 @@
 //!    Proposition 3.2 hold: `sqrt` of the distillation term bounds W2(π_w, π_φ) and is
 //!    logged as `w2_upper_bound`.
 //!
+//! The TD target and the distillation target use the flow (and target critics) as they
+//! were when the update began. The Q term of step 3 evaluates the critic after step 2
+//! (`actor_q = updated`, Algorithm 1 read in order) or before it (`actor_q = snapshot`, as
+//! the authors' released code does); with the snapshot the critic step and the flow BC +
+//! actor steps share no parameters and run at once on the compute pool's cores
+//! ([`crate::nn::join_on_own_cores`]). Either way one update is a function of the batch
+//! and the random stream alone.
+//!
 //! Discrete actions (appendix E): the flow runs on one-hot actions; the one-step head
 //! outputs logits; distillation is the cross-entropy against the argmax of the
 //! Euler-integrated flow; Q guidance is the expected Q under the head's softmax (the
@@ -84,6 +92,20 @@ pub enum TdActions {
     OneStep,
 }
 
+/// Which critic the Q term of the actor loss (eq. 9) evaluates.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActorQ {
+    /// The critic after this update's critic step: Algorithm 1 read in order.
+    #[default]
+    Updated,
+    /// The critic as it was when the update began, as in the authors' released code, which
+    /// (like FQL) sums the flow BC, critic and actor losses of one parameter snapshot into
+    /// one loss. The critic step and the flow BC + actor steps then share no parameters,
+    /// and they run concurrently, one branch per core of the compute pool.
+    Snapshot,
+}
+
 /// Every hyperparameter of MAC-Flow with the paper's defaults (appendix E, table of
 /// hyperparameters).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -106,6 +128,7 @@ pub struct MacFlowConfig {
     pub flow: FlowKind,
     pub critic: CriticKind,
     pub td_actions: TdActions,
+    pub actor_q: ActorQ,
     /// Ablation switch: `false` drops the Q term of eq. (9) (pure distillation).
     pub q_max: bool,
     /// Ablation switch: `false` skips Stage II; the joint flow itself acts (centralized).
@@ -130,6 +153,7 @@ impl Default for MacFlowConfig {
             flow: FlowKind::Joint,
             critic: CriticKind::Igm,
             td_actions: TdActions::JointFlow,
+            actor_q: ActorQ::Updated,
             q_max: true,
             distill: true,
             sharing: Sharing::Shared,
@@ -269,54 +293,24 @@ fn build_nets(cfg: &MacFlowConfig, s: Shape, seed: u64, device: &Device) -> Resu
     })
 }
 
-impl MacFlow {
-    pub fn new(spec: &EnvSpec, cfg: MacFlowConfig, device_kind: DeviceKind, seed: u64) -> Result<Self> {
-        cfg.validate()?;
-        let discrete = check_action_spaces(spec)?;
-        if discrete && cfg.critic == CriticKind::Centralized {
-            bail!("the centralized-critic ablation is implemented for continuous actions only");
-        }
-        let shape = Shape { n: spec.n_agents(), o: spec.max_obs_dim(), a: spec.max_action_width(), discrete };
-        let train_device = device_kind.autodiff_device();
-        let nets = build_nets(&cfg, shape, seed, &train_device)?;
-        Ok(MacFlow {
-            flow_opt: Adam::new(&cfg.adam),
-            critic_opt: Adam::new(&cfg.adam),
-            actor_opt: Adam::new(&cfg.adam),
-            cfg,
-            spec: spec.clone(),
-            shape,
-            device_kind,
-            train_device,
-            infer_device: device_kind.device(),
-            nets: Some(nets),
-            deploy: RefCell::new(None),
-            phases: None,
-            updates: 0,
-        })
-    }
+/// What the pieces of an update read besides the networks: problem sizes, the
+/// hyperparameters and the devices. `Sync`, unlike [`MacFlow`] (its deploy cache), so the
+/// branches of a concurrent update can share it.
+#[derive(Clone, Copy)]
+struct Ctx<'a> {
+    shape: Shape,
+    cfg: &'a MacFlowConfig,
+    train: &'a Device,
+    infer: &'a Device,
+}
 
-    pub fn config(&self) -> &MacFlowConfig {
-        &self.cfg
-    }
-
-    fn nets(&self) -> &MacFlowNets {
-        self.nets.as_ref().expect("networks present outside update")
-    }
-
-    /// Runs `f` with the inference (no-autodiff) copy of the networks.
-    fn with_deploy<R>(&self, f: impl FnOnce(&MacFlowNets) -> R) -> R {
-        let mut cache = self.deploy.borrow_mut();
-        let nets = cache.get_or_insert_with(|| self.nets().valid());
-        f(nets)
-    }
-
+impl Ctx<'_> {
     /// μ_φ(o, z): joint actions from the flow by Euler integration, on the inference
     /// device. `obs` is `[B, N, O]` flat, `z` `[B, N, A]` flat; returns `[B, N, A]` flat
     /// (continuous: clipped to [-1, 1]; discrete: the raw integrated one-hot relaxation).
     fn sample_flow(&self, nets: &MacFlowNets, obs: &[f32], z: Vec<f32>, b: usize) -> Vec<f32> {
         let Shape { n, o, a, discrete } = self.shape;
-        let d = &self.infer_device;
+        let d = &self.infer;
         let out = match (&nets.joint_flow, &nets.individual_flow) {
             (Some(flow), _) => to_vec(euler(
                 flow,
@@ -338,14 +332,14 @@ impl MacFlow {
     /// One-step policy outputs (actions, or logits for discrete) on the inference device.
     fn one_step_outputs(&self, nets: &MacFlowNets, obs: &[f32], z: &[f32], rows: usize) -> Vec<f32> {
         let Shape { o, a, .. } = self.shape;
-        let d = &self.infer_device;
+        let d = &self.infer;
         let input = Tensor::cat(vec![tensor2(obs.to_vec(), rows, o, d), tensor2(z.to_vec(), rows, a, d)], 1);
         to_vec(nets.one_step_policy.forward(input))
     }
 
     /// Turns per-agent outputs `[rows, A]` into actions: clipped boxes, or the argmax over
     /// legal actions (`masks` `[rows, A]` of 0/1) for discrete spaces.
-    fn to_actions(&self, out: &[f32], masks: Option<&[f32]>) -> Vec<f32> {
+    fn to_actions(self, out: &[f32], masks: Option<&[f32]>) -> Vec<f32> {
         let a = self.shape.a;
         if !self.shape.discrete {
             return out.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
@@ -364,7 +358,7 @@ impl MacFlow {
     /// Q̄_tot(o', a') from the target critics, on the inference device: `[B]`.
     fn target_q_tot(&self, nets: &MacFlowNets, next_obs: &[f32], next_actions: &[f32], b: usize) -> Vec<f32> {
         let Shape { n, o, a, discrete } = self.shape;
-        let d = &self.infer_device;
+        let d = &self.infer;
         match (&nets.target_igm_critic, &nets.target_central_critic) {
             (Some(critic), _) => {
                 let q = if discrete {
@@ -398,6 +392,298 @@ impl MacFlow {
             (None, None) => unreachable!("one critic is always built"),
         }
     }
+    /// Algorithm 1's flow step: flow BC (eq. 6) on the joint (or, ablation, per-agent) flow.
+    fn flow_bc_step(
+        &self,
+        batch: &Batch,
+        joint_flow: &mut Option<Mlp>,
+        individual_flow: &mut Option<AgentMlp>,
+        flow_opt: &mut Adam,
+        noise: &UpdateNoise,
+        laps: &mut Laps,
+    ) -> Metrics {
+        let Shape { n, o, a, .. } = self.shape;
+        let (b, dev) = (batch.size, self.train);
+        let loss = match (joint_flow.take(), individual_flow.take()) {
+            (Some(flow), _) => {
+                let loss = flow_matching_loss(
+                    &flow,
+                    tensor2(batch.obs.clone(), b, n * o, dev),
+                    tensor2(batch.actions.clone(), b, n * a, dev),
+                    tensor2(noise.flow_x0.clone(), b, n * a, dev),
+                    tensor2(noise.flow_t.clone(), b, 1, dev),
+                );
+                let value = loss.clone().into_scalar::<f32>() as f64;
+                *joint_flow = Some(flow_opt.step(flow, loss));
+                value
+            }
+            (None, Some(flow)) => {
+                let t_agent: Vec<f32> =
+                    noise.flow_t.iter().flat_map(|&ti| std::iter::repeat_n(ti, n)).collect();
+                let loss = flow_matching_loss(
+                    &flow,
+                    tensor2(batch.obs.clone(), b * n, o, dev),
+                    tensor2(batch.actions.clone(), b * n, a, dev),
+                    tensor2(noise.flow_x0.clone(), b * n, a, dev),
+                    tensor2(t_agent, b * n, 1, dev),
+                );
+                let value = loss.clone().into_scalar::<f32>() as f64;
+                *individual_flow = Some(flow_opt.step(flow, loss));
+                value
+            }
+            (None, None) => unreachable!("one flow is always built"),
+        };
+        laps.lap("flow_bc");
+        Metrics::from([("flow_loss".to_string(), loss)])
+    }
+
+    /// The next joint actions of the TD target, from the flow of `before` (or its one-step
+    /// policies, `td_actions = one_step`): `[B, N, A]` flat.
+    fn td_next_actions(
+        &self,
+        batch: &Batch,
+        before: &MacFlowNets,
+        noise: &UpdateNoise,
+        laps: &mut Laps,
+    ) -> Vec<f32> {
+        let (b, n) = (batch.size, self.shape.n);
+        let next_actions = match self.cfg.td_actions {
+            TdActions::JointFlow => {
+                let raw = self.sample_flow(before, &batch.next_obs, noise.td_z.clone(), b);
+                if self.shape.discrete { self.to_actions(&raw, batch.next_legal.as_deref()) } else { raw }
+            }
+            TdActions::OneStep => {
+                let out = self.one_step_outputs(before, &batch.next_obs, &noise.td_z, b * n);
+                self.to_actions(&out, batch.next_legal.as_deref())
+            }
+        };
+        laps.lap("td_next_actions");
+        next_actions
+    }
+
+    /// Algorithm 1's critic step: TD on Q_tot with `next_actions`
+    /// ([`Self::td_next_actions`]) and the target critics of `before`.
+    #[allow(clippy::too_many_arguments)]
+    fn critic_step(
+        &self,
+        batch: &Batch,
+        before: &MacFlowNets,
+        next_actions: Vec<f32>,
+        igm_critic: &mut Option<TwinCritic>,
+        central_critic: &mut Option<TwinJoint>,
+        critic_opt: &mut Adam,
+        laps: &mut Laps,
+    ) -> Metrics {
+        let Shape { n, o, a, discrete } = self.shape;
+        let (b, dev, cfg) = (batch.size, self.train, self.cfg);
+        let obs_agent = || tensor2(batch.obs.clone(), b * n, o, dev);
+        let act_agent = || tensor2(batch.actions.clone(), b * n, a, dev);
+        let q_next = self.target_q_tot(before, &batch.next_obs, &next_actions, b);
+        laps.lap("td_target_critics");
+        let targets: Vec<f32> = (0..b)
+            .map(|i| {
+                let r = batch.rewards[i * n..(i + 1) * n].iter().sum::<f32>() / n as f32;
+                r + cfg.discount as f32 * (1.0 - batch.terminal[i]) * q_next[i]
+            })
+            .collect();
+        let y = tensor2(targets, b, 1, dev);
+        let q_heads: Vec<Tensor<2>> = match (&*igm_critic, &*central_critic) {
+            (Some(critic), _) => {
+                let per_agent = if discrete {
+                    critic
+                        .forward_each(obs_agent())
+                        .into_iter()
+                        .map(|q| (q * act_agent()).sum_dim(1))
+                        .collect::<Vec<_>>()
+                } else {
+                    critic.forward_each(Tensor::cat(vec![obs_agent(), act_agent()], 1))
+                };
+                per_agent.into_iter().map(|q| q.reshape([b, n]).mean_dim(1)).collect()
+            }
+            (None, Some(critic)) => critic.forward_each(Tensor::cat(
+                vec![
+                    tensor2(batch.obs.clone(), b, n * o, dev),
+                    tensor2(batch.actions.clone(), b, n * a, dev),
+                ],
+                1,
+            )),
+            (None, None) => unreachable!("one critic is always built"),
+        };
+        let q_data = to_vec(q_heads[0].clone().detach());
+        let critic_loss =
+            q_heads.into_iter().map(|q| (q - y.clone()).square().mean()).reduce(|x, z| x + z).expect("twin");
+        let mut m = Metrics::new();
+        m.insert("critic_loss".into(), critic_loss.clone().into_scalar::<f32>() as f64);
+        m.insert("q_mean".into(), q_data.iter().map(|&q| q as f64).sum::<f64>() / b as f64);
+        m.insert("q_max".into(), q_data.iter().fold(f32::NEG_INFINITY, |x, &q| x.max(q)) as f64);
+        m.insert("q_min".into(), q_data.iter().fold(f32::INFINITY, |x, &q| x.min(q)) as f64);
+        if let Some(critic) = igm_critic.take() {
+            *igm_critic = Some(critic_opt.step(critic, critic_loss));
+        } else if let Some(critic) = central_critic.take() {
+            *central_critic = Some(critic_opt.step(critic, critic_loss));
+        }
+        laps.lap("critic_step");
+        m
+    }
+
+    /// The distillation target of eq. (9): μ_φ(o, z) of the flow of `before` (its argmax
+    /// one-hot for discrete actions), `[B·N, A]`; empty without Stage II.
+    fn distill_target(
+        &self,
+        batch: &Batch,
+        before: &MacFlowNets,
+        noise: &UpdateNoise,
+        laps: &mut Laps,
+    ) -> Vec<f32> {
+        if !self.cfg.distill {
+            return Vec::new();
+        }
+        let flow_out = self.sample_flow(before, &batch.obs, noise.distill_z.clone(), batch.size);
+        let target =
+            if self.shape.discrete { self.to_actions(&flow_out, batch.legal.as_deref()) } else { flow_out };
+        laps.lap("distill_flow_rollout");
+        target
+    }
+
+    /// Algorithm 1's policy step: distillation with Q maximization (eq. 9) towards `target`
+    /// ([`Self::distill_target`]), the same noise z for both policies.
+    #[allow(clippy::too_many_arguments)]
+    fn actor_step(
+        &self,
+        batch: &Batch,
+        target: Vec<f32>,
+        one_step_policy: &mut AgentMlp,
+        critic: &FrozenCritic,
+        actor_opt: &mut Adam,
+        noise: &UpdateNoise,
+        laps: &mut Laps,
+    ) -> Metrics {
+        let mut m = Metrics::new();
+        if !self.cfg.distill {
+            return m;
+        }
+        let Shape { n, o, a, discrete } = self.shape;
+        let (b, dev, cfg) = (batch.size, self.train, self.cfg);
+        let obs_agent = || tensor2(batch.obs.clone(), b * n, o, dev);
+        let z = &noise.distill_z;
+        let target = tensor2(target, b * n, a, dev);
+        let out =
+            one_step_policy.forward(Tensor::cat(vec![obs_agent(), tensor2(z.clone(), b * n, a, dev)], 1));
+        let (distill, q_tot) = if discrete {
+            let mask = batch.legal.clone().expect("discrete batches carry legal masks");
+            let penalty = tensor2(mask.iter().map(|&l| (l - 1.0) * 1e9).collect(), b * n, a, dev);
+            let logits = out + penalty;
+            let distill = (log_softmax(logits.clone(), 1) * target).sum().neg() / b as f64;
+            let probs = softmax(logits, 1);
+            let igm = critic.igm.as_ref().expect("discrete uses IGM critics");
+            let q_i = (probs * igm.forward_mean(obs_agent())).sum_dim(1);
+            (distill, q_i.reshape([b, n]).mean_dim(1))
+        } else {
+            let distill = (out.clone() - target).square().sum() / b as f64;
+            let a_pi = out.clamp(-1.0, 1.0);
+            let q_tot = match (&critic.igm, &critic.central) {
+                (Some(igm), _) => {
+                    igm.forward_mean(Tensor::cat(vec![obs_agent(), a_pi], 1)).reshape([b, n]).mean_dim(1)
+                }
+                (None, Some(central)) => central.forward_mean(Tensor::cat(
+                    vec![tensor2(batch.obs.clone(), b, n * o, dev), a_pi.reshape([b, n * a])],
+                    1,
+                )),
+                (None, None) => unreachable!("one critic is always built"),
+            };
+            (distill, q_tot)
+        };
+        let distill_value = distill.clone().into_scalar::<f32>() as f64;
+        let q_pi = q_tot.clone().mean();
+        let q_loss = if cfg.normalize_q {
+            let scale = q_tot.abs().mean().detach().into_scalar::<f32>() as f64;
+            q_pi.clone().neg() / scale.max(1e-6)
+        } else {
+            q_pi.clone().neg()
+        };
+        let actor_loss = if cfg.q_max { q_loss + distill * cfg.alpha } else { distill * cfg.alpha };
+        m.insert("distill_loss".into(), distill_value);
+        m.insert("w2_upper_bound".into(), distill_value.max(0.0).sqrt());
+        m.insert("q_policy".into(), q_pi.into_scalar::<f32>() as f64);
+        m.insert("actor_loss".into(), actor_loss.clone().into_scalar::<f32>() as f64);
+        // `step` consumes the module; the clone shares its tensors.
+        *one_step_policy = actor_opt.step(one_step_policy.clone(), actor_loss);
+        laps.lap("actor_step");
+        m
+    }
+}
+
+/// The noise of one update: flow BC's x_0 and t, the TD target's z for the next actions,
+/// and the z shared by the one-step policies and the joint flow in eq. (9).
+struct UpdateNoise {
+    flow_x0: Vec<f32>,
+    flow_t: Vec<f32>,
+    td_z: Vec<f32>,
+    distill_z: Vec<f32>,
+}
+
+/// The critics the actor loss evaluates, as frozen copies (`no_grad`): eq. (9) needs
+/// ∂Q/∂a only, and tracking the critics' weights would make backward compute their
+/// gradients for nothing.
+struct FrozenCritic {
+    igm: Option<TwinCritic>,
+    central: Option<TwinJoint>,
+}
+
+impl FrozenCritic {
+    fn of(igm: &Option<TwinCritic>, central: &Option<TwinJoint>) -> Self {
+        FrozenCritic {
+            igm: igm.as_ref().map(|c| c.clone().no_grad()),
+            central: central.as_ref().map(|c| c.clone().no_grad()),
+        }
+    }
+}
+
+impl MacFlow {
+    pub fn new(spec: &EnvSpec, cfg: MacFlowConfig, device_kind: DeviceKind, seed: u64) -> Result<Self> {
+        cfg.validate()?;
+        let discrete = check_action_spaces(spec)?;
+        if discrete && cfg.critic == CriticKind::Centralized {
+            bail!("the centralized-critic ablation is implemented for continuous actions only");
+        }
+        let shape = Shape { n: spec.n_agents(), o: spec.max_obs_dim(), a: spec.max_action_width(), discrete };
+        let train_device = device_kind.autodiff_device();
+        let nets = build_nets(&cfg, shape, seed, &train_device)?;
+        Ok(MacFlow {
+            flow_opt: Adam::new(&cfg.adam),
+            critic_opt: Adam::new(&cfg.adam),
+            actor_opt: Adam::new(&cfg.adam),
+            cfg,
+            spec: spec.clone(),
+            shape,
+            device_kind,
+            train_device,
+            infer_device: device_kind.device(),
+            nets: Some(nets),
+            deploy: RefCell::new(None),
+            phases: None,
+            updates: 0,
+        })
+    }
+
+    pub fn config(&self) -> &MacFlowConfig {
+        &self.cfg
+    }
+
+    fn ctx(&self) -> Ctx<'_> {
+        Ctx { shape: self.shape, cfg: &self.cfg, train: &self.train_device, infer: &self.infer_device }
+    }
+
+    fn nets(&self) -> &MacFlowNets {
+        self.nets.as_ref().expect("networks present outside update")
+    }
+
+    /// Runs `f` with the inference (no-autodiff) copy of the networks.
+    fn with_deploy<R>(&self, f: impl FnOnce(&MacFlowNets) -> R) -> R {
+        let mut cache = self.deploy.borrow_mut();
+        let nets = cache.get_or_insert_with(|| self.nets().valid());
+        f(nets)
+    }
 
     /// `samples` draws of the joint flow μ_φ(o, z) at the joint observation `obs`
     /// (padded per agent): `[samples, N, A]` flat; discrete flows give the integrated
@@ -406,7 +692,7 @@ impl MacFlow {
         let Shape { n, o, a, .. } = self.shape;
         let flat = pad_observations(obs, o).repeat(samples);
         let z = normal(rng, samples * n * a);
-        self.with_deploy(|nets| self.sample_flow(nets, &flat, z, samples))
+        self.with_deploy(|nets| self.ctx().sample_flow(nets, &flat, z, samples))
     }
 
     /// `samples` draws of agent `agent`'s one-step policy μ_wi(o_i, z_i): `[samples, A]`
@@ -445,7 +731,10 @@ impl MacFlow {
         ensure!(z.len() == b * n * a, "expected {b} x {n} x {a} noise values, got {}", z.len());
         ensure!(self.cfg.distill, "without distillation there are no one-step policies");
         Ok(self.with_deploy(|nets| {
-            (self.sample_flow(nets, obs, z.to_vec(), b), self.one_step_outputs(nets, obs, z, b * n))
+            (
+                self.ctx().sample_flow(nets, obs, z.to_vec(), b),
+                self.ctx().one_step_outputs(nets, obs, z, b * n),
+            )
         }))
     }
 
@@ -503,7 +792,7 @@ impl MacFlow {
         let z = normal(rng, b * n * a);
         let nets = self.nets().valid();
         let t0 = std::time::Instant::now();
-        let out = self.sample_flow(&nets, &obs, z, b);
+        let out = self.ctx().sample_flow(&nets, &obs, z, b);
         let elapsed = t0.elapsed();
         assert_eq!(out.len(), b * n * a);
         elapsed
@@ -528,187 +817,95 @@ impl Algorithm for MacFlow {
         let Shape { n, o, a, discrete } = self.shape;
         check_batch(batch, n, o, a, discrete, &self.spec.id)?;
         let b = batch.size;
-        let dev = self.train_device.clone();
-        let mut m = Metrics::new();
-        let cfg = self.cfg.clone();
-        let obs_agent = || tensor2(batch.obs.clone(), b * n, o, &dev);
-        let act_agent = || tensor2(batch.actions.clone(), b * n, a, &dev);
-
+        // Every draw up front, in one order, so both schedules use the same noise.
+        let noise = UpdateNoise {
+            flow_x0: normal(rng, b * n * a),
+            flow_t: uniform(rng, b),
+            td_z: normal(rng, b * n * a),
+            distill_z: if self.cfg.distill { normal(rng, b * n * a) } else { Vec::new() },
+        };
         // Inference copies of the networks as they are before this update: the TD target
-        // uses them (the flow and target critics), as Algorithm 1 does.
-        let mut laps = Laps::new(self.phases.is_some());
+        // and the distillation target use them (the flow and target critics).
         let before = self.nets().valid();
         let mut nets = self.nets.take().expect("networks present");
-
-        // 1. Flow BC (eq. 6).
-        let x0 = normal(rng, b * n * a);
-        let t = uniform(rng, b);
-        let flow_loss = match cfg.flow {
-            FlowKind::Joint => {
-                let flow = nets.joint_flow.take().expect("joint flow");
-                let loss = flow_matching_loss(
-                    &flow,
-                    tensor2(batch.obs.clone(), b, n * o, &dev),
-                    tensor2(batch.actions.clone(), b, n * a, &dev),
-                    tensor2(x0, b, n * a, &dev),
-                    tensor2(t, b, 1, &dev),
+        let ctx =
+            Ctx { shape: self.shape, cfg: &self.cfg, train: &self.train_device, infer: &self.infer_device };
+        let mut laps = Laps::new(self.phases.is_some());
+        let MacFlowNets { joint_flow, individual_flow, one_step_policy, igm_critic, central_critic, .. } =
+            &mut nets;
+        let (flow_opt, critic_opt, actor_opt) =
+            (&mut self.flow_opt, &mut self.critic_opt, &mut self.actor_opt);
+        let snapshot =
+            (self.cfg.actor_q == ActorQ::Snapshot).then(|| FrozenCritic::of(igm_critic, central_critic));
+        let mut critic = |next_actions, laps: &mut Laps| {
+            ctx.critic_step(batch, &before, next_actions, igm_critic, central_critic, critic_opt, laps)
+        };
+        let m = match snapshot {
+            None => {
+                // Algorithm 1 in order. Only the two Euler rollouts (the TD target's and the
+                // distillation target's, both of the flow as it was) are independent of
+                // each other; they run at once, each on half of the cores.
+                let mut m = ctx.flow_bc_step(batch, joint_flow, individual_flow, flow_opt, &noise, &mut laps);
+                let mut target_laps = Laps::new(self.phases.is_some());
+                let (next_actions, target) = crate::nn::join_on_own_cores(
+                    || ctx.td_next_actions(batch, &before, &noise, &mut laps),
+                    || ctx.distill_target(batch, &before, &noise, &mut target_laps),
                 );
-                let value = loss.clone().into_scalar::<f32>() as f64;
-                nets.joint_flow = Some(self.flow_opt.step(flow, loss));
-                value
+                laps.append(target_laps);
+                m.append(&mut critic(next_actions, &mut laps));
+                let frozen = FrozenCritic::of(igm_critic, central_critic);
+                m.append(&mut ctx.actor_step(
+                    batch,
+                    target,
+                    one_step_policy,
+                    &frozen,
+                    actor_opt,
+                    &noise,
+                    &mut laps,
+                ));
+                m
             }
-            FlowKind::Individual => {
-                let flow = nets.individual_flow.take().expect("individual flow");
-                let t_agent: Vec<f32> = t.iter().flat_map(|&ti| std::iter::repeat_n(ti, n)).collect();
-                let loss = flow_matching_loss(
-                    &flow,
-                    obs_agent(),
-                    act_agent(),
-                    tensor2(x0, b * n, a, &dev),
-                    tensor2(t_agent, b * n, 1, &dev),
+            Some(frozen) => {
+                // The critic step shares no parameters with the flow BC and actor steps
+                // now: the two branches run at once, each on half of the cores (on one
+                // core, one after the other). Each branch records its own laps.
+                let mut critic_laps = Laps::new(self.phases.is_some());
+                let (mut m, mut actor_m) = crate::nn::join_on_own_cores(
+                    || {
+                        let next_actions = ctx.td_next_actions(batch, &before, &noise, &mut critic_laps);
+                        critic(next_actions, &mut critic_laps)
+                    },
+                    || {
+                        let mut m =
+                            ctx.flow_bc_step(batch, joint_flow, individual_flow, flow_opt, &noise, &mut laps);
+                        let target = ctx.distill_target(batch, &before, &noise, &mut laps);
+                        m.append(&mut ctx.actor_step(
+                            batch,
+                            target,
+                            one_step_policy,
+                            &frozen,
+                            actor_opt,
+                            &noise,
+                            &mut laps,
+                        ));
+                        m
+                    },
                 );
-                let value = loss.clone().into_scalar::<f32>() as f64;
-                nets.individual_flow = Some(self.flow_opt.step(flow, loss));
-                value
+                laps.append(critic_laps);
+                m.append(&mut actor_m);
+                m
             }
         };
-        m.insert("flow_loss".into(), flow_loss);
-        laps.lap("flow_bc");
-
-        // 2. Critic: TD on Q_tot with next actions from the flow (or the one-step policy).
-        let z_next = normal(rng, b * n * a);
-        let next_actions = match cfg.td_actions {
-            TdActions::JointFlow => {
-                let raw = self.sample_flow(&before, &batch.next_obs, z_next, b);
-                if discrete { self.to_actions(&raw, batch.next_legal.as_deref()) } else { raw }
-            }
-            TdActions::OneStep => {
-                let out = self.one_step_outputs(&before, &batch.next_obs, &z_next, b * n);
-                self.to_actions(&out, batch.next_legal.as_deref())
-            }
-        };
-        laps.lap("td_next_actions");
-        let q_next = self.target_q_tot(&before, &batch.next_obs, &next_actions, b);
-        laps.lap("td_target_critics");
-        let targets: Vec<f32> = (0..b)
-            .map(|i| {
-                let r = batch.rewards[i * n..(i + 1) * n].iter().sum::<f32>() / n as f32;
-                r + cfg.discount as f32 * (1.0 - batch.terminal[i]) * q_next[i]
-            })
-            .collect();
-        let y = tensor2(targets, b, 1, &dev);
-        let q_heads: Vec<Tensor<2>> = match (&nets.igm_critic, &nets.central_critic) {
-            (Some(critic), _) => {
-                let per_agent = if discrete {
-                    critic
-                        .forward_each(obs_agent())
-                        .into_iter()
-                        .map(|q| (q * act_agent()).sum_dim(1))
-                        .collect::<Vec<_>>()
-                } else {
-                    critic.forward_each(Tensor::cat(vec![obs_agent(), act_agent()], 1))
-                };
-                per_agent.into_iter().map(|q| q.reshape([b, n]).mean_dim(1)).collect()
-            }
-            (None, Some(critic)) => critic.forward_each(Tensor::cat(
-                vec![
-                    tensor2(batch.obs.clone(), b, n * o, &dev),
-                    tensor2(batch.actions.clone(), b, n * a, &dev),
-                ],
-                1,
-            )),
-            (None, None) => unreachable!(),
-        };
-        let q_data = to_vec(q_heads[0].clone().detach());
-        let critic_loss =
-            q_heads.into_iter().map(|q| (q - y.clone()).square().mean()).reduce(|x, z| x + z).expect("twin");
-        m.insert("critic_loss".into(), critic_loss.clone().into_scalar::<f32>() as f64);
-        m.insert("q_mean".into(), q_data.iter().map(|&q| q as f64).sum::<f64>() / b as f64);
-        m.insert("q_max".into(), q_data.iter().fold(f32::NEG_INFINITY, |x, &q| x.max(q)) as f64);
-        m.insert("q_min".into(), q_data.iter().fold(f32::INFINITY, |x, &q| x.min(q)) as f64);
-        match cfg.critic {
-            CriticKind::Igm => {
-                nets.igm_critic =
-                    Some(self.critic_opt.step(nets.igm_critic.take().expect("critic"), critic_loss))
-            }
-            CriticKind::Centralized => {
-                nets.central_critic =
-                    Some(self.critic_opt.step(nets.central_critic.take().expect("critic"), critic_loss))
-            }
-        }
-
-        laps.lap("critic_step");
-
-        // 3. Distillation with Q maximization (eq. 9), same noise z for both policies.
-        if cfg.distill {
-            let z = normal(rng, b * n * a);
-            let flow_out = self.sample_flow(&before, &batch.obs, z.clone(), b);
-            let target = if discrete { self.to_actions(&flow_out, batch.legal.as_deref()) } else { flow_out };
-            let target = tensor2(target, b * n, a, &dev);
-            laps.lap("distill_flow_rollout");
-            let out =
-                nets.one_step_policy.forward(Tensor::cat(vec![obs_agent(), tensor2(z, b * n, a, &dev)], 1));
-            let (distill, q_tot) = if discrete {
-                let mask = batch.legal.clone().expect("discrete batches carry legal masks");
-                let penalty = tensor2(mask.iter().map(|&l| (l - 1.0) * 1e9).collect(), b * n, a, &dev);
-                let logits = out + penalty;
-                let distill = (log_softmax(logits.clone(), 1) * target).sum().neg() / b as f64;
-                let probs = softmax(logits, 1);
-                let critic = nets.igm_critic.as_ref().expect("discrete uses IGM critics");
-                let q_all = critic.forward_mean(obs_agent()).detach();
-                let q_i = (probs * q_all).sum_dim(1);
-                (distill, q_i.reshape([b, n]).mean_dim(1))
-            } else {
-                let distill = (out.clone() - target).square().sum() / b as f64;
-                let a_pi = out.clamp(-1.0, 1.0);
-                // Frozen copies (`no_grad`): the actor loss needs ∂Q/∂a only; tracking the
-                // critics' weights would make backward compute their gradients for nothing.
-                let q_tot = match (&nets.igm_critic, &nets.central_critic) {
-                    (Some(critic), _) => critic
-                        .clone()
-                        .no_grad()
-                        .forward_mean(Tensor::cat(vec![obs_agent(), a_pi], 1))
-                        .reshape([b, n])
-                        .mean_dim(1),
-                    (None, Some(critic)) => critic.clone().no_grad().forward_mean(Tensor::cat(
-                        vec![tensor2(batch.obs.clone(), b, n * o, &dev), a_pi.reshape([b, n * a])],
-                        1,
-                    )),
-                    (None, None) => unreachable!(),
-                };
-                (distill, q_tot)
-            };
-            let distill_value = distill.clone().into_scalar::<f32>() as f64;
-            let q_pi = q_tot.clone().mean();
-            let q_loss = if cfg.normalize_q {
-                let scale = q_tot.abs().mean().detach().into_scalar::<f32>() as f64;
-                q_pi.clone().neg() / scale.max(1e-6)
-            } else {
-                q_pi.clone().neg()
-            };
-            let actor_loss =
-                if cfg.q_max { q_loss.clone() + distill.clone() * cfg.alpha } else { distill * cfg.alpha };
-            m.insert("distill_loss".into(), distill_value);
-            m.insert("w2_upper_bound".into(), distill_value.max(0.0).sqrt());
-            m.insert("q_policy".into(), q_pi.into_scalar::<f32>() as f64);
-            m.insert("actor_loss".into(), actor_loss.clone().into_scalar::<f32>() as f64);
-            nets.one_step_policy = self.actor_opt.step(nets.one_step_policy, actor_loss);
-        }
-
-        laps.lap("actor_step");
 
         // Polyak-averaged target critics.
-        match cfg.critic {
-            CriticKind::Igm => {
-                let online = nets.igm_critic.as_ref().expect("critic");
-                nets.target_igm_critic =
-                    Some(polyak_update(nets.target_igm_critic.take().expect("target"), online, cfg.tau)?);
-            }
-            CriticKind::Centralized => {
-                let online = nets.central_critic.as_ref().expect("critic");
-                nets.target_central_critic =
-                    Some(polyak_update(nets.target_central_critic.take().expect("target"), online, cfg.tau)?);
-            }
+        let tau = self.cfg.tau;
+        if let Some(online) = &nets.igm_critic {
+            nets.target_igm_critic =
+                Some(polyak_update(nets.target_igm_critic.take().expect("target"), online, tau)?);
+        }
+        if let Some(online) = &nets.central_critic {
+            nets.target_central_critic =
+                Some(polyak_update(nets.target_central_critic.take().expect("target"), online, tau)?);
         }
         laps.lap("polyak");
         if let Some(p) = &mut self.phases {
@@ -746,9 +943,9 @@ impl Algorithm for MacFlow {
         // Rows are independent: agent i's row depends only on o_i and z_i.
         let out = self.with_deploy(|nets| {
             if self.cfg.distill {
-                self.one_step_outputs(nets, &flat, &z, n)
+                self.ctx().one_step_outputs(nets, &flat, &z, n)
             } else {
-                self.sample_flow(nets, &flat, z.clone(), 1)
+                self.ctx().sample_flow(nets, &flat, z.clone(), 1)
             }
         });
         (0..n)

@@ -23,6 +23,15 @@ impl Laps {
             self.last = Some(now);
         }
     }
+
+    /// Adds the laps of a branch that ran alongside (a concurrent update); the next lap
+    /// begins now, when both are done.
+    pub fn append(&mut self, other: Laps) {
+        self.laps.extend(other.laps);
+        if let Some(last) = &mut self.last {
+            *last = Instant::now();
+        }
+    }
 }
 
 /// Phase times summed over updates.

@@ -104,6 +104,37 @@ pub fn on_compute_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     if pool.current_thread_index().is_some() { f() } else { pool.install(f) }
 }
 
+/// Runs two independent pieces of training work at once, each on a pool of its own with
+/// half of the current pool's threads, so that the parallel operations inside each
+/// (burn-flex's large matrix products) stay on its cores instead of splitting across all
+/// of them and waiting on each other. On a pool of one thread (one core, or
+/// `RAYON_NUM_THREADS=1`) they run one after the other on the calling thread. Both carry
+/// the caller's fused-ops switch ([`super::fused`]).
+pub fn join_on_own_cores<A: Send, B: Send>(
+    a: impl FnOnce() -> A + Send,
+    b: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    static BRANCHES: std::sync::OnceLock<[rayon::ThreadPool; 2]> = std::sync::OnceLock::new();
+    let fused = super::fused::enabled();
+    let threads = rayon::current_num_threads();
+    if threads < 2 {
+        return (a(), super::fused::with_switch(fused, b));
+    }
+    let [pa, pb] = BRANCHES.get_or_init(|| {
+        [0, 1].map(|i| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads / 2)
+                .thread_name(move |k| format!("macflow-branch-{i}.{k}"))
+                .build()
+                .expect("building a branch thread pool")
+        })
+    });
+    rayon::join(
+        || pa.install(|| super::fused::with_switch(fused, a)),
+        || pb.install(|| super::fused::with_switch(fused, b)),
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -49,6 +49,16 @@ pub fn enabled() -> bool {
     ENABLED.with(Cell::get)
 }
 
+/// Runs `f` with the switch set to `on`, then restores the thread's own setting (for work
+/// handed to another thread).
+pub fn with_switch<R>(on: bool, f: impl FnOnce() -> R) -> R {
+    let before = enabled();
+    set_enabled(on);
+    let r = f();
+    set_enabled(before);
+    r
+}
+
 #[backend_extension(Flex, NdArray, Autodiff)]
 pub trait FusedActivation: Backend {
     /// `gelu(h)`, erf form if `erf`, else the tanh approximation.
