@@ -41,12 +41,8 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
         ports::observation(&node, &topics, agent)?.subscriber_builder().create(),
         "observation subscriber",
     )?;
-    let waiter = Waiter::new(
-        &node,
-        g.runtime.wait,
-        Duration::from_micros(g.runtime.spin_us),
-        &topics.observations_ready(),
-    )?;
+    // Actors never spin (`hybrid` spins on the env's side only).
+    let waiter = Waiter::new(&node, g.runtime.wait, Duration::ZERO, &topics.observations_ready())?;
     let act_pub = ix(ports::action(&node, &topics, agent)?.publisher_builder().create(), "action publisher")?;
     let waker = Waker::new(&node, g.runtime.wait, &topics.action_ready())?;
     let mut weights = WeightsSubscriber::new(&node, &topics, info.run_id, spec.n_agents())?;

@@ -166,8 +166,9 @@ fn round_trips(
                     &i.to_string(),
                     "--run-id",
                     &run_id.to_string(),
+                    // As the runtime's actors: `hybrid` spins on the env's side only.
                     "--spin-us",
-                    &opts.spin_us.to_string(),
+                    "0",
                 ])
                 .arg("--dir")
                 .arg(dir)

@@ -94,7 +94,7 @@ pub struct Phases {
 pub struct RuntimeOptions {
     #[serde(default)]
     pub wait: WaitStrategy,
-    /// Hybrid: spin this long before blocking.
+    /// Hybrid: how long the env spins for a step's actions before it sleeps.
     #[serde(default = "spin_us")]
     pub spin_us: u64,
     /// The env waits this long for every agent's action before the fallback.

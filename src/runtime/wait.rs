@@ -23,7 +23,9 @@ pub enum WaitStrategy {
     /// Block on an iceoryx2 event the sender raises after publishing (iceoryx2 wakes the
     /// listener through a Unix datagram socket).
     Event,
-    /// Spin for `spin_us`, then block on the event.
+    /// The env spins for up to `spin_us` for the actions of a step, then sleeps on the
+    /// futex word; actors sleep at once, as with `futex` (an actor's next observation is a
+    /// whole env step away, and six spinning actors would starve the env).
     Hybrid,
     /// Sleep on a futex word in shared memory that the sender bumps after publishing
     /// ([`super::futex`]). The default: `macflow bench ipc` on 2 cores with 6 actors and a
@@ -42,9 +44,14 @@ impl WaitStrategy {
         WaitStrategy::Futex,
     ];
 
-    /// Whether senders must raise an event after publishing.
+    /// Whether senders must raise an iceoryx2 event after publishing.
     pub fn uses_events(self) -> bool {
-        matches!(self, WaitStrategy::Event | WaitStrategy::Hybrid)
+        self == WaitStrategy::Event
+    }
+
+    /// Whether waiters sleep on a futex word ([`super::futex`]).
+    pub fn uses_futex(self) -> bool {
+        matches!(self, WaitStrategy::Futex | WaitStrategy::Hybrid)
     }
 
     pub fn name(self) -> &'static str {
@@ -81,8 +88,9 @@ pub struct Waiter {
 }
 
 impl Waiter {
-    /// `event` names the event service to block on (opened or created); unused by
-    /// the polling strategies.
+    /// `event` names the event service (or futex word) to block on, opened or created;
+    /// unused by the polling strategies. `spin` is how long `hybrid` spins first (zero:
+    /// it sleeps at once).
     pub fn new(
         node: &Node<ipc::Service>,
         strategy: WaitStrategy,
@@ -100,7 +108,7 @@ impl Waiter {
         } else {
             None
         };
-        let word = (strategy == WaitStrategy::Futex).then(|| WakeWord::open(event)).transpose()?;
+        let word = strategy.uses_futex().then(|| WakeWord::open(event)).transpose()?;
         Ok(Waiter { strategy, spin, listener, word })
     }
 
@@ -125,12 +133,12 @@ impl Waiter {
                 WaitStrategy::Spin => std::hint::spin_loop(),
                 WaitStrategy::Yield => std::thread::yield_now(),
                 WaitStrategy::Hybrid if now < spin_until => std::hint::spin_loop(),
-                WaitStrategy::Futex => {
-                    let word = self.word.as_ref().expect("the futex strategy has a word");
+                WaitStrategy::Futex | WaitStrategy::Hybrid => {
+                    let word = self.word.as_ref().expect("the futex strategies have a word");
                     // A signal ends the sleep early; the caller's loop sees the stop.
                     word.sleep(seen.unwrap_or(0), (deadline - now).min(Duration::from_millis(20)));
                 }
-                WaitStrategy::Event | WaitStrategy::Hybrid => {
+                WaitStrategy::Event => {
                     // Pending notifications are kept by the listener, so one raised between
                     // `poll` and here returns at once; the cap bounds a lost wake-up.
                     let cap = (deadline - now).min(Duration::from_millis(20));
@@ -168,7 +176,7 @@ impl Waker {
         } else {
             None
         };
-        let word = (strategy == WaitStrategy::Futex).then(|| WakeWord::open(event)).transpose()?;
+        let word = strategy.uses_futex().then(|| WakeWord::open(event)).transpose()?;
         Ok(Waker { notifier, word })
     }
 
