@@ -1,4 +1,5 @@
-//! `macflow-env --run-dir <dir>`: the env process of a run (see `macflow::runtime::env_node`).
+//! `macflow-env --run-dir <dir> [--resume]`: the env process of a run (see
+//! `macflow::runtime::env_node`).
 use clap::Parser;
 use std::path::PathBuf;
 
@@ -8,11 +9,14 @@ struct Args {
     /// Run directory written by `macflow run` (holds run.json).
     #[arg(long)]
     run_dir: PathBuf,
+    /// Restarted after a crash: continue the rollouts from the run's journal.
+    #[arg(long)]
+    resume: bool,
 }
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let report = macflow::runtime::env_node::run(&args.run_dir)?;
+    let report = macflow::runtime::env_node::run(&args.run_dir, args.resume)?;
     eprintln!(
         "env: {} steps, {} episodes, fallbacks {:?}",
         report.env_steps, report.episodes, report.fallback_actions

@@ -201,3 +201,77 @@ fn failed_save_leaves_the_old_file() {
     assert_eq!(std::fs::read(&p).unwrap(), before);
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
 }
+
+/// Steps a random policy `steps` times into `rec`, resetting at episode ends.
+fn record_steps(
+    env: &mut dyn macflow::env::MultiAgentEnv,
+    rec: &mut macflow::data::collect::Recorder,
+    steps: usize,
+    seed: u64,
+) {
+    use macflow::env::BehaviourPolicy;
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let spec = env.spec().clone();
+    let mut obs = env.reset(seed);
+    for _ in 0..steps {
+        let legal: Vec<Option<Vec<bool>>> = (0..spec.n_agents()).map(|i| env.legal_actions(i)).collect();
+        let state = env.state();
+        let joint = RandomPolicy.act(&*env, &mut rng);
+        let step = env.step(&joint).unwrap();
+        rec.push(&obs, &state, &legal, &joint, &step).unwrap();
+        obs = if step.terminated || step.truncated { env.reset(seed + 1) } else { step.obs };
+    }
+}
+
+#[test]
+fn the_journal_gives_back_every_whole_row_after_a_crash() {
+    use macflow::data::collect::Recorder;
+    use std::io::Write;
+    for id in ["hopper-3x1", "mpe-spread-discrete"] {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("rollouts.journal");
+        let mut env = make_env(id, &EnvOptions::default()).unwrap();
+        let spec = env.spec().clone();
+        // What a process records before it is killed: 7 steps, nothing finished.
+        let mut first = Recorder::journaled(&spec, &path).unwrap();
+        record_steps(env.as_mut(), &mut first, 7, 1);
+        let expected = {
+            let mut plain = Recorder::new(&spec);
+            record_steps(env.as_mut(), &mut plain, 7, 1);
+            plain.finish("p".into(), 0, 1).unwrap()
+        };
+        drop(first);
+        // The kill tore the next row: half of it reached the file.
+        let row = std::fs::metadata(&path).unwrap().len() / 7;
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .unwrap()
+            .write_all(&vec![7u8; row as usize / 2])
+            .unwrap();
+
+        let mut resumed = Recorder::journaled(&spec, &path).unwrap();
+        assert_eq!(resumed.len(), 7, "{id}: every whole row, not the torn one");
+        record_steps(env.as_mut(), &mut resumed, 3, 2);
+        let ds = resumed.finish("p".into(), 0, 1).unwrap();
+        assert_eq!(ds.meta.transitions, 10);
+        let (o, t) = (expected.observations.len(), expected.terminals.len());
+        assert_eq!(ds.observations[..o], expected.observations[..], "{id}");
+        assert_eq!(ds.actions[..expected.actions.len()], expected.actions[..], "{id}");
+        assert_eq!(ds.rewards[..expected.rewards.len()], expected.rewards[..], "{id}");
+        assert_eq!(ds.states[..expected.states.len()], expected.states[..], "{id}");
+        assert_eq!(
+            ds.legal_actions.as_ref().map(|l| l[..expected.legal_actions.as_ref().unwrap().len()].to_vec()),
+            expected.legal_actions,
+            "{id}"
+        );
+        // The episode the crash cut off ends truncated at row 7, in the file too.
+        assert_eq!(ds.truncations[t - 1], 1, "{id}");
+        assert_eq!(ds.terminals[..t], expected.terminals[..], "{id}");
+        let again = Recorder::journaled(&spec, &path).unwrap();
+        assert_eq!(again.len(), 10);
+        let cut = again.finish("p".into(), 0, 1).unwrap();
+        assert_eq!(cut.truncations[t - 1], 1, "{id}: the cut was written to the journal");
+    }
+}

@@ -225,6 +225,43 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
 }
 
 #[test]
+fn a_killed_env_resumes_from_its_journal_and_loses_no_rollout() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let g = graph(dir.path(), "kill-env", 600, "");
+    let child = launch(&g);
+    let run = run_dir(dir.path());
+    wait_online(&run);
+    // Kill it once it has journaled some steps (not a timing assertion: it just waits).
+    let journal = run.join(macflow::runtime::env_node::JOURNAL);
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while std::fs::metadata(&journal).map_or(0, |m| m.len()) == 0 {
+        assert!(Instant::now() < deadline, "the env never journaled a step");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let victims = pids(&["macflow-env", &run.display().to_string()]);
+    assert_eq!(victims.len(), 1);
+    kill9(victims[0]);
+    finish(child);
+    let report = json(&run.join("report.json"));
+    assert_eq!(report["restarts"][0]["process"], "env", "{report}");
+    let env = json(&run.join("env_report.json"));
+    let learner = json(&run.join("learner_report.json"));
+    // Every step number reached the learner once; the step in flight at the kill may have
+    // been sent twice (the repeat is dropped and counted).
+    assert_eq!(env["transitions_published"], 600, "{env}");
+    assert_eq!(learner["transitions_received"], 600, "{learner}");
+    assert!(learner["duplicate_transitions"].as_u64().unwrap() <= 1, "{learner}");
+    // The rollouts hold every step, the episode the kill cut off marked truncated.
+    let rollouts = Dataset::load(&run.join("rollouts.safetensors")).unwrap();
+    assert_eq!(rollouts.meta.transitions, 600);
+    let cut_rows = rollouts.truncations.iter().filter(|&&t| t == 1).count();
+    assert!(cut_rows >= 2, "the kill's cut and the end's: {cut_rows}");
+    assert!(!journal.exists(), "the journal goes once the rollouts file is written");
+    assert!(pids(&[&run.display().to_string()]).is_empty());
+}
+
+#[test]
 fn ctrl_c_stops_the_graph_cleanly() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();

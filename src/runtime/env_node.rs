@@ -39,7 +39,9 @@ pub struct EnvReport {
     pub interrupted: bool,
 }
 
-pub fn run(run_dir: &Path) -> Result<EnvReport> {
+/// The env of the run in `run_dir`; `resume`: a restart after a crash, which continues
+/// the rollouts from the journal ([`Recorder::journaled`]) with the next step number.
+pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
     let info = RunInfo::load(run_dir)?;
     let g = &info.graph;
     let topics = Topics::new(info.run_id);
@@ -99,12 +101,22 @@ pub fn run(run_dir: &Path) -> Result<EnvReport> {
         }
     }
 
-    let mut seeds = ChaCha8Rng::seed_from_u64(g.seed ^ 0x0E0E);
+    // Every recorded step is journaled; a restarted env picks the rollouts up from the
+    // journal (the episode in flight is cut there) and goes on with the next step number,
+    // so the learner sees each number once. Reset seeds are drawn from a fresh stream
+    // per restart, so the new episodes do not replay the first ones.
+    let journal = run_dir.join(JOURNAL);
+    if !resume && journal.exists() {
+        bail!("{} exists: this run's env already ran (restart it with --resume)", journal.display());
+    }
+    let mut record = Recorder::journaled(&spec, &journal)?;
+    let restarts = std::env::var("MACFLOW_RESTART").ok().and_then(|s| s.parse::<u64>().ok()).unwrap_or(0);
+    let mut seeds = ChaCha8Rng::seed_from_u64(g.seed ^ 0x0E0E ^ (restarts << 48));
     let mut tally = EnvTally::new(n);
-    let mut record = Recorder::new(&spec);
+    let (mut episode, mut step, mut seq) = (record.returns().len() as u64, 0u64, record.len() as u64);
+    tally.published = seq;
     let mut last_actions: Vec<Action> = spec.agents.iter().map(|ag| zero_action(&ag.action)).collect();
     let mut obs = env.reset(seeds.random());
-    let (mut episode, mut step, mut seq) = (0u64, 0u64, 0u64);
     let deadline = Duration::from_millis(g.runtime.action_deadline_ms);
     let p = &g.phases;
     let mut interrupted = false;
@@ -196,7 +208,6 @@ pub fn run(run_dir: &Path) -> Result<EnvReport> {
             })
             .collect();
         let result = env.step(&joint).with_context(|| format!("env step {seq}"))?;
-        record.push(&obs, &state, &legal, &joint, &result)?;
         publish_transition(
             &trans_pub,
             layout,
@@ -209,6 +220,9 @@ pub fn run(run_dir: &Path) -> Result<EnvReport> {
             env.as_ref(),
             fallback_agents,
         )?;
+        // Journaled after the send: a crash between the two makes the restarted env send
+        // this step number again (the learner drops the repeat), never skip one.
+        record.push(&obs, &state, &legal, &joint, &result)?;
         tally.published += 1;
         seq += 1;
         step += 1;
@@ -232,6 +246,9 @@ pub fn run(run_dir: &Path) -> Result<EnvReport> {
     ix(status_pub.send_copy(tally.status(info.run_id, seq, episode, !interrupted)), "env status")?;
     finish(run_dir, &mut lat, record, tally, interrupted, &info)
 }
+
+/// The rollout journal in a run directory, removed once `rollouts.safetensors` is written.
+pub const JOURNAL: &str = "rollouts.journal";
 
 /// Transitions kept for a restarted learner: the whole online phase where that fits in
 /// a modest shared-memory segment.
@@ -376,6 +393,8 @@ fn finish(
         )?;
         ds.save(&run_dir.join("rollouts.safetensors"))?;
     }
+    // Everything journaled is in the rollouts file now.
+    let _ = std::fs::remove_file(run_dir.join(JOURNAL));
     let report = EnvReport {
         env_steps,
         episodes: returns.len() as u64,

@@ -1,7 +1,8 @@
 //! `macflow run <graph.toml>`: checks the graph, makes the dataset if it is absent,
 //! cleans what crashed runs left in shared memory, launches the learner, the env and one
 //! actor per agent as separate processes, restarts the ones that crash (an actor as it
-//! was; the learner from its last checkpoint), streams a status line, and ends with the
+//! was; the learner from its last checkpoint; the env from its rollout journal), streams
+//! a status line, and ends with the
 //! per-agent latency table and the evaluation returns before and after fine-tuning.
 //!
 //! Every process is told only the run directory; `run.json` there holds the run id
@@ -176,13 +177,6 @@ pub fn run(graph_file: &Path, progress: bool) -> Result<RunReport> {
                 continue;
             }
             let exit = format!("{status}");
-            if p.name == "env" {
-                fatal = Some(anyhow::anyhow!(
-                    "the env process failed ({exit}); see {}/logs/env.log",
-                    run_dir.display()
-                ));
-                break;
-            }
             if restarts.len() >= graph.runtime.max_restarts {
                 fatal = Some(anyhow::anyhow!(
                     "{} failed ({exit}) after {} restarts; see {}/logs",
@@ -192,11 +186,16 @@ pub fn run(graph_file: &Path, progress: bool) -> Result<RunReport> {
                 ));
                 break;
             }
+            // The learner resumes from its checkpoint, the env from its rollout journal.
             let mut args = p.args.clone();
-            if p.name == "learner" && !args.contains(&"--resume".to_string()) {
+            if matches!(p.name.as_str(), "learner" | "env") && !args.contains(&"--resume".to_string()) {
                 args.push("--resume".into());
             }
-            let bin = if p.name == "learner" { "macflow-learner" } else { "macflow-actor" };
+            let bin = match p.name.as_str() {
+                "learner" => "macflow-learner",
+                "env" => "macflow-env",
+                _ => "macflow-actor",
+            };
             *p = spawn(&bin_dir, &run_dir, &p.name, bin, args, p.restarts + 1)?;
             restarts.push(Restart {
                 process: p.name.clone(),
