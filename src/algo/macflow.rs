@@ -486,41 +486,44 @@ impl Ctx<'_> {
                 r + cfg.discount as f32 * (1.0 - batch.terminal[i]) * q_next[i]
             })
             .collect();
-        let y = tensor2(targets, b, 1, dev);
-        let q_heads: Vec<Tensor<2>> = match (&*igm_critic, &*central_critic) {
-            (Some(critic), _) => {
-                let per_agent = if discrete {
-                    critic
-                        .forward_each(obs_agent())
-                        .into_iter()
-                        .map(|q| (q * act_agent()).sum_dim(1))
-                        .collect::<Vec<_>>()
+        // The twin heads share no parameters: each head's forward, loss and backward run on
+        // a core of its own, and one Adam step takes both gradient sets (the same step as
+        // one backward of the summed losses).
+        let head_loss = |q: Tensor<2>| {
+            let loss = (q.clone() - tensor2(targets.clone(), b, 1, dev)).square().mean();
+            (loss.clone().into_scalar::<f32>() as f64, to_vec(q.detach()), loss.backward())
+        };
+        let passes = match (&*igm_critic, &*central_critic) {
+            (Some(critic), _) => twin(&critic.heads, |head| {
+                let q = if discrete {
+                    (head.forward(obs_agent()) * act_agent()).sum_dim(1)
                 } else {
-                    critic.forward_each(Tensor::cat(vec![obs_agent(), act_agent()], 1))
+                    head.forward(Tensor::cat(vec![obs_agent(), act_agent()], 1))
                 };
-                per_agent.into_iter().map(|q| q.reshape([b, n]).mean_dim(1)).collect()
-            }
-            (None, Some(critic)) => critic.forward_each(Tensor::cat(
-                vec![
-                    tensor2(batch.obs.clone(), b, n * o, dev),
-                    tensor2(batch.actions.clone(), b, n * a, dev),
-                ],
-                1,
-            )),
+                head_loss(q.reshape([b, n]).mean_dim(1))
+            }),
+            (None, Some(critic)) => twin(&critic.heads, |head| {
+                head_loss(head.forward(Tensor::cat(
+                    vec![
+                        tensor2(batch.obs.clone(), b, n * o, dev),
+                        tensor2(batch.actions.clone(), b, n * a, dev),
+                    ],
+                    1,
+                )))
+            }),
             (None, None) => unreachable!("one critic is always built"),
         };
-        let q_data = to_vec(q_heads[0].clone().detach());
-        let critic_loss =
-            q_heads.into_iter().map(|q| (q - y.clone()).square().mean()).reduce(|x, z| x + z).expect("twin");
+        let q_data = &passes[0].1;
         let mut m = Metrics::new();
-        m.insert("critic_loss".into(), critic_loss.clone().into_scalar::<f32>() as f64);
+        m.insert("critic_loss".into(), passes.iter().map(|p| p.0).sum());
         m.insert("q_mean".into(), q_data.iter().map(|&q| q as f64).sum::<f64>() / b as f64);
         m.insert("q_max".into(), q_data.iter().fold(f32::NEG_INFINITY, |x, &q| x.max(q)) as f64);
         m.insert("q_min".into(), q_data.iter().fold(f32::INFINITY, |x, &q| x.min(q)) as f64);
+        let grads: Vec<_> = passes.into_iter().map(|p| p.2).collect();
         if let Some(critic) = igm_critic.take() {
-            *igm_critic = Some(critic_opt.step(critic, critic_loss));
+            *igm_critic = Some(critic_opt.step_with_parts(critic, grads));
         } else if let Some(critic) = central_critic.take() {
-            *central_critic = Some(critic_opt.step(critic, critic_loss));
+            *central_critic = Some(critic_opt.step_with_parts(critic, grads));
         }
         laps.lap("critic_step");
         m
@@ -569,48 +572,80 @@ impl Ctx<'_> {
         let target = tensor2(target, b * n, a, dev);
         let out =
             one_step_policy.forward(Tensor::cat(vec![obs_agent(), tensor2(z.clone(), b * n, a, dev)], 1));
-        let (distill, q_tot) = if discrete {
+        // The Q term as (its differentiable part, Q_tot(o, a_π) per row of the batch); the
+        // loss normalizes it by 1/mean|Q_tot| (stop-gradient).
+        let (distill, q_term, q_tot): (Tensor<1>, Tensor<1>, Vec<f32>) = if discrete {
             let mask = batch.legal.clone().expect("discrete batches carry legal masks");
             let penalty = tensor2(mask.iter().map(|&l| (l - 1.0) * 1e9).collect(), b * n, a, dev);
             let logits = out + penalty;
             let distill = (log_softmax(logits.clone(), 1) * target).sum().neg() / b as f64;
             let probs = softmax(logits, 1);
             let igm = critic.igm.as_ref().expect("discrete uses IGM critics");
-            let q_i = (probs * igm.forward_mean(obs_agent())).sum_dim(1);
-            (distill, q_i.reshape([b, n]).mean_dim(1))
+            let q_tot = (probs * igm.forward_mean(obs_agent())).sum_dim(1).reshape([b, n]).mean_dim(1);
+            (distill, q_tot.clone().mean(), to_vec(q_tot.detach()))
         } else {
             let distill = (out.clone() - target).square().sum() / b as f64;
             let a_pi = out.clamp(-1.0, 1.0);
-            let q_tot = match (&critic.igm, &critic.central) {
+            match (&critic.igm, &critic.central) {
                 (Some(igm), _) => {
-                    igm.forward_mean(Tensor::cat(vec![obs_agent(), a_pi], 1)).reshape([b, n]).mean_dim(1)
+                    // Each head's Q and ∂Q/∂a at the policy's actions, on a core of its own;
+                    // backward then runs through the policy alone, on Σ a_π · ∂Q_tot/∂a
+                    // (constant), whose gradient is that of Q_tot's batch mean.
+                    let a_values = to_vec(a_pi.clone().detach());
+                    let heads = twin(&igm.heads, |head| {
+                        let act = tensor2(a_values.clone(), b * n, a, dev).require_grad();
+                        let q = head.forward(Tensor::cat(vec![obs_agent(), act.clone()], 1));
+                        let grads = q.clone().sum().backward();
+                        (to_vec(q.detach()), to_vec(act.grad(&grads).expect("∂Q/∂a reaches the actions")))
+                    });
+                    let q_row: Vec<f32> =
+                        heads[0].0.iter().zip(&heads[1].0).map(|(x, y)| (x + y) / 2.0).collect();
+                    let q_tot: Vec<f32> = q_row.chunks(n).map(|q| q.iter().sum::<f32>() / n as f32).collect();
+                    // ∂/∂a of mean_b mean_i ½ Σ_k Q_k(o_bi, a_bi): rows are independent.
+                    let scale = 0.5 / (b * n) as f32;
+                    let dq: Vec<f32> =
+                        heads[0].1.iter().zip(&heads[1].1).map(|(x, y)| (x + y) * scale).collect();
+                    let q_term = (a_pi * tensor2(dq, b * n, a, dev)).sum();
+                    (distill, q_term, q_tot)
                 }
-                (None, Some(central)) => central.forward_mean(Tensor::cat(
-                    vec![tensor2(batch.obs.clone(), b, n * o, dev), a_pi.reshape([b, n * a])],
-                    1,
-                )),
+                (None, Some(central)) => {
+                    let q_tot = central.forward_mean(Tensor::cat(
+                        vec![tensor2(batch.obs.clone(), b, n * o, dev), a_pi.reshape([b, n * a])],
+                        1,
+                    ));
+                    (distill, q_tot.clone().mean(), to_vec(q_tot.detach()))
+                }
                 (None, None) => unreachable!("one critic is always built"),
-            };
-            (distill, q_tot)
+            }
         };
         let distill_value = distill.clone().into_scalar::<f32>() as f64;
-        let q_pi = q_tot.clone().mean();
-        let q_loss = if cfg.normalize_q {
-            let scale = q_tot.abs().mean().detach().into_scalar::<f32>() as f64;
-            q_pi.clone().neg() / scale.max(1e-6)
+        let q_pi = q_tot.iter().map(|&q| q as f64).sum::<f64>() / b as f64;
+        let scale = if cfg.normalize_q {
+            (q_tot.iter().map(|q| q.abs() as f64).sum::<f64>() / b as f64).max(1e-6)
         } else {
-            q_pi.clone().neg()
+            1.0
         };
-        let actor_loss = if cfg.q_max { q_loss + distill * cfg.alpha } else { distill * cfg.alpha };
+        let actor_loss =
+            if cfg.q_max { q_term.neg() / scale + distill * cfg.alpha } else { distill * cfg.alpha };
         m.insert("distill_loss".into(), distill_value);
         m.insert("w2_upper_bound".into(), distill_value.max(0.0).sqrt());
-        m.insert("q_policy".into(), q_pi.into_scalar::<f32>() as f64);
-        m.insert("actor_loss".into(), actor_loss.clone().into_scalar::<f32>() as f64);
+        m.insert("q_policy".into(), q_pi);
+        m.insert(
+            "actor_loss".into(),
+            if cfg.q_max { -q_pi / scale } else { 0.0 } + cfg.alpha * distill_value,
+        );
         // `step` consumes the module; the clone shares its tensors.
         *one_step_policy = actor_opt.step(one_step_policy.clone(), actor_loss);
         laps.lap("actor_step");
         m
     }
+}
+
+/// `f` on both twin heads at once, each on a core of its own.
+fn twin<H: Sync, R: Send>(heads: &[H], f: impl Fn(&H) -> R + Sync) -> Vec<R> {
+    let [h0, h1] = heads else { unreachable!("twin critics have two heads") };
+    let (r0, r1) = crate::nn::join_on_own_cores(|| f(h0), || f(h1));
+    vec![r0, r1]
 }
 
 /// The noise of one update: flow BC's x_0 and t, the TD target's z for the next actions,

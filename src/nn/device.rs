@@ -104,6 +104,8 @@ pub fn on_compute_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     if pool.current_thread_index().is_some() { f() } else { pool.install(f) }
 }
 
+const BRANCH_THREAD: &str = "macflow-branch-";
+
 /// Runs two independent pieces of training work at once, each on a pool of its own with
 /// half of the current pool's threads, so that the parallel operations inside each
 /// (burn-flex's large matrix products) stay on its cores instead of splitting across all
@@ -120,11 +122,15 @@ pub fn join_on_own_cores<A: Send, B: Send>(
     if threads < 2 {
         return (a(), super::fused::with_switch(fused, b));
     }
+    // Nested inside a branch: split that branch's own threads.
+    if std::thread::current().name().is_some_and(|n| n.starts_with(BRANCH_THREAD)) {
+        return rayon::join(|| super::fused::with_switch(fused, a), || super::fused::with_switch(fused, b));
+    }
     let [pa, pb] = BRANCHES.get_or_init(|| {
         [0, 1].map(|i| {
             rayon::ThreadPoolBuilder::new()
                 .num_threads(threads / 2)
-                .thread_name(move |k| format!("macflow-branch-{i}.{k}"))
+                .thread_name(move |k| format!("{BRANCH_THREAD}{i}.{k}"))
                 .build()
                 .expect("building a branch thread pool")
         })

@@ -88,6 +88,30 @@ impl Adam {
         let params = GradientsParams::from_module(grads, &module);
         self.optim.step(self.lr, module, params)
     }
+
+    /// One step on the gradients of several backward passes, each of which reached a
+    /// disjoint part of `module` (twin critic heads, each on a core of its own): the
+    /// same step as one backward of the summed losses.
+    pub fn step_with_parts<M: Module>(&mut self, module: M, parts: Vec<Gradients>) -> M {
+        let parts = parts.into_iter().map(|mut g| GradientsParams::from_module(&mut g, &module)).collect();
+        let mut merge = Merge { parts, merged: GradientsParams::new() };
+        module.visit(&mut merge);
+        self.optim.step(self.lr, module, merge.merged)
+    }
+}
+
+/// Moves each parameter's gradient from whichever part holds it into one set.
+struct Merge {
+    parts: Vec<GradientsParams>,
+    merged: GradientsParams,
+}
+
+impl ModuleVisitor for Merge {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.parts.iter_mut().find_map(|p| p.remove::<D>(param.id)) {
+            self.merged.register(param.id, g);
+        }
+    }
 }
 
 /// burn's Adam update (`burn::optim::Adam` without weight decay or AMSGrad), computed
