@@ -359,39 +359,40 @@ impl Ctx<'_> {
     fn target_q_tot(&self, nets: &MacFlowNets, next_obs: &[f32], next_actions: &[f32], b: usize) -> Vec<f32> {
         let Shape { n, o, a, discrete } = self.shape;
         let d = &self.infer;
+        let obs_agent = || tensor2(next_obs.to_vec(), b * n, o, d);
+        // The twin mean, each head on a core of its own.
+        let twin_mean = |each: Vec<Vec<f32>>| -> Vec<f32> {
+            each[0].iter().zip(&each[1]).map(|(x, y)| (x + y) / 2.0).collect()
+        };
         match (&nets.target_igm_critic, &nets.target_central_critic) {
             (Some(critic), _) => {
-                let q = if discrete {
-                    let qall = to_vec(critic.forward_mean(tensor2(next_obs.to_vec(), b * n, o, d)));
+                let q: Vec<f32> = if discrete {
+                    let qall = twin_mean(twin(&critic.heads, |h| to_vec(h.forward(obs_agent()))));
                     qall.chunks(a)
                         .zip(next_actions.chunks(a))
                         .map(|(q, oh)| q.iter().zip(oh).map(|(x, y)| x * y).sum())
                         .collect()
                 } else {
-                    let input = Tensor::cat(
-                        vec![
-                            tensor2(next_obs.to_vec(), b * n, o, d),
-                            tensor2(next_actions.to_vec(), b * n, a, d),
-                        ],
-                        1,
-                    );
-                    to_vec(critic.forward_mean(input))
+                    twin_mean(twin(&critic.heads, |h| {
+                        let act = tensor2(next_actions.to_vec(), b * n, a, d);
+                        to_vec(h.forward(Tensor::cat(vec![obs_agent(), act], 1)))
+                    }))
                 };
                 q.chunks(n).map(|qs: &[f32]| qs.iter().sum::<f32>() / n as f32).collect()
             }
-            (None, Some(critic)) => {
-                let input = Tensor::cat(
+            (None, Some(critic)) => twin_mean(twin(&critic.heads, |h| {
+                to_vec(h.forward(Tensor::cat(
                     vec![
                         tensor2(next_obs.to_vec(), b, n * o, d),
                         tensor2(next_actions.to_vec(), b, n * a, d),
                     ],
                     1,
-                );
-                to_vec(critic.forward_mean(input))
-            }
+                )))
+            })),
             (None, None) => unreachable!("one critic is always built"),
         }
     }
+
     /// Algorithm 1's flow step: flow BC (eq. 6) on the joint (or, ablation, per-agent) flow.
     fn flow_bc_step(
         &self,
