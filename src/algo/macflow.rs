@@ -879,6 +879,9 @@ impl Algorithm for MacFlow {
         let mut critic = |next_actions, laps: &mut Laps| {
             ctx.critic_step(batch, &before, next_actions, igm_critic, central_critic, critic_opt, laps)
         };
+        let mut actor = |target, frozen: &FrozenCritic, laps: &mut Laps| {
+            ctx.actor_step(batch, target, one_step_policy, frozen, actor_opt, &noise, laps)
+        };
         let m = match snapshot {
             None => {
                 // Algorithm 1 in order. Of its steps only the two Euler rollouts (the TD
@@ -894,15 +897,7 @@ impl Algorithm for MacFlow {
                 laps.append(target_laps);
                 m.append(&mut critic(next_actions, &mut laps));
                 let frozen = FrozenCritic::of(igm_critic, central_critic);
-                m.append(&mut ctx.actor_step(
-                    batch,
-                    target,
-                    one_step_policy,
-                    &frozen,
-                    actor_opt,
-                    &noise,
-                    &mut laps,
-                ));
+                m.append(&mut actor(target, &frozen, &mut laps));
                 m
             }
             Some(frozen) => {
@@ -919,15 +914,7 @@ impl Algorithm for MacFlow {
                         let mut m =
                             ctx.flow_bc_step(batch, joint_flow, individual_flow, flow_opt, &noise, &mut laps);
                         let target = ctx.distill_target(batch, &before, &noise, &mut laps);
-                        m.append(&mut ctx.actor_step(
-                            batch,
-                            target,
-                            one_step_policy,
-                            &frozen,
-                            actor_opt,
-                            &noise,
-                            &mut laps,
-                        ));
+                        m.append(&mut actor(target, &frozen, &mut laps));
                         m
                     },
                 );
