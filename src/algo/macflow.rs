@@ -51,7 +51,7 @@ use super::phases::{Laps, PhaseTimes};
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
-use crate::nn::{Adam, AdamSettings, DeviceKind, Mlp, MlpConfig, polyak_update};
+use crate::nn::{Adam, AdamSettings, DeviceKind, Mlp, MlpConfig, fresh_leaves, polyak_update};
 use anyhow::{Context, Result, bail, ensure};
 use burn::module::Module;
 use burn::tensor::activation::{log_softmax, softmax};
@@ -553,7 +553,10 @@ impl Ctx<'_> {
     }
 
     /// Algorithm 1's policy step: distillation with Q maximization (eq. 9) towards `target`
-    /// ([`Self::distill_target`]), the same noise z for both policies.
+    /// ([`Self::distill_target`]), the same noise z for both policies. Each half of the
+    /// batch's rows runs forward and backward on a core of its own, through its own copy of
+    /// the policy's leaves (burn holds graphs that share a node under one lock for the
+    /// whole backward); one Adam step takes the sum of both halves' gradients.
     #[allow(clippy::too_many_arguments)]
     fn actor_step(
         &self,
@@ -569,68 +572,41 @@ impl Ctx<'_> {
         if !self.cfg.distill {
             return m;
         }
-        let Shape { n, o, a, discrete } = self.shape;
-        let (b, dev, cfg) = (batch.size, self.train, self.cfg);
-        let obs_agent = || tensor2(batch.obs.clone(), b * n, o, dev);
-        let z = &noise.distill_z;
-        let target = tensor2(target, b * n, a, dev);
-        let out =
-            one_step_policy.forward(Tensor::cat(vec![obs_agent(), tensor2(z.clone(), b * n, a, dev)], 1));
-        // The Q term as (its differentiable part, Q_tot(o, a_π) per row of the batch); the
-        // loss normalizes it by 1/mean|Q_tot| (stop-gradient).
-        let (distill, q_term, q_tot): (Tensor<1>, Tensor<1>, Vec<f32>) = if discrete {
-            let mask = batch.legal.clone().expect("discrete batches carry legal masks");
-            let penalty = tensor2(mask.iter().map(|&l| (l - 1.0) * 1e9).collect(), b * n, a, dev);
-            let logits = out + penalty;
-            let distill = (log_softmax(logits.clone(), 1) * target).sum().neg() / b as f64;
-            let probs = softmax(logits, 1);
-            let igm = critic.igm.as_ref().expect("discrete uses IGM critics");
-            let q_tot = (probs * igm.forward_mean(obs_agent())).sum_dim(1).reshape([b, n]).mean_dim(1);
-            (distill, q_tot.clone().mean(), to_vec(q_tot.detach()))
-        } else {
-            let distill = (out.clone() - target).square().sum() / b as f64;
-            let a_pi = out.clamp(-1.0, 1.0);
-            match (&critic.igm, &critic.central) {
-                (Some(igm), _) => {
-                    // Each head's Q and ∂Q/∂a at the policy's actions, on a core of its own;
-                    // backward then runs through the policy alone, on Σ a_π · ∂Q_tot/∂a
-                    // (constant), whose gradient is that of Q_tot's batch mean.
-                    let a_values = to_vec(a_pi.clone().detach());
-                    let heads = twin(&igm.heads, |head| {
-                        let act = tensor2(a_values.clone(), b * n, a, dev).require_grad();
-                        let q = head.forward(Tensor::cat(vec![obs_agent(), act.clone()], 1));
-                        let grads = q.clone().sum().backward();
-                        (to_vec(q.detach()), to_vec(act.grad(&grads).expect("∂Q/∂a reaches the actions")))
-                    });
-                    let q_row: Vec<f32> =
-                        heads[0].0.iter().zip(&heads[1].0).map(|(x, y)| (x + y) / 2.0).collect();
-                    let q_tot: Vec<f32> = q_row.chunks(n).map(|q| q.iter().sum::<f32>() / n as f32).collect();
-                    // ∂/∂a of mean_b mean_i ½ Σ_k Q_k(o_bi, a_bi): rows are independent.
-                    let scale = 0.5 / (b * n) as f32;
-                    let dq: Vec<f32> =
-                        heads[0].1.iter().zip(&heads[1].1).map(|(x, y)| (x + y) * scale).collect();
-                    let q_term = (a_pi * tensor2(dq, b * n, a, dev)).sum();
-                    (distill, q_term, q_tot)
-                }
-                (None, Some(central)) => {
-                    let q_tot = central.forward_mean(Tensor::cat(
-                        vec![tensor2(batch.obs.clone(), b, n * o, dev), a_pi.reshape([b, n * a])],
-                        1,
-                    ));
-                    (distill, q_tot.clone().mean(), to_vec(q_tot.detach()))
-                }
-                (None, None) => unreachable!("one critic is always built"),
-            }
-        };
-        let distill_value = distill.clone().into_scalar::<f32>() as f64;
+        let (b, cfg) = (batch.size, self.cfg);
+        let split = if b >= 2 { b / 2 } else { b };
+        let policy: &AgentMlp = one_step_policy;
+        let (h0, h1) = crate::nn::join_on_own_cores(
+            || self.actor_half(batch, 0..split, &target, policy, critic, noise),
+            || (split < b).then(|| self.actor_half(batch, split..b, &target, policy, critic, noise)),
+        );
+        let halves: Vec<ActorHalf> = std::iter::once(h0).chain(h1).collect();
+        let q_tot: Vec<f32> = halves.iter().flat_map(|h| h.q_tot.iter().copied()).collect();
         let q_pi = q_tot.iter().map(|&q| q as f64).sum::<f64>() / b as f64;
+        // 1/mean|Q_tot| over the whole batch, a constant (stop-gradient).
         let scale = if cfg.normalize_q {
             (q_tot.iter().map(|q| q.abs() as f64).sum::<f64>() / b as f64).max(1e-6)
         } else {
             1.0
         };
-        let actor_loss =
-            if cfg.q_max { q_term.neg() / scale + distill * cfg.alpha } else { distill * cfg.alpha };
+        let backward = |h: ActorHalf| {
+            let distill_value = h.distill.clone().into_scalar::<f32>() as f64;
+            let loss = if cfg.q_max {
+                h.q_term.neg() / scale + h.distill * cfg.alpha
+            } else {
+                h.distill * cfg.alpha
+            };
+            (loss.backward(), h.policy, distill_value)
+        };
+        let mut halves = halves.into_iter();
+        let first = halves.next().expect("at least one row");
+        let parts = match halves.next() {
+            Some(second) => {
+                let (p0, p1) = crate::nn::join_on_own_cores(|| backward(first), || backward(second));
+                vec![p0, p1]
+            }
+            None => vec![backward(first)],
+        };
+        let distill_value: f64 = parts.iter().map(|p| p.2).sum();
         m.insert("distill_loss".into(), distill_value);
         m.insert("w2_upper_bound".into(), distill_value.max(0.0).sqrt());
         m.insert("q_policy".into(), q_pi);
@@ -638,11 +614,93 @@ impl Ctx<'_> {
             "actor_loss".into(),
             if cfg.q_max { -q_pi / scale } else { 0.0 } + cfg.alpha * distill_value,
         );
-        // `step` consumes the module; the clone shares its tensors.
-        *one_step_policy = actor_opt.step(one_step_policy.clone(), actor_loss);
+        let parts = parts.into_iter().map(|(grads, copy, _)| (grads, copy)).collect();
+        *one_step_policy = actor_opt.step_with_sum(one_step_policy.clone(), parts);
         laps.lap("actor_step");
         m
     }
+
+    /// The forward half of [`Self::actor_step`] for batch rows `rows`: the distillation
+    /// term and the Q term of eq. (9), each scaled so that the halves sum to the batch's.
+    fn actor_half(
+        &self,
+        batch: &Batch,
+        rows: std::ops::Range<usize>,
+        target: &[f32],
+        policy: &AgentMlp,
+        critic: &FrozenCritic,
+        noise: &UpdateNoise,
+    ) -> ActorHalf {
+        let Shape { n, o, a, discrete } = self.shape;
+        let (b, dev) = (batch.size, self.train);
+        let (r0, r1) = (rows.start * n, rows.end * n);
+        let (k, m) = (rows.len(), r1 - r0);
+        let obs_agent = || tensor2(batch.obs[r0 * o..r1 * o].to_vec(), m, o, dev);
+        let policy = fresh_leaves(policy);
+        let z = tensor2(noise.distill_z[r0 * a..r1 * a].to_vec(), m, a, dev);
+        let out = policy.forward(Tensor::cat(vec![obs_agent(), z], 1));
+        let target = tensor2(target[r0 * a..r1 * a].to_vec(), m, a, dev);
+        // (distillation term, Q term whose gradient is that of Σ_rows Q_tot / B, Q_tot per row)
+        let (distill, q_term, q_tot) = if discrete {
+            let mask = batch.legal.as_ref().expect("discrete batches carry legal masks");
+            let penalty = tensor2(mask[r0 * a..r1 * a].iter().map(|&l| (l - 1.0) * 1e9).collect(), m, a, dev);
+            let logits = out + penalty;
+            let distill = (log_softmax(logits.clone(), 1) * target).sum().neg() / b as f64;
+            let probs = softmax(logits, 1);
+            let igm = critic.igm.as_ref().expect("discrete uses IGM critics");
+            let q_tot = (probs * igm.forward_mean(obs_agent())).sum_dim(1).reshape([k, n]).mean_dim(1);
+            (distill, q_tot.clone().sum() / b as f64, to_vec(q_tot.detach()))
+        } else {
+            let distill = (out.clone() - target).square().sum() / b as f64;
+            let a_pi = out.clamp(-1.0, 1.0);
+            match (&critic.igm, &critic.central) {
+                (Some(igm), _) => {
+                    // Each head's Q and ∂Q/∂a at the policy's actions as values; backward
+                    // then runs through the policy alone, on Σ a_π · ∂Q_tot/∂a (constant),
+                    // whose gradient is that of Q_tot's sum.
+                    let a_values = to_vec(a_pi.clone().detach());
+                    let heads: Vec<(Vec<f32>, Vec<f32>)> = igm
+                        .heads
+                        .iter()
+                        .map(|head| {
+                            let act = tensor2(a_values.clone(), m, a, dev).require_grad();
+                            let q = head.forward(Tensor::cat(vec![obs_agent(), act.clone()], 1));
+                            let grads = q.clone().sum().backward();
+                            (to_vec(q.detach()), to_vec(act.grad(&grads).expect("∂Q/∂a reaches the actions")))
+                        })
+                        .collect();
+                    let q_row: Vec<f32> =
+                        heads[0].0.iter().zip(&heads[1].0).map(|(x, y)| (x + y) / 2.0).collect();
+                    let q_tot: Vec<f32> = q_row.chunks(n).map(|q| q.iter().sum::<f32>() / n as f32).collect();
+                    // ∂/∂a of Σ_b mean_i ½ Σ_k Q_k(o_bi, a_bi) / B: rows are independent.
+                    let c = 0.5 / (b * n) as f32;
+                    let dq: Vec<f32> = heads[0].1.iter().zip(&heads[1].1).map(|(x, y)| (x + y) * c).collect();
+                    (distill, (a_pi * tensor2(dq, m, a, dev)).sum(), q_tot)
+                }
+                (None, Some(central)) => {
+                    let q_tot = central.forward_mean(Tensor::cat(
+                        vec![
+                            tensor2(batch.obs[r0 * o..r1 * o].to_vec(), k, n * o, dev),
+                            a_pi.reshape([k, n * a]),
+                        ],
+                        1,
+                    ));
+                    (distill, q_tot.clone().sum() / b as f64, to_vec(q_tot.detach()))
+                }
+                (None, None) => unreachable!("one critic is always built"),
+            }
+        };
+        ActorHalf { policy, distill, q_term, q_tot }
+    }
+}
+
+/// One half of the batch in the actor step: its own copy of the policy's leaves, its
+/// distillation and Q terms (still in its graph), and Q_tot of its rows.
+struct ActorHalf {
+    policy: AgentMlp,
+    distill: Tensor<1>,
+    q_term: Tensor<1>,
+    q_tot: Vec<f32>,
 }
 
 /// `f` on both twin heads at once, each on a core of its own.
@@ -1036,5 +1094,85 @@ impl Algorithm for MacFlow {
         self.nets = Some(checkpoint::load(fresh, "macflow", &self.spec, path)?);
         *self.deploy.borrow_mut() = None;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::batch::DatasetSampler;
+    use crate::env::{EnvOptions, RandomPolicy, make_env};
+    use rand::SeedableRng;
+
+    fn flat(policy: &AgentMlp) -> Vec<f32> {
+        let layers = policy.nets.iter().flat_map(|net| net.export_weights());
+        layers.flat_map(|l| l.weight.into_iter().chain(l.bias)).collect()
+    }
+
+    /// The actor step runs half of the batch per core, with the Q term as a surrogate;
+    /// its step must be the one a single graph over the whole batch takes. Adam with
+    /// lr = eps = 1 makes the first step g/(|g|+1), so the parameter change shows the
+    /// gradient itself (a plain Adam step is about sign(g)).
+    #[test]
+    fn the_split_actor_step_takes_the_whole_batchs_gradient() {
+        let mut env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
+        let adam = AdamSettings { lr: 1.0, eps: 1.0, ..AdamSettings::default() };
+        let cfg = MacFlowConfig { hidden: vec![16, 16], adam: adam.clone(), ..MacFlowConfig::default() };
+        let algo = MacFlow::new(env.spec(), cfg.clone(), DeviceKind::Flex, 0).unwrap();
+        let ds = crate::data::collect::collect(env.as_mut(), &mut RandomPolicy, 1, 0, 1, |_, _| {}).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let b = 7; // odd: the halves have 3 and 4 rows
+        let batch = DatasetSampler::new(&ds).unwrap().sample(b, &mut rng);
+        let Shape { n, o, a, .. } = algo.shape;
+        let noise = UpdateNoise {
+            flow_x0: vec![],
+            flow_t: vec![],
+            td_z: vec![],
+            distill_z: normal(&mut rng, b * n * a),
+        };
+        let target: Vec<f32> = normal(&mut rng, b * n * a).iter().map(|x| x.clamp(-1.0, 1.0)).collect();
+        let nets = algo.nets();
+        let frozen = FrozenCritic::of(&nets.igm_critic, &nets.central_critic);
+
+        let mut split = nets.one_step_policy.clone();
+        let m = algo.ctx().actor_step(
+            &batch,
+            target.clone(),
+            &mut split,
+            &frozen,
+            &mut Adam::new(&adam),
+            &noise,
+            &mut Laps::new(false),
+        );
+
+        let dev = &algo.train_device;
+        let obs = || tensor2(batch.obs.clone(), b * n, o, dev);
+        let whole = nets.one_step_policy.clone();
+        let out = whole.forward(Tensor::cat(vec![obs(), tensor2(noise.distill_z.clone(), b * n, a, dev)], 1));
+        let distill = (out.clone() - tensor2(target, b * n, a, dev)).square().sum() / b as f64;
+        let igm = frozen.igm.as_ref().unwrap();
+        let q_tot =
+            igm.forward_mean(Tensor::cat(vec![obs(), out.clamp(-1.0, 1.0)], 1)).reshape([b, n]).mean_dim(1);
+        let scale = q_tot.clone().abs().mean().into_scalar::<f32>() as f64;
+        let q_pi = q_tot.clone().mean();
+        assert!((m["q_policy"] - q_pi.clone().into_scalar::<f32>() as f64).abs() < 1e-5);
+        assert!((m["distill_loss"] - distill.clone().into_scalar::<f32>() as f64).abs() < 1e-4);
+        let loss = q_pi.neg() / scale + distill * cfg.alpha;
+        let whole = Adam::new(&adam).step(whole, loss);
+
+        let before = flat(&nets.one_step_policy);
+        let (split, whole) = (flat(&split), flat(&whole));
+        let moved = before.iter().zip(&whole).filter(|(x, y)| (*x - *y).abs() > 1e-3).count();
+        assert!(
+            moved > before.len() / 2,
+            "the reference step moved only {moved} of {} weights",
+            before.len()
+        );
+        for (i, ((s, w), x)) in split.iter().zip(&whole).zip(&before).enumerate() {
+            assert!(
+                (s - w).abs() <= 1e-5 + 1e-4 * (w - x).abs(),
+                "weight {i}: split {s}, whole {w} (from {x})"
+            );
+        }
     }
 }

@@ -28,4 +28,4 @@ pub use mlp::{
 pub use store::{
     MLP_CONFIG_KEY, load_mlp, load_module, module_from_bytes, module_to_bytes, save_mlp, save_module,
 };
-pub use train::{Adam, AdamSettings, polyak_update};
+pub use train::{Adam, AdamSettings, fresh_leaves, polyak_update};

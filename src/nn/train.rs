@@ -89,6 +89,17 @@ impl Adam {
         self.optim.step(self.lr, module, params)
     }
 
+    /// One step on the sum of the gradients of several backward passes, each through its
+    /// own copy of `module` ([`fresh_leaves`]; the parameters matched by id), e.g. halves
+    /// of a batch on a core each.
+    pub fn step_with_sum<M: Module>(&mut self, module: M, parts: Vec<(Gradients, M)>) -> M {
+        let parts =
+            parts.into_iter().map(|(mut g, copy)| GradientsParams::from_module(&mut g, &copy)).collect();
+        let mut sum = Sum { parts, merged: GradientsParams::new() };
+        module.visit(&mut sum);
+        self.optim.step(self.lr, module, sum.merged)
+    }
+
     /// One step on the gradients of several backward passes, each of which reached a
     /// disjoint part of `module` (twin critic heads, each on a core of its own): the
     /// same step as one backward of the summed losses.
@@ -97,6 +108,40 @@ impl Adam {
         let mut merge = Merge { parts, merged: GradientsParams::new() };
         module.visit(&mut merge);
         self.optim.step(self.lr, module, merge.merged)
+    }
+}
+
+/// A copy of `module` whose parameters are new autodiff leaves with the same ids and
+/// values: backward passes through two such copies run in graphs of their own, which burn
+/// would otherwise merge, and lock as one, because they share the parameters' nodes.
+pub fn fresh_leaves<M: Module>(module: &M) -> M {
+    module.clone().map(&mut FreshLeaves)
+}
+
+struct FreshLeaves;
+
+impl ModuleMapper for FreshLeaves {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        param.map(|t| {
+            let require_grad = t.is_require_grad();
+            let leaf = t.detach();
+            if require_grad { leaf.require_grad() } else { leaf }
+        })
+    }
+}
+
+/// Sums each parameter's gradients over the parts that hold one.
+struct Sum {
+    parts: Vec<GradientsParams>,
+    merged: GradientsParams,
+}
+
+impl ModuleVisitor for Sum {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let total = self.parts.iter_mut().filter_map(|p| p.remove::<D>(param.id)).reduce(|x, y| x + y);
+        if let Some(g) = total {
+            self.merged.register(param.id, g);
+        }
     }
 }
 
