@@ -21,11 +21,12 @@
 //! (`actor_q = updated`, Algorithm 1 read in order) or before it (`actor_q = snapshot`, as
 //! the authors' released code does); with the snapshot the critic step and the flow BC +
 //! actor steps share no parameters and run at once on the compute pool's cores
-//! ([`crate::nn::join_on_own_cores`]). In both orders the twin critic heads run on a core
-//! each: one backward per head in the critic step (one Adam step on both gradient sets),
-//! and in the actor step each head's Q and ∂Q/∂a at the policy's actions, after which
-//! backward runs through the policy alone. Either way one update is a function of the
-//! batch and the random stream alone.
+//! ([`crate::nn::join_on_own_cores`]). In both orders the critic step runs one backward
+//! per twin head on a core each (one Adam step on both gradient sets), and the actor step
+//! one half of the batch per core (each half's Q term as a surrogate with the gradient of
+//! Q_tot, so backward runs through the policy alone; one Adam step on the summed
+//! gradients). Either way one update is a function of the batch and the random stream
+//! alone.
 //!
 //! Discrete actions (appendix E): the flow runs on one-hot actions; the one-step head
 //! outputs logits; distillation is the cross-entropy against the argmax of the
@@ -945,7 +946,8 @@ impl Algorithm for MacFlow {
                 // Algorithm 1 in order. Of its steps only the two Euler rollouts (the TD
                 // target's and the distillation target's, both of the flow as it was) are
                 // independent of each other; they run at once, each on half of the cores
-                // (within the critic and actor steps, so do the twin heads).
+                // (within the critic and actor steps, so do the twin heads and the halves
+                // of the batch).
                 let mut m = ctx.flow_bc_step(batch, joint_flow, individual_flow, flow_opt, &noise, &mut laps);
                 let mut target_laps = Laps::new(self.phases.is_some());
                 let (next_actions, target) = crate::nn::join_on_own_cores(
