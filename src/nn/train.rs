@@ -95,9 +95,7 @@ impl Adam {
     pub fn step_with_sum<M: Module>(&mut self, module: M, parts: Vec<(Gradients, M)>) -> M {
         let parts =
             parts.into_iter().map(|(mut g, copy)| GradientsParams::from_module(&mut g, &copy)).collect();
-        let mut sum = Sum { parts, merged: GradientsParams::new() };
-        module.visit(&mut sum);
-        self.optim.step(self.lr, module, sum.merged)
+        self.step_on_sum(module, parts)
     }
 
     /// One step on the gradients of several backward passes, each of which reached a
@@ -105,9 +103,15 @@ impl Adam {
     /// same step as one backward of the summed losses.
     pub fn step_with_parts<M: Module>(&mut self, module: M, parts: Vec<Gradients>) -> M {
         let parts = parts.into_iter().map(|mut g| GradientsParams::from_module(&mut g, &module)).collect();
-        let mut merge = Merge { parts, merged: GradientsParams::new() };
-        module.visit(&mut merge);
-        self.optim.step(self.lr, module, merge.merged)
+        self.step_on_sum(module, parts)
+    }
+
+    /// One step on each parameter's gradient summed over the parts that hold one (a part
+    /// alone where they are disjoint).
+    fn step_on_sum<M: Module>(&mut self, module: M, parts: Vec<GradientsParams>) -> M {
+        let mut sum = Sum { parts, merged: GradientsParams::new() };
+        module.visit(&mut sum);
+        self.optim.step(self.lr, module, sum.merged)
     }
 }
 
@@ -140,20 +144,6 @@ impl ModuleVisitor for Sum {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let total = self.parts.iter_mut().filter_map(|p| p.remove::<D>(param.id)).reduce(|x, y| x + y);
         if let Some(g) = total {
-            self.merged.register(param.id, g);
-        }
-    }
-}
-
-/// Moves each parameter's gradient from whichever part holds it into one set.
-struct Merge {
-    parts: Vec<GradientsParams>,
-    merged: GradientsParams,
-}
-
-impl ModuleVisitor for Merge {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        if let Some(g) = self.parts.iter_mut().find_map(|p| p.remove::<D>(param.id)) {
             self.merged.register(param.id, g);
         }
     }
