@@ -36,6 +36,13 @@ pub struct Figure {
     pub max_us: f64,
     /// p50 of each agent.
     pub per_agent_p50_us: Vec<f64>,
+    /// The two hops of a round trip, over all agents: the observation's, from the env's
+    /// send to the actor's receive, and the action's, from the actor's send to the env's
+    /// receive (an agent's action can wait there while the env is not running).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub observation_hop_p50_us: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub action_hop_p50_us: Option<f64>,
 }
 
 #[derive(Debug, Serialize)]
@@ -133,17 +140,62 @@ impl Drop for KillOnDrop {
     }
 }
 
-fn figure(per_agent: &[Histogram<u64>]) -> Figure {
-    let mut all = Histogram::<u64>::new_with_bounds(1, 100_000_000, 3).expect("bounds");
-    for h in per_agent {
-        all.add(h).expect("same bounds");
+fn histogram() -> Histogram<u64> {
+    Histogram::<u64>::new_with_bounds(1, 100_000_000, 3).expect("bounds")
+}
+
+fn p50_us(h: &Histogram<u64>) -> f64 {
+    h.value_at_quantile(0.5) as f64 / 1000.0
+}
+
+/// What the recorded rounds measured, in ns.
+struct Recorded {
+    /// Per agent: observation sent to action received, less the actor's inference.
+    round_trip: Vec<Histogram<u64>>,
+    observation_hop: Histogram<u64>,
+    action_hop: Histogram<u64>,
+}
+
+impl Recorded {
+    fn new(agents: usize) -> Self {
+        Recorded {
+            round_trip: (0..agents).map(|_| histogram()).collect(),
+            observation_hop: histogram(),
+            action_hop: histogram(),
+        }
     }
+
+    /// Agent `i`'s answer `m`, received at `now`, to the observation sent at `sent`.
+    fn add(&mut self, i: usize, sent: u64, m: &ActionMsg, now: u64) {
+        self.round_trip[i].saturating_record(now.saturating_sub(sent).saturating_sub(m.inference_ns).max(1));
+        self.observation_hop.saturating_record(m.obs_received_ns.saturating_sub(sent).max(1));
+        self.action_hop.saturating_record(now.saturating_sub(m.stamp.sent_ns).max(1));
+    }
+
+    fn figure(&self) -> Figure {
+        let mut all = histogram();
+        for h in &self.round_trip {
+            all.add(h).expect("same bounds");
+        }
+        Figure {
+            per_agent_p50_us: self.round_trip.iter().map(p50_us).collect(),
+            observation_hop_p50_us: Some(p50_us(&self.observation_hop)),
+            action_hop_p50_us: Some(p50_us(&self.action_hop)),
+            ..figure(&all)
+        }
+    }
+}
+
+/// The quantiles of one histogram of ns (no per-agent or per-hop figures).
+fn figure(h: &Histogram<u64>) -> Figure {
     Figure {
-        p50_us: all.value_at_quantile(0.5) as f64 / 1000.0,
-        p90_us: all.value_at_quantile(0.9) as f64 / 1000.0,
-        p99_us: all.value_at_quantile(0.99) as f64 / 1000.0,
-        max_us: all.max() as f64 / 1000.0,
-        per_agent_p50_us: per_agent.iter().map(|h| h.value_at_quantile(0.5) as f64 / 1000.0).collect(),
+        p50_us: p50_us(h),
+        p90_us: h.value_at_quantile(0.9) as f64 / 1000.0,
+        p99_us: h.value_at_quantile(0.99) as f64 / 1000.0,
+        max_us: h.max() as f64 / 1000.0,
+        per_agent_p50_us: vec![p50_us(h)],
+        observation_hop_p50_us: None,
+        action_hop_p50_us: None,
     }
 }
 
@@ -179,13 +231,12 @@ fn round_trips(
         .collect::<Result<_>>()?;
     let _echoes = KillOnDrop(echoes);
     let mut side = EnvSide::new(t, s, run_id, n, dir, opts.spin_us)?;
-    let hist = || Histogram::<u64>::new_with_bounds(1, 100_000_000, 3).expect("bounds");
-    let mut per_agent: Vec<Histogram<u64>> = (0..n).map(|_| hist()).collect();
+    let mut recorded = Recorded::new(n);
     let warmup = 100;
     let mut seq = 0u64;
     let started = Instant::now();
     // Echo processes start at their own pace: repeat the first round until all answer.
-    while !side.round(seq, Duration::from_millis(200), &mut [])? {
+    while !side.round(seq, Duration::from_millis(200), None)? {
         if started.elapsed() > Duration::from_secs(60) {
             bail!("echo processes did not answer within 60 s");
         }
@@ -193,12 +244,12 @@ fn round_trips(
     }
     for r in 0..warmup + opts.rounds {
         seq += 1;
-        let rec: &mut [Histogram<u64>] = if r >= warmup { &mut per_agent[..] } else { &mut [] };
+        let rec = (r >= warmup).then_some(&mut recorded);
         if !side.round(seq, Duration::from_secs(10), rec)? {
             bail!("round {seq}: an echo process did not answer within 10 s");
         }
     }
-    Ok(figure(&per_agent))
+    Ok(recorded.figure())
 }
 
 /// The env's end of the harness.
@@ -252,9 +303,9 @@ impl EnvSide {
         })
     }
 
-    /// One decision round; records each agent's round trip (ns) into `rec` if given.
-    /// Returns false if some agent did not answer within `timeout`.
-    fn round(&mut self, seq: u64, timeout: Duration, rec: &mut [Histogram<u64>]) -> Result<bool> {
+    /// One decision round; records each agent's answer into `rec` if given. Returns false
+    /// if some agent did not answer within `timeout`.
+    fn round(&mut self, seq: u64, timeout: Duration, mut rec: Option<&mut Recorded>) -> Result<bool> {
         let until = Instant::now() + timeout;
         match self {
             EnvSide::Ice { obs, wake, act, waiter, run_id, .. } => {
@@ -275,13 +326,8 @@ impl EnvSide {
                             if s.stamp.seq == seq && !got[i] {
                                 got[i] = true;
                                 missing -= 1;
-                                if let Some(h) = rec.get_mut(i) {
-                                    h.saturating_record(
-                                        now_ns()
-                                            .saturating_sub(sent[i])
-                                            .saturating_sub(s.inference_ns)
-                                            .max(1),
-                                    );
+                                if let Some(rec) = rec.as_deref_mut() {
+                                    rec.add(i, sent[i], &s, now_ns());
                                 }
                             }
                         }
@@ -315,10 +361,8 @@ impl EnvSide {
                     if m.stamp.seq == seq && i < n && !got[i] {
                         got[i] = true;
                         missing -= 1;
-                        if let Some(h) = rec.get_mut(i) {
-                            h.saturating_record(
-                                now_ns().saturating_sub(sent[i]).saturating_sub(m.inference_ns).max(1),
-                            );
+                        if let Some(rec) = rec.as_deref_mut() {
+                            rec.add(i, sent[i], &m, now_ns());
                         }
                     }
                 }
@@ -464,7 +508,7 @@ fn weights_publish(agents: usize) -> Result<(usize, BTreeMap<String, Figure>)> {
             })
             .collect();
         std::thread::sleep(Duration::from_millis(100));
-        let mut h = Histogram::<u64>::new_with_bounds(1, 100_000_000, 3).expect("bounds");
+        let mut h = histogram();
         for k in 0..60 {
             let t0 = Instant::now();
             publisher.publish(&w, k)?;
@@ -477,7 +521,7 @@ fn weights_publish(agents: usize) -> Result<(usize, BTreeMap<String, Figure>)> {
         for r in readers {
             r.join().map_err(|_| anyhow::anyhow!("reader thread panicked"))??;
         }
-        out.insert(format!("{subs}_subscribers"), figure(&[h]));
+        out.insert(format!("{subs}_subscribers"), figure(&h));
     }
     Ok((w.flat.len() * 4, out))
 }
