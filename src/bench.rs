@@ -295,6 +295,9 @@ pub struct TrainBench {
     /// The same with `actor_q = snapshot` (the released code's losses from one parameter
     /// snapshot): the critic step and the flow BC + actor steps run concurrently.
     pub ms_per_update_snapshot: f64,
+    /// Both of the released code's choices at once (`actor_q = snapshot`,
+    /// `td_actions = one_step`): its update, as a JAX implementation of it would run.
+    pub ms_per_update_released: f64,
     /// `ms_per_update_one_thread` with burn's own LayerNorm, GELU composition and Adam
     /// instead of this crate's fused ones (`nn::fused`, `nn::train::FusedAdam`), timed in
     /// the same interleaved rounds.
@@ -345,6 +348,12 @@ pub fn bench_train(
     )?;
     let mut snapshot =
         MacFlow::new(&spec, MacFlowConfig { actor_q: ActorQ::Snapshot, ..cfg.clone() }, DeviceKind::Flex, 0)?;
+    let mut released = MacFlow::new(
+        &spec,
+        MacFlowConfig { actor_q: ActorQ::Snapshot, td_actions: TdActions::OneStep, ..cfg.clone() },
+        DeviceKind::Flex,
+        0,
+    )?;
     crate::nn::fused::set_enabled(false);
     let burn_ops = MacFlow::new(&spec, cfg.clone(), DeviceKind::Flex, 0);
     crate::nn::fused::set_enabled(true);
@@ -356,6 +365,7 @@ pub fn bench_train(
         (&mut paper, true),
         (&mut one_step, true),
         (&mut snapshot, true),
+        (&mut released, true),
         (&mut burn_ops, false),
         (&mut single, true),
     ] {
@@ -365,8 +375,8 @@ pub fn bench_train(
         }
     }
     paper.record_phases();
-    let (mut a, mut b, mut c, mut d, mut f, mut g) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut a, mut b, mut c, mut d, mut f, mut g, mut h) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for _ in 0..rounds {
         let batches: Vec<_> = (0..updates).map(|_| sampler.sample(batch_size, &mut rng)).collect();
         let mut rng2 = rng.clone();
@@ -379,6 +389,7 @@ pub fn bench_train(
             (&mut paper, &mut a, true),
             (&mut one_step, &mut b, true),
             (&mut snapshot, &mut g, true),
+            (&mut released, &mut h, true),
             (&mut burn_ops, &mut c, false),
         ] {
             let batches: Vec<_> = (0..updates).map(|_| sampler.sample(batch_size, &mut rng)).collect();
@@ -412,6 +423,7 @@ pub fn bench_train(
         ms_per_update,
         ms_per_update_td_one_step: median(b),
         ms_per_update_snapshot: median(g),
+        ms_per_update_released: median(h),
         ms_per_update_burn_ops,
         fused_speedup: ms_per_update_burn_ops / ms_per_update_one_thread,
         ms_per_update_one_thread,
