@@ -388,6 +388,7 @@ fn lean_deployment_path_matches_act() {
 fn benchmarks_run_at_tiny_size() {
     let b = macflow::bench::bench_train("hopper-3x1", &[16], 8, 2, 1).unwrap();
     assert!(b.ms_per_update > 0.0 && b.ms_per_update_td_one_step > 0.0 && b.ms_per_flow_rollout > 0.0);
+    assert!(b.ms_per_update_snapshot > 0.0 && b.ms_per_update_released > 0.0);
     assert!(b.ms_per_update_burn_ops > 0.0 && b.fused_speedup > 0.0);
     assert!(macflow::nn::fused::enabled(), "the benchmark leaves the fused ops on");
     // Every phase of Algorithm 1's update is accounted for.

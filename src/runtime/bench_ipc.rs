@@ -533,3 +533,33 @@ pub fn burn() -> ! {
         x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_round_trip_splits_into_its_two_hops() {
+        // Observation sent at 1,000 ns, received by the actor at 4,000; the action sent at
+        // 9,000 after 2,000 ns of inference, received by the env at 15,000.
+        let m = ActionMsg {
+            stamp: Stamp { sent_ns: 9_000, ..Stamp::new(1, 0, 0, 0, 0) },
+            obs_received_ns: 4_000,
+            inference_ns: 2_000,
+            weights_version: 0,
+            discrete: -1,
+            len: 1,
+            action: [0.0; MAX_ACTION],
+        };
+        let mut rec = Recorded::new(2);
+        rec.add(1, 1_000, &m, 15_000);
+        let f = rec.figure();
+        // The histograms keep 3 significant digits.
+        let close = |got: f64, want: f64| (got - want).abs() <= 1e-3 * want;
+        assert!(close(f.p50_us, 12.0), "15 - 1 µs less 2 µs of inference: {}", f.p50_us);
+        assert!(close(f.observation_hop_p50_us.unwrap(), 3.0), "{:?}", f.observation_hop_p50_us);
+        assert!(close(f.action_hop_p50_us.unwrap(), 6.0), "{:?}", f.action_hop_p50_us);
+        assert!(close(f.per_agent_p50_us[1], 12.0));
+        assert_eq!(f.per_agent_p50_us[0], 0.0, "agent 0 recorded nothing");
+    }
+}
