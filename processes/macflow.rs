@@ -202,6 +202,9 @@ enum BenchCommand {
         /// Busy processes standing in for the learner.
         #[arg(long, default_value_t = 1)]
         load: usize,
+        /// Nice value of the load processes (0 to 19; the runtime's learner runs at 0).
+        #[arg(long, default_value_t = 0)]
+        load_nice: i32,
         #[arg(long, default_value_t = 50)]
         spin_us: u64,
         /// The strategy whose figures go under the top-level keys.
@@ -215,6 +218,9 @@ enum BenchCommand {
     IpcEcho {
         #[arg(long)]
         burn: bool,
+        /// The load process's nice value.
+        #[arg(long, default_value_t = 0)]
+        nice: i32,
         #[arg(long, default_value = "iceoryx2")]
         transport: String,
         #[arg(long, default_value = "hybrid")]
@@ -436,23 +442,24 @@ fn main() -> Result<()> {
             report(&macflow::bench::bench_env(&env, steps, rounds)?, report_path)
         }
         Some(Command::Bench {
-            command: BenchCommand::Ipc { agents, rounds, load, spin_us, strategy, report: path },
+            command: BenchCommand::Ipc { agents, rounds, load, load_nice, spin_us, strategy, report: path },
         }) => {
             let default_strategy = parse_strategy(&strategy)?;
             let opts = macflow::runtime::bench_ipc::IpcBenchOptions {
                 agents,
                 rounds,
                 load,
+                load_nice,
                 spin_us,
                 default_strategy,
             };
             report(&macflow::runtime::bench_ipc::run(&opts)?, path)
         }
         Some(Command::Bench {
-            command: BenchCommand::IpcEcho { burn, transport, strategy, agent, run_id, spin_us, dir },
+            command: BenchCommand::IpcEcho { burn, nice, transport, strategy, agent, run_id, spin_us, dir },
         }) => {
             if burn {
-                macflow::runtime::bench_ipc::burn();
+                match macflow::runtime::bench_ipc::burn(nice)? {}
             }
             macflow::runtime::bench_ipc::echo(
                 transport.parse()?,

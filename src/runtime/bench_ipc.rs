@@ -24,6 +24,9 @@ pub struct IpcBenchOptions {
     pub rounds: usize,
     /// Busy processes competing for the cores (the learner of a real run).
     pub load: usize,
+    /// Their nice value: whether a learner that yields to the env and the actors would
+    /// shorten the rounds (measured: it does not, README).
+    pub load_nice: i32,
     pub spin_us: u64,
     pub default_strategy: WaitStrategy,
 }
@@ -50,6 +53,7 @@ pub struct IpcReport {
     pub agents: usize,
     pub rounds: usize,
     pub load_processes: usize,
+    pub load_nice: i32,
     pub cores: usize,
     pub default_strategy: &'static str,
     /// The default strategy's figures.
@@ -91,12 +95,17 @@ impl std::str::FromStr for Transport {
 
 pub fn run(opts: &IpcBenchOptions) -> Result<IpcReport> {
     anyhow::ensure!(opts.agents > 0 && opts.rounds > 0, "--agents and --rounds must be positive");
+    anyhow::ensure!(
+        (0..=19).contains(&opts.load_nice),
+        "--load-nice must be in 0..=19, got {}",
+        opts.load_nice
+    );
     let exe = std::env::current_exe()?;
     let dir = tempfile::tempdir()?;
     let burners: Vec<Child> = (0..opts.load)
         .map(|_| {
             Command::new(&exe)
-                .args(["bench", "ipc-echo", "--burn"])
+                .args(["bench", "ipc-echo", "--burn", "--nice", &opts.load_nice.to_string()])
                 .stdout(Stdio::null())
                 .spawn()
                 .context("start a load process")
@@ -119,6 +128,7 @@ pub fn run(opts: &IpcBenchOptions) -> Result<IpcReport> {
         agents: opts.agents,
         rounds: opts.rounds,
         load_processes: opts.load,
+        load_nice: opts.load_nice,
         cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
         default_strategy: opts.default_strategy.name(),
         iceoryx2: pick("iceoryx2"),
@@ -526,8 +536,13 @@ fn weights_publish(agents: usize) -> Result<(usize, BTreeMap<String, Figure>)> {
     Ok((w.flat.len() * 4, out))
 }
 
-/// A busy loop standing in for the learner's training (`--burn`).
-pub fn burn() -> ! {
+/// A busy loop standing in for the learner's training (`--burn`), at nice value `nice`.
+pub fn burn(nice: i32) -> Result<std::convert::Infallible> {
+    anyhow::ensure!((0..=19).contains(&nice), "--load-nice {nice} is outside 0..=19");
+    // SAFETY: a plain system call on the calling (and only) thread.
+    if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) } != 0 {
+        bail!("setpriority({nice}): {}", std::io::Error::last_os_error());
+    }
     let mut x = 0u64;
     loop {
         x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
