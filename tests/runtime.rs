@@ -178,17 +178,28 @@ fn offline_then_online_through_real_processes() {
     assert!(pids(&[&run.display().to_string()]).is_empty(), "no process outlives the run");
 }
 
+/// An `online_steps = 600` graph named `name`, launched and in its online phase: the
+/// supervisor and the run directory.
+fn launch_online(dir: &Path, name: &str) -> (Child, PathBuf) {
+    let child = launch(&graph(dir, name, 600, ""));
+    let run = run_dir(dir);
+    wait_online(&run);
+    (child, run)
+}
+
+/// kill -9 of the one process whose command line holds every piece of `pattern`.
+fn kill_the_one(pattern: &[&str]) {
+    let victims = pids(pattern);
+    assert_eq!(victims.len(), 1, "{pattern:?}: {victims:?}");
+    kill9(victims[0]);
+}
+
 #[test]
 fn a_killed_actor_is_restarted_and_no_transition_is_lost_or_duplicated() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
-    let g = graph(dir.path(), "kill-actor", 600, "");
-    let child = launch(&g);
-    let run = run_dir(dir.path());
-    wait_online(&run);
-    let victims = pids(&["macflow-actor", &run.display().to_string(), "--agent 2"]);
-    assert_eq!(victims.len(), 1);
-    kill9(victims[0]);
+    let (child, run) = launch_online(dir.path(), "kill-actor");
+    kill_the_one(&["macflow-actor", &run.display().to_string(), "--agent 2"]);
     finish(child);
     let report = json(&run.join("report.json"));
     let restarts = report["restarts"].as_array().unwrap();
@@ -207,13 +218,8 @@ fn a_killed_actor_is_restarted_and_no_transition_is_lost_or_duplicated() {
 fn a_killed_learner_resumes_from_its_checkpoint() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
-    let g = graph(dir.path(), "kill-learner", 600, "");
-    let child = launch(&g);
-    let run = run_dir(dir.path());
-    wait_online(&run);
-    let victims = pids(&["macflow-learner", &run.display().to_string()]);
-    assert_eq!(victims.len(), 1);
-    kill9(victims[0]);
+    let (child, run) = launch_online(dir.path(), "kill-learner");
+    kill_the_one(&["macflow-learner", &run.display().to_string()]);
     finish(child);
     let report = json(&run.join("report.json"));
     assert_eq!(report["restarts"][0]["process"], "learner", "{report}");
@@ -228,10 +234,7 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
 fn a_killed_env_resumes_from_its_journal_and_loses_no_rollout() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
-    let g = graph(dir.path(), "kill-env", 600, "");
-    let child = launch(&g);
-    let run = run_dir(dir.path());
-    wait_online(&run);
+    let (child, run) = launch_online(dir.path(), "kill-env");
     // Kill it once it has journaled some steps (not a timing assertion: it just waits).
     let journal = run.join(macflow::runtime::env_node::JOURNAL);
     let deadline = Instant::now() + Duration::from_secs(300);
@@ -239,9 +242,7 @@ fn a_killed_env_resumes_from_its_journal_and_loses_no_rollout() {
         assert!(Instant::now() < deadline, "the env never journaled a step");
         std::thread::sleep(Duration::from_millis(5));
     }
-    let victims = pids(&["macflow-env", &run.display().to_string()]);
-    assert_eq!(victims.len(), 1);
-    kill9(victims[0]);
+    kill_the_one(&["macflow-env", &run.display().to_string()]);
     finish(child);
     let report = json(&run.join("report.json"));
     assert_eq!(report["restarts"][0]["process"], "env", "{report}");

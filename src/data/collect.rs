@@ -148,6 +148,7 @@ impl Recorder {
     }
 
     fn journal_last_row(&mut self) -> Result<()> {
+        let capacity = self.row_bytes();
         let Some(file) = &mut self.journal else { return Ok(()) };
         let (n, o, a, k, s) = (
             self.spec.n_agents(),
@@ -157,7 +158,7 @@ impl Recorder {
             self.spec.state_dim,
         );
         let t = self.terminals.len() - 1;
-        let mut row = Vec::with_capacity(4 * (n * o + n * a + n + s) + 2 + n * k);
+        let mut row = Vec::with_capacity(capacity);
         for v in [
             &self.observations[t * n * o..],
             &self.actions[t * n * a..],
