@@ -178,6 +178,42 @@ fn offline_then_online_through_real_processes() {
     assert!(pids(&[&run.display().to_string()]).is_empty(), "no process outlives the run");
 }
 
+/// What a lockstep run computed: its online rollouts, the learner's final parameters and
+/// report, and the weights version each actor ended with.
+fn lockstep_run() -> (Dataset, Vec<u8>, Value, Vec<Value>) {
+    let dir = tempfile::tempdir().unwrap();
+    let g = graph(dir.path(), "lockstep", 150, "lockstep = true");
+    finish(launch(&g));
+    let run = run_dir(dir.path());
+    let (env, learner) = assert_transitions(&run, 150);
+    assert_eq!(env["fallback_actions"], serde_json::json!([0, 0, 0, 0, 0, 0]), "{env}");
+    let rollouts = Dataset::load(&run.join("rollouts.safetensors")).unwrap();
+    // The tensors' bytes, after the safetensors header (whose metadata holds burn's
+    // parameter ids, new in every process).
+    let file = std::fs::read(run.join("checkpoint.safetensors")).unwrap();
+    let header = u64::from_le_bytes(file[..8].try_into().unwrap()) as usize;
+    let weights = file[8 + header..].to_vec();
+    let actors =
+        (0..6).map(|i| json(&run.join(format!("actor_{i}_report.json")))["last_weights_version"].clone());
+    (rollouts, weights, learner, actors.collect())
+}
+
+#[test]
+fn lockstep_runs_of_one_seed_repeat_exactly() {
+    let _g = serial();
+    let (a, b) = (lockstep_run(), lockstep_run());
+    // Six weights versions act during the 150 steps (those of updates 0, 25, ..., 125;
+    // step 149 acts with version 6), so the actions depend on the updates.
+    assert_eq!(a.3, vec![serde_json::json!(6); 6]);
+    assert!(a.0.actions == b.0.actions, "the actors took the same actions");
+    assert!(a.0.observations == b.0.observations && a.0.rewards == b.0.rewards);
+    assert!(a.1 == b.1, "the learner ended with the same weights");
+    for key in ["online_updates", "weights_version", "eval_before", "eval_after"] {
+        assert_eq!(a.2[key], b.2[key], "{key}");
+    }
+    assert_eq!(a.3, b.3);
+}
+
 /// An `online_steps = 600` graph named `name`, launched and in its online phase: the
 /// supervisor and the run directory.
 fn launch_online(dir: &Path, name: &str) -> (Child, PathBuf) {
@@ -349,6 +385,21 @@ fn resources_of_a_crashed_run_are_cleaned_at_the_next_launch() {
     let report = json(&run_dir(dir.path()).join("report.json"));
     assert!(report["dead_nodes_cleaned"].as_u64().unwrap() >= 1, "{report}");
     assert_eq!(words(), 0, "the crashed run's wake-up words survived the next launch");
+}
+
+#[test]
+fn every_shipped_graph_is_valid() {
+    let configs = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let mut checked = 0;
+    for e in std::fs::read_dir(&configs).unwrap().flatten() {
+        let path = e.path();
+        if path.extension().is_some_and(|x| x == "toml") {
+            let g = macflow::runtime::graph::Graph::load(&path).unwrap();
+            g.validate(&path).unwrap_or_else(|err| panic!("{}: {err:#}", path.display()));
+            checked += 1;
+        }
+    }
+    assert!(checked >= 7, "{checked} graphs in {}", configs.display());
 }
 
 #[test]

@@ -62,7 +62,7 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
         precision: g.runtime.actor_precision,
     };
     let mut last_seq = None;
-    loop {
+    'rounds: loop {
         if ports::stop_requested(&node, Duration::ZERO) {
             break;
         }
@@ -79,15 +79,32 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
         if last_seq == Some(obs.stamp.seq) {
             continue; // the history sample of a round this process already answered
         }
-        // Between decisions: switch to the newest weights, if any.
-        if weights.refresh()? {
-            report.weights_versions_used += 1;
-            let (h, flat) = weights.current().expect("just switched");
-            let s = spec_of(h);
-            if policy.as_ref().is_none_or(|p| p.spec() != &s) {
-                policy = Some(AgentPolicy::new(&s, &spec, agent)?.with_precision(g.runtime.actor_precision));
+        // Between decisions: switch to the newest weights, if any. In lockstep, wait for
+        // the weights this step acts with (the env sent it once they were published, so
+        // this wait ends at once unless the learner restarted).
+        let needed = g.phases.lockstep.then(|| g.phases.lockstep_weights(obs.stamp.seq));
+        let mut started = taken;
+        loop {
+            if weights.refresh()? {
+                report.weights_versions_used += 1;
+                let (h, flat) = weights.current().expect("just switched");
+                let s = spec_of(h);
+                if policy.as_ref().is_none_or(|p| p.spec() != &s) {
+                    policy =
+                        Some(AgentPolicy::new(&s, &spec, agent)?.with_precision(g.runtime.actor_precision));
+                }
+                policy.as_mut().expect("just made").load_weights(flat)?;
             }
-            policy.as_mut().expect("just made").load_weights(flat)?;
+            let have = weights.current().map(|(h, _)| h.updates);
+            match needed {
+                Some(u) if have.is_none_or(|have| have < u) => {
+                    if ports::stop_requested(&node, Duration::from_micros(100)) {
+                        break 'rounds;
+                    }
+                    started = now_ns();
+                }
+                _ => break,
+            }
         }
         let (Some(p), Some((_, flat))) = (policy.as_mut(), weights.current()) else {
             // No weights yet: leave the round to the env's deadline policy.
@@ -95,7 +112,7 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
         };
         let legal = obs.legal();
         let action = p.act(flat, obs.obs(), legal.as_deref(), &mut rng)?;
-        let inference_ns = now_ns() - taken;
+        let inference_ns = now_ns() - started;
         let mut m = ActionMsg {
             stamp: Stamp::new(info.run_id, agent, obs.stamp.episode, obs.stamp.step, obs.stamp.seq),
             obs_received_ns: taken,

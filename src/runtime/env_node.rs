@@ -5,7 +5,9 @@
 //!
 //! Online, the env is paced by the learner: it runs at most `max_lead` env steps ahead of
 //! the updates it is owed (`updates_per_step` per step after `learning_starts`), so the
-//! update-to-data ratio is the configured one whatever the machine's speed.
+//! update-to-data ratio is the configured one whatever the machine's speed. In lockstep
+//! (`phases.lockstep`) it also waits, at a step whose weights are due, until the learner
+//! has published them.
 use super::graph::{Fallback, RunInfo};
 use super::latency::Recorder as Latency;
 use super::learner_node::CONNECT_EVERY;
@@ -121,15 +123,19 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
     let p = &g.phases;
     let mut interrupted = false;
     while (seq as usize) < p.online_steps {
-        // Pacing: wait for the learner to catch up with the updates this step is owed.
-        let owed = (seq as f64 - p.learning_starts as f64 - p.max_lead as f64).max(0.0) * p.updates_per_step;
+        // Pacing: wait for the learner to catch up with the updates this step is owed
+        // (`max_lead` steps ago); in lockstep, also for the weights this step acts with.
+        let mut owed = p.updates_owed(seq.saturating_sub(p.max_lead as u64));
+        if p.lockstep {
+            owed = owed.max(p.lockstep_weights(seq));
+        }
         let mut last_connect = Instant::now();
         loop {
             while let Some(s) = ix(learner_sub.receive(), "learner status")? {
                 learner = *s;
             }
             let l: &super::messages::LearnerStatus = &learner;
-            if l.updates as f64 >= owed || l.phase == phase::DONE {
+            if l.updates >= owed || l.phase == phase::DONE {
                 break;
             }
             // A restarted learner's subscriber is connected (and handed the history of

@@ -86,6 +86,34 @@ pub struct Phases {
     /// Share of each online batch drawn from the offline dataset.
     #[serde(default)]
     pub offline_fraction: f64,
+    /// Makes the online phase repeatable for a seed: the learner takes the env's
+    /// transitions one at a time, each followed by the updates it is owed, and the actors
+    /// act at env step `s` with the weights of update [`Phases::lockstep_weights`]`(s)`
+    /// (the env waits for the learner to publish them). Otherwise the learner takes
+    /// whatever has arrived and the actors the newest weights, so the data each update
+    /// sees depends on the processes' timing. Slower (the env and the learner overlap only
+    /// between publishes), and repeatable only in a run without restarts.
+    #[serde(default)]
+    pub lockstep: bool,
+}
+
+impl Phases {
+    /// Online updates owed once `transitions` env steps have arrived: `updates_per_step`
+    /// per step after `learning_starts`, rounded up (so 0.5 gives the first update at the
+    /// first step, the second at the third).
+    pub fn updates_owed(&self, transitions: u64) -> u64 {
+        let steps = (transitions as f64 - self.learning_starts as f64).max(0.0);
+        (steps * self.updates_per_step).ceil() as u64
+    }
+
+    /// Lockstep: the update count of the weights that act at env step `seq` (0-based),
+    /// the last publish at or before the updates owed to the `seq` steps before it. The
+    /// learner cannot be further along when step `seq` is decided (it has at most those
+    /// steps' transitions), so the newest sample is never newer than this one.
+    pub fn lockstep_weights(&self, seq: u64) -> u64 {
+        let owed = self.updates_owed(seq);
+        owed - owed % self.publish_every as u64
+    }
 }
 
 /// How the env and actors wait for each other, and what happens when an action is late.
@@ -271,5 +299,42 @@ impl RunInfo {
         let p = Self::path(run_dir);
         let text = std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
         serde_json::from_str(&text).with_context(|| format!("{}", p.display()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn phases(learning_starts: usize, updates_per_step: f64, publish_every: usize) -> Phases {
+        let text = format!(
+            "offline_steps = 0\nonline_steps = 100\nlearning_starts = {learning_starts}\n\
+             updates_per_step = {updates_per_step:?}\npublish_every = {publish_every}\n"
+        );
+        toml::from_str(&text).unwrap()
+    }
+
+    #[test]
+    fn updates_owed_follow_the_update_to_data_ratio_after_learning_starts() {
+        let p = phases(10, 0.5, 4);
+        let owed: Vec<u64> = [0, 10, 11, 12, 13, 20].iter().map(|&t| p.updates_owed(t)).collect();
+        // 1 step past the start owes ⌈0.5⌉ = 1, 2 steps 1, 3 steps ⌈1.5⌉ = 2, 10 steps 5.
+        assert_eq!(owed, [0, 0, 1, 1, 2, 5]);
+        assert_eq!(phases(0, 2.0, 4).updates_owed(3), 6);
+        assert_eq!(phases(0, 0.0, 4).updates_owed(50), 0);
+    }
+
+    #[test]
+    fn lockstep_weights_are_the_last_publish_before_a_step() {
+        // One update per step, a publish every 4 updates: steps 0..3 act with the weights
+        // of update 0 (the online phase's first publish), steps 4..7 with those of 4.
+        let p = phases(0, 1.0, 4);
+        let w: Vec<u64> = (0..10).map(|s| p.lockstep_weights(s)).collect();
+        assert_eq!(w, [0, 0, 0, 0, 4, 4, 4, 4, 8, 8]);
+        // Two updates per step after 2 steps: step 4 is owed 4 updates, step 5 is owed 6.
+        let p = phases(2, 2.0, 4);
+        let w: Vec<u64> = (0..7).map(|s| p.lockstep_weights(s)).collect();
+        assert_eq!(w, [0, 0, 0, 0, 4, 4, 8]);
+        assert!(!p.lockstep, "lockstep is off unless asked for");
     }
 }

@@ -182,9 +182,14 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
                 interrupted = true;
                 break;
             }
-            // Take every transition that has arrived.
+            let min_len = p.batch_size.min(p.learning_starts.max(1));
+            let update_due = |replay: &ReplayBuffer, received: u64, updates: usize| {
+                replay.len() >= min_len && (updates as u64) < p.updates_owed(received)
+            };
+            // Take every transition that has arrived; in lockstep, one, and only once the
+            // updates owed to those before it are done.
             let mut wait = Duration::from_millis(if env_finished { 0 } else { 1 });
-            loop {
+            while !(p.lockstep && update_due(&replay, received, state.online_updates)) {
                 match rx.recv_timeout(wait) {
                     Ok((h, data)) => {
                         let seq = h.stamp.seq as usize;
@@ -204,10 +209,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
             while let Some(s) = ix(env_status.receive(), "env status")? {
                 env_finished |= s.finished != 0;
             }
-            let owed = (received as f64 - p.learning_starts as f64).max(0.0) * p.updates_per_step;
-            let can_update = replay.len() >= p.batch_size.min(p.learning_starts.max(1))
-                && (state.online_updates as f64) < owed;
-            if can_update {
+            if update_due(&replay, received, state.online_updates) {
                 let batch =
                     replay.sample(p.batch_size, sampler.as_ref().map(|s| (s, p.offline_fraction)), &mut rng);
                 let t0 = Instant::now();
