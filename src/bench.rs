@@ -316,6 +316,8 @@ pub struct TrainBench {
     /// the TD target's next actions and target critics, the critic step, the distillation
     /// target's flow rollout, the actor step, Polyak), over all measured updates.
     pub phases_ms: BTreeMap<String, f64>,
+    /// Per phase: CPU time of the process over wall time (2.0: both cores busy here).
+    pub phases_cores_busy: BTreeMap<String, f64>,
     pub updates_per_round: usize,
     pub rounds: usize,
     pub machine: String,
@@ -429,6 +431,7 @@ pub fn bench_train(
         ms_per_update_one_thread,
         ms_per_flow_rollout: median(f),
         phases_ms: paper.phase_times().map(|p| p.mean_ms()).unwrap_or_default(),
+        phases_cores_busy: paper.phase_times().map(|p| p.cores_busy()).unwrap_or_default(),
         updates_per_round: updates,
         rounds,
         machine: machine(),

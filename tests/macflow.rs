@@ -140,6 +140,30 @@ fn the_snapshot_order_scores_the_actor_with_the_critic_before_its_step() {
 }
 
 #[test]
+fn the_concurrent_schedule_is_the_update_of_the_steps_one_after_the_other() {
+    // On a pool of one thread every `join_on_own_cores` runs its two pieces in turn, so
+    // Algorithm 1's steps (flow BC included, which on two threads runs beside the
+    // critic's Adam step) run one after the other; on two threads they run at once.
+    let ds = hopper_data(2);
+    let sampler = DatasetSampler::new(&ds).unwrap();
+    let env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
+    let run = |threads: usize, actor_q| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let mut algo =
+            MacFlow::new(env.spec(), MacFlowConfig { actor_q, ..small() }, DeviceKind::Flex, 3).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..2 {
+            let batch = sampler.sample(16, &mut rng);
+            pool.install(|| algo.update(&batch, &mut rng)).unwrap();
+        }
+        ["joint_flow", "igm_critic", "target_igm_critic", "one_step_policy"].map(|net| weights(&algo, net))
+    };
+    for actor_q in [ActorQ::Updated, ActorQ::Snapshot] {
+        assert!(run(1, actor_q) == run(2, actor_q), "{actor_q:?}");
+    }
+}
+
+#[test]
 fn distillation_shrinks_the_w2_bound() {
     // q_max off: Stage II is pure distillation of the (training) flow; the W2 upper bound
     // sqrt(E ||mu_w - mu_phi||^2) must come down as the one-step policies catch up.
@@ -397,7 +421,8 @@ fn benchmarks_run_at_tiny_size() {
         phases,
         [
             "actor_step",
-            "critic_step",
+            "critic_adam",
+            "critic_heads",
             "distill_flow_rollout",
             "flow_bc",
             "polyak",
@@ -405,6 +430,9 @@ fn benchmarks_run_at_tiny_size() {
             "td_target_critics"
         ]
     );
+    // Cores busy per phase: the process's CPU time over the phase's wall time.
+    assert_eq!(b.phases_cores_busy.keys().collect::<Vec<_>>(), b.phases_ms.keys().collect::<Vec<_>>());
+    assert!(b.phases_cores_busy.values().all(|&c| c.is_finite() && c >= 0.0), "{:?}", b.phases_cores_busy);
     let i = macflow::bench::bench_inference("hopper-3x1", &[16], 5).unwrap();
     assert!(i.one_step_us_p50 > 0.0 && i.flow10_us_p50 > 0.0 && i.ddpm200_us_p50 > 0.0);
     // No speed comparison here: tests do not depend on timing (the figures are the

@@ -21,7 +21,10 @@
 //! (`actor_q = updated`, Algorithm 1 read in order) or before it (`actor_q = snapshot`, as
 //! the authors' released code does); with the snapshot the critic step and the flow BC +
 //! actor steps share no parameters and run at once on the compute pool's cores
-//! ([`crate::nn::join_on_own_cores`]). In both orders the critic step runs one backward
+//! ([`crate::nn::join_on_own_cores`]). In Algorithm 1's order flow BC, which changes only
+//! the flow (read by nothing later in the update, since both targets use the flow as it
+//! was), runs beside the critic's Adam step and the Polyak averaging: the same update as
+//! steps 1-2-3 one after the other, bit for bit. In both orders the critic step runs one backward
 //! per twin head on a core each (one Adam step on both gradient sets), and the actor step
 //! one half of the batch per core (each half's Q term as a surrogate with the gradient of
 //! Q_tot, so backward runs through the policy alone; one Adam step on the summed
@@ -56,7 +59,7 @@ use crate::nn::{Adam, AdamSettings, DeviceKind, Mlp, MlpConfig, fresh_leaves, po
 use anyhow::{Context, Result, bail, ensure};
 use burn::module::Module;
 use burn::tensor::activation::{log_softmax, softmax};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Gradients, Tensor};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -466,19 +469,18 @@ impl Ctx<'_> {
         next_actions
     }
 
-    /// Algorithm 1's critic step: TD on Q_tot with `next_actions`
-    /// ([`Self::td_next_actions`]) and the target critics of `before`.
-    #[allow(clippy::too_many_arguments)]
-    fn critic_step(
+    /// Algorithm 1's critic step, up to its Adam step ([`Self::critic_apply`]): TD on Q_tot
+    /// with `next_actions` ([`Self::td_next_actions`]) and the target critics of `before`;
+    /// one gradient set per twin head.
+    fn critic_gradients(
         &self,
         batch: &Batch,
         before: &MacFlowNets,
         next_actions: Vec<f32>,
-        igm_critic: &mut Option<TwinCritic>,
-        central_critic: &mut Option<TwinJoint>,
-        critic_opt: &mut Adam,
+        igm_critic: &Option<TwinCritic>,
+        central_critic: &Option<TwinJoint>,
         laps: &mut Laps,
-    ) -> Metrics {
+    ) -> (Metrics, Vec<Gradients>) {
         let Shape { n, o, a, discrete } = self.shape;
         let (b, dev, cfg) = (batch.size, self.train, self.cfg);
         let obs_agent = || tensor2(batch.obs.clone(), b * n, o, dev);
@@ -498,7 +500,7 @@ impl Ctx<'_> {
             let loss = (q.clone() - tensor2(targets.clone(), b, 1, dev)).square().mean();
             (loss.clone().into_scalar::<f32>() as f64, to_vec(q.detach()), loss.backward())
         };
-        let passes = match (&*igm_critic, &*central_critic) {
+        let passes = match (igm_critic, central_critic) {
             (Some(critic), _) => twin(&critic.heads, |head| {
                 let q = if discrete {
                     (head.forward(obs_agent()) * act_agent()).sum_dim(1)
@@ -524,14 +526,25 @@ impl Ctx<'_> {
         m.insert("q_mean".into(), q_data.iter().map(|&q| q as f64).sum::<f64>() / b as f64);
         m.insert("q_max".into(), q_data.iter().fold(f32::NEG_INFINITY, |x, &q| x.max(q)) as f64);
         m.insert("q_min".into(), q_data.iter().fold(f32::INFINITY, |x, &q| x.min(q)) as f64);
-        let grads: Vec<_> = passes.into_iter().map(|p| p.2).collect();
+        laps.lap("critic_heads");
+        (m, passes.into_iter().map(|p| p.2).collect())
+    }
+
+    /// The critic step's one Adam step on both heads' gradients (the same step as one
+    /// backward of the summed losses).
+    fn critic_apply(
+        grads: Vec<Gradients>,
+        igm_critic: &mut Option<TwinCritic>,
+        central_critic: &mut Option<TwinJoint>,
+        critic_opt: &mut Adam,
+        laps: &mut Laps,
+    ) {
         if let Some(critic) = igm_critic.take() {
             *igm_critic = Some(critic_opt.step_with_parts(critic, grads));
         } else if let Some(critic) = central_critic.take() {
             *central_critic = Some(critic_opt.step_with_parts(critic, grads));
         }
-        laps.lap("critic_step");
-        m
+        laps.lap("critic_adam");
     }
 
     /// The distillation target of eq. (9): μ_φ(o, z) of the flow of `before` (its argmax
@@ -929,33 +942,66 @@ impl Algorithm for MacFlow {
         let ctx =
             Ctx { shape: self.shape, cfg: &self.cfg, train: &self.train_device, infer: &self.infer_device };
         let mut laps = Laps::new(self.phases.is_some());
-        let MacFlowNets { joint_flow, individual_flow, one_step_policy, igm_critic, central_critic, .. } =
-            &mut nets;
+        let MacFlowNets {
+            joint_flow,
+            individual_flow,
+            one_step_policy,
+            igm_critic,
+            target_igm_critic,
+            central_critic,
+            target_central_critic,
+        } = &mut nets;
         let (flow_opt, critic_opt, actor_opt) =
             (&mut self.flow_opt, &mut self.critic_opt, &mut self.actor_opt);
         let snapshot =
             (self.cfg.actor_q == ActorQ::Snapshot).then(|| FrozenCritic::of(igm_critic, central_critic));
-        let mut critic = |next_actions, laps: &mut Laps| {
-            ctx.critic_step(batch, &before, next_actions, igm_critic, central_critic, critic_opt, laps)
+        let tau = self.cfg.tau;
+        // The critic step's Adam step, then the Polyak-averaged target critics.
+        let mut critic_apply_and_polyak = |grads,
+                                           igm_critic: &mut Option<TwinCritic>,
+                                           central_critic: &mut Option<TwinJoint>,
+                                           laps: &mut Laps|
+         -> Result<()> {
+            Ctx::critic_apply(grads, igm_critic, central_critic, critic_opt, laps);
+            if let Some(online) = &*igm_critic {
+                *target_igm_critic =
+                    Some(polyak_update(target_igm_critic.take().expect("target"), online, tau)?);
+            }
+            if let Some(online) = &*central_critic {
+                *target_central_critic =
+                    Some(polyak_update(target_central_critic.take().expect("target"), online, tau)?);
+            }
+            laps.lap("polyak");
+            Ok(())
         };
         let mut actor = |target, frozen: &FrozenCritic, laps: &mut Laps| {
             ctx.actor_step(batch, target, one_step_policy, frozen, actor_opt, &noise, laps)
         };
         let m = match snapshot {
             None => {
-                // Algorithm 1 in order. Of its steps only the two Euler rollouts (the TD
-                // target's and the distillation target's, both of the flow as it was) are
-                // independent of each other; they run at once, each on half of the cores
-                // (within the critic and actor steps, so do the twin heads and the halves
-                // of the batch).
-                let mut m = ctx.flow_bc_step(batch, joint_flow, individual_flow, flow_opt, &noise, &mut laps);
+                // Algorithm 1 in order. The two Euler rollouts (the TD target's and the
+                // distillation target's, both of the flow as it was) run at once, each on
+                // half of the cores; so do, within the critic and actor steps, the twin
+                // heads and the halves of the batch. Flow BC changes only the flow, which
+                // nothing later in this update reads, so it runs beside the critic's Adam
+                // step and the Polyak averaging (one core's memory-bound work): the same
+                // update as in the order of the steps, bit for bit.
                 let mut target_laps = Laps::new(self.phases.is_some());
                 let (next_actions, target) = crate::nn::join_on_own_cores(
                     || ctx.td_next_actions(batch, &before, &noise, &mut laps),
                     || ctx.distill_target(batch, &before, &noise, &mut target_laps),
                 );
                 laps.append(target_laps);
-                m.append(&mut critic(next_actions, &mut laps));
+                let (mut m, grads) =
+                    ctx.critic_gradients(batch, &before, next_actions, igm_critic, central_critic, &mut laps);
+                let mut flow_laps = Laps::new(self.phases.is_some());
+                let (applied, mut flow_m) = crate::nn::join_on_own_cores(
+                    || critic_apply_and_polyak(grads, igm_critic, central_critic, &mut laps),
+                    || ctx.flow_bc_step(batch, joint_flow, individual_flow, flow_opt, &noise, &mut flow_laps),
+                );
+                applied?;
+                laps.append(flow_laps);
+                m.append(&mut flow_m);
                 let frozen = FrozenCritic::of(igm_critic, central_critic);
                 m.append(&mut actor(target, &frozen, &mut laps));
                 m
@@ -965,10 +1011,19 @@ impl Algorithm for MacFlow {
                 // now: the two branches run at once, each on half of the cores (on one
                 // core, one after the other). Each branch records its own laps.
                 let mut critic_laps = Laps::new(self.phases.is_some());
-                let (mut m, mut actor_m) = crate::nn::join_on_own_cores(
+                let (critic_m, mut actor_m) = crate::nn::join_on_own_cores(
                     || {
                         let next_actions = ctx.td_next_actions(batch, &before, &noise, &mut critic_laps);
-                        critic(next_actions, &mut critic_laps)
+                        let (m, grads) = ctx.critic_gradients(
+                            batch,
+                            &before,
+                            next_actions,
+                            igm_critic,
+                            central_critic,
+                            &mut critic_laps,
+                        );
+                        critic_apply_and_polyak(grads, igm_critic, central_critic, &mut critic_laps)
+                            .map(|()| m)
                     },
                     || {
                         let mut m =
@@ -979,22 +1034,11 @@ impl Algorithm for MacFlow {
                     },
                 );
                 laps.append(critic_laps);
+                let mut m = critic_m?;
                 m.append(&mut actor_m);
                 m
             }
         };
-
-        // Polyak-averaged target critics.
-        let tau = self.cfg.tau;
-        if let Some(online) = &nets.igm_critic {
-            nets.target_igm_critic =
-                Some(polyak_update(nets.target_igm_critic.take().expect("target"), online, tau)?);
-        }
-        if let Some(online) = &nets.central_critic {
-            nets.target_central_critic =
-                Some(polyak_update(nets.target_central_critic.take().expect("target"), online, tau)?);
-        }
-        laps.lap("polyak");
         if let Some(p) = &mut self.phases {
             p.add(laps);
         }
