@@ -994,6 +994,9 @@ impl Algorithm for MacFlow {
                 laps.append(target_laps);
                 let (mut m, grads) =
                     ctx.critic_gradients(batch, &before, next_actions, igm_critic, central_critic, &mut laps);
+                // Nothing reads the networks as they were from here on; dropped, they
+                // leave the Adam steps sole owners of the parameters' buffers (no copy).
+                drop(before);
                 let mut flow_laps = Laps::new(self.phases.is_some());
                 let (applied, mut flow_m) = crate::nn::join_on_own_cores(
                     || critic_apply_and_polyak(grads, igm_critic, central_critic, &mut laps),
