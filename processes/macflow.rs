@@ -126,7 +126,12 @@ enum Command {
     /// supervise it: offline training, then online fine-tuning.
     Run {
         /// The graph, e.g. configs/quickstart.toml.
-        graph: PathBuf,
+        #[arg(required_unless_present = "resume")]
+        graph: Option<PathBuf>,
+        /// Continue the run in this directory, whose processes all died (a killed
+        /// supervisor, a restarted machine), from its last checkpoint and its journal.
+        #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["graph", "prepare"])]
+        resume: Option<PathBuf>,
         /// No status line.
         #[arg(long)]
         quiet: bool,
@@ -141,8 +146,31 @@ enum Command {
 
 #[derive(Subcommand)]
 enum DatasetCommand {
-    /// Print a dataset's metadata and statistics.
+    /// Print a dataset's metadata (with its provenance) and statistics.
     Info { file: PathBuf },
+    /// Make a scenario's benchmark datasets by its recipe (configs/datasets/): trains the
+    /// behaviour policies through the runtime, picks Expert and Medium, collects, cuts and
+    /// concatenates. Resumes where a killed call stopped; skips what is made.
+    Make {
+        /// The recipe, e.g. configs/datasets/hopper-3x1.toml.
+        recipe: PathBuf,
+        /// Make only these kinds (and what they need), e.g. medium,expert.
+        #[arg(long, value_delimiter = ',')]
+        kinds: Option<Vec<String>>,
+        /// The whole pipeline at toy size, into <scenario>-tiny folders.
+        #[arg(long)]
+        tiny: bool,
+    },
+    /// Write A's rows followed by B's (datasets of one env) as one dataset.
+    Concat {
+        a: PathBuf,
+        b: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Replace an existing file at --out.
+        #[arg(long)]
+        force: bool,
+    },
 }
 
 #[derive(Subcommand)]
@@ -175,7 +203,8 @@ enum BenchCommand {
         #[arg(long)]
         report: Option<PathBuf>,
     },
-    /// Milliseconds per full MAC-Flow update (paper configuration by default).
+    /// Milliseconds per update: MAC-Flow's (paper configuration by default, with its
+    /// variants and phases), or any other algorithm's (`--algo`, e.g. matd3).
     Train {
         #[arg(long, default_value = "macflow")]
         algo: String,
@@ -325,6 +354,33 @@ fn main() -> Result<()> {
             println!("{}\n{}", file.display(), ds.summary());
             Ok(())
         }
+        Some(Command::Dataset { command: DatasetCommand::Make { recipe: path, kinds, tiny } }) => {
+            let mut recipe = macflow::datasets::Recipe::load(&path)?;
+            if tiny {
+                recipe = recipe.tiny();
+            }
+            let r = macflow::datasets::make(&path, &recipe, kinds.as_deref(), true)?;
+            println!(
+                "{}: made {:?}, already present {:?}; index {}",
+                recipe.scenario,
+                r.made,
+                r.already_present,
+                macflow::datasets::Index::path(&r.out_dir).display()
+            );
+            Ok(())
+        }
+        Some(Command::Dataset { command: DatasetCommand::Concat { a, b, out, force } }) => {
+            if out.exists() && !force {
+                bail!("{} already exists; pass --force to replace it", out.display());
+            }
+            let (da, db) = (Dataset::load(&a)?, Dataset::load(&b)?);
+            let ds = da
+                .concat(&db)
+                .with_context(|| format!("cannot concatenate {} and {}", a.display(), b.display()))?;
+            ds.save(&out)?;
+            println!("wrote {}\n{}", out.display(), ds.summary());
+            Ok(())
+        }
         Some(Command::Env { command: EnvCommand::List }) => {
             print!("{}", registry::describe_all());
             Ok(())
@@ -433,10 +489,13 @@ fn main() -> Result<()> {
             command:
                 BenchCommand::Train { algo, env, hidden, batch_size, updates, rounds, report: report_path },
         }) => {
-            if algo != "macflow" {
-                bail!("bench train measures the MAC-Flow update; --algo must be macflow (got '{algo}')");
+            if algo == "macflow" {
+                report(&macflow::bench::bench_train(&env, &hidden, batch_size, updates, rounds)?, report_path)
+            } else {
+                let r = macflow::bench::bench_train_algo(&algo, &env, &hidden, batch_size, updates, rounds)
+                    .with_context(|| format!("--algo {algo}"))?;
+                report(&r, report_path)
             }
-            report(&macflow::bench::bench_train(&env, &hidden, batch_size, updates, rounds)?, report_path)
         }
         Some(Command::Bench { command: BenchCommand::Env { env, steps, rounds, report: report_path } }) => {
             report(&macflow::bench::bench_env(&env, steps, rounds)?, report_path)
@@ -470,15 +529,19 @@ fn main() -> Result<()> {
                 spin_us,
             )
         }
-        Some(Command::Run { graph, prepare: true, .. }) => {
+        Some(Command::Run { graph: Some(graph), prepare: true, .. }) => {
             let p = macflow::runtime::supervisor::prepare(&graph, true)?;
             for c in p.commands() {
                 println!("{c}");
             }
             Ok(())
         }
-        Some(Command::Run { graph, quiet, .. }) => {
-            let r = macflow::runtime::supervisor::run(&graph, !quiet)?;
+        Some(Command::Run { graph, resume, quiet, .. }) => {
+            let r = match (graph, resume) {
+                (_, Some(run_dir)) => macflow::runtime::supervisor::resume(&run_dir, !quiet)?,
+                (Some(graph), None) => macflow::runtime::supervisor::run(&graph, !quiet)?,
+                (None, None) => bail!("macflow run needs a graph file or --resume <run dir>"),
+            };
             let prof = macflow::runtime::latency::Profile {
                 latency: r.latency.clone(),
                 learner: r.learner_latency.clone(),

@@ -437,3 +437,57 @@ pub fn bench_train(
         machine: machine(),
     })
 }
+
+/// `macflow bench train --algo <name>` for an algorithm other than MAC-Flow: its update
+/// on a random dataset of the env, timed per round on the compute pool.
+#[derive(Debug, Serialize)]
+pub struct AlgoTrainBench {
+    pub algo: String,
+    pub env: String,
+    pub hidden: Vec<usize>,
+    pub batch_size: usize,
+    /// Median over rounds of the mean milliseconds per update.
+    pub ms_per_update: f64,
+    pub ms_per_update_rounds: Vec<f64>,
+}
+
+pub fn bench_train_algo(
+    algo: &str,
+    env_id: &str,
+    hidden: &[usize],
+    batch_size: usize,
+    updates: usize,
+    rounds: usize,
+) -> Result<AlgoTrainBench> {
+    use crate::data::batch::DatasetSampler;
+    anyhow::ensure!(updates > 0 && rounds > 0, "--updates and --rounds must be positive");
+    let mut env = crate::env::make_env(env_id, &crate::env::EnvOptions::default())?;
+    let ds = crate::data::collect::collect(env.as_mut(), &mut RandomPolicy, 2, 0, 1, |_, _| {})?;
+    let sampler = DatasetSampler::new(&ds)?;
+    let overrides = serde_json::json!({ "hidden": hidden });
+    let mut learner = crate::algo::make(algo, env.spec(), crate::nn::DeviceKind::Flex, 0, Some(&overrides))?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    for _ in 0..2 {
+        let batch = sampler.sample(batch_size, &mut rng);
+        crate::nn::on_compute_pool(|| learner.update(&batch, &mut rng))?;
+    }
+    let mut per_round = Vec::with_capacity(rounds);
+    for _ in 0..rounds {
+        let batches: Vec<_> = (0..updates).map(|_| sampler.sample(batch_size, &mut rng)).collect();
+        let t = Instant::now();
+        for batch in &batches {
+            crate::nn::on_compute_pool(|| learner.update(batch, &mut rng))?;
+        }
+        per_round.push(t.elapsed().as_secs_f64() * 1e3 / updates as f64);
+    }
+    let mut sorted = per_round.clone();
+    sorted.sort_by(f64::total_cmp);
+    Ok(AlgoTrainBench {
+        algo: algo.to_string(),
+        env: env_id.to_string(),
+        hidden: hidden.to_vec(),
+        batch_size,
+        ms_per_update: sorted[sorted.len() / 2],
+        ms_per_update_rounds: per_round,
+    })
+}

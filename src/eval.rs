@@ -53,3 +53,188 @@ pub fn evaluate(
     let (mean_return, std_return) = mean_std(&returns);
     Ok(EvalResult { episodes, mean_return, std_return, returns })
 }
+
+/// [`evaluate`] for a behaviour policy (e.g. the uniform random one), on the same
+/// episodes: episode `e` resets with the same seed as there.
+pub fn evaluate_policy(
+    policy: &mut dyn crate::env::BehaviourPolicy,
+    env: &mut dyn MultiAgentEnv,
+    episodes: usize,
+    seed: u64,
+) -> Result<EvalResult> {
+    ensure!(episodes > 0, "evaluation needs at least one episode");
+    let mut seeds = ChaCha8Rng::seed_from_u64(seed);
+    let mut noise = ChaCha8Rng::seed_from_u64(seed ^ 0xA5A5_5A5A_F00D_BEEF);
+    let n = env.spec().n_agents();
+    let mut returns = Vec::with_capacity(episodes);
+    for e in 0..episodes {
+        env.reset(seeds.random());
+        let mut ret = 0.0;
+        loop {
+            let actions = policy.act(env, &mut noise);
+            let step = env.step(&actions).with_context(|| format!("evaluation episode {e}"))?;
+            ret += step.rewards.iter().sum::<f64>() / n as f64;
+            if step.terminated || step.truncated {
+                break;
+            }
+        }
+        returns.push(ret);
+    }
+    let (mean_return, std_return) = mean_std(&returns);
+    Ok(EvalResult { episodes, mean_return, std_return, returns })
+}
+
+/// Which phase of a run an evaluation was taken in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalPhase {
+    Offline,
+    Online,
+}
+
+/// One row of a run's `evals.csv`: the evaluation after `updates` updates in all, when the
+/// learner had seen `env_steps` online env steps.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalRow {
+    pub phase: EvalPhase,
+    pub updates: u64,
+    pub env_steps: u64,
+    pub episodes: usize,
+    pub mean_return: f64,
+    pub std_return: f64,
+    pub min_return: f64,
+    pub max_return: f64,
+}
+
+impl EvalRow {
+    pub fn new(phase: EvalPhase, updates: u64, env_steps: u64, r: &EvalResult) -> Self {
+        let min_return = r.returns.iter().copied().fold(f64::INFINITY, f64::min);
+        let max_return = r.returns.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        EvalRow {
+            phase,
+            updates,
+            env_steps,
+            episodes: r.episodes,
+            mean_return: r.mean_return,
+            std_return: r.std_return,
+            min_return,
+            max_return,
+        }
+    }
+}
+
+/// A run's `evals.csv`, the one place that reads and writes it. Every append rewrites the
+/// (small) file atomically, so a kill leaves the rows before it.
+pub struct EvalLog {
+    path: std::path::PathBuf,
+    rows: Vec<EvalRow>,
+}
+
+impl EvalLog {
+    pub fn path(run_dir: &std::path::Path) -> std::path::PathBuf {
+        run_dir.join("evals.csv")
+    }
+
+    /// The log of `run_dir`, with the rows already there (none if the file is absent).
+    pub fn open(run_dir: &std::path::Path) -> Result<Self> {
+        let path = Self::path(run_dir);
+        let rows = if path.exists() { Self::read(&path)? } else { vec![] };
+        Ok(EvalLog { path, rows })
+    }
+
+    /// Reads an `evals.csv`; an error names the file and the row.
+    pub fn read(path: &std::path::Path) -> Result<Vec<EvalRow>> {
+        let mut reader =
+            csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+        reader
+            .deserialize()
+            .enumerate()
+            .map(|(i, r)| r.with_context(|| format!("{}: row {}", path.display(), i + 1)))
+            .collect()
+    }
+
+    pub fn rows(&self) -> &[EvalRow] {
+        &self.rows
+    }
+
+    /// Keeps only the rows up to `updates` (a run resumed from a checkpoint taken then).
+    pub fn keep_until(&mut self, updates: u64) -> Result<()> {
+        let before = self.rows.len();
+        self.rows.retain(|r| r.updates <= updates);
+        if self.rows.len() != before { self.write() } else { Ok(()) }
+    }
+
+    /// Drops every row (a run starting afresh).
+    pub fn clear(&mut self) -> Result<()> {
+        self.rows.clear();
+        self.write()
+    }
+
+    pub fn push(&mut self, row: EvalRow) -> Result<()> {
+        self.rows.push(row);
+        self.write()
+    }
+
+    fn write(&self) -> Result<()> {
+        let mut w = csv::Writer::from_writer(vec![]);
+        for r in &self.rows {
+            w.serialize(r)?;
+        }
+        if self.rows.is_empty() {
+            w.write_record([
+                "phase",
+                "updates",
+                "env_steps",
+                "episodes",
+                "mean_return",
+                "std_return",
+                "min_return",
+                "max_return",
+            ])?;
+        }
+        let bytes = w.into_inner().map_err(|e| anyhow::anyhow!("evals.csv: {e}"))?;
+        crate::fsutil::atomic_write(&self.path, &bytes)
+    }
+
+    /// The curve `plot::learning_curve` draws: (updates, mean, std) per row.
+    pub fn curve(&self) -> Vec<(f64, f64, f64)> {
+        self.rows.iter().map(|r| (r.updates as f64, r.mean_return, r.std_return)).collect()
+    }
+}
+
+/// Evaluates `algo` as deployed for evaluation: with a behaviour learner's exploration
+/// noise off (see [`Algorithm::set_exploration`]).
+pub fn evaluate_greedy(
+    algo: &mut dyn Algorithm,
+    env: &mut dyn MultiAgentEnv,
+    episodes: usize,
+    seed: u64,
+) -> Result<EvalResult> {
+    algo.set_exploration(false);
+    let r = evaluate(&*algo, env, episodes, seed);
+    algo.set_exploration(true);
+    r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_log_round_trips_and_drops_rows_beyond_a_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut log = EvalLog::open(dir.path()).unwrap();
+        let r = EvalResult { episodes: 2, mean_return: 1.5, std_return: 0.5, returns: vec![1.0, 2.0] };
+        for (phase, u) in [(EvalPhase::Offline, 0), (EvalPhase::Online, 10), (EvalPhase::Online, 20)] {
+            log.push(EvalRow::new(phase, u, u / 2, &r)).unwrap();
+        }
+        let back = EvalLog::read(&EvalLog::path(dir.path())).unwrap();
+        assert_eq!(back, log.rows());
+        assert_eq!((back[1].min_return, back[1].max_return, back[1].env_steps), (1.0, 2.0, 5));
+        let mut again = EvalLog::open(dir.path()).unwrap();
+        again.keep_until(15).unwrap();
+        let kept: Vec<u64> =
+            EvalLog::read(&EvalLog::path(dir.path())).unwrap().iter().map(|r| r.updates).collect();
+        assert_eq!(kept, [0, 10]);
+    }
+}

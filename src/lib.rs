@@ -8,6 +8,7 @@
 pub mod algo;
 pub mod bench;
 pub mod data;
+pub mod datasets;
 pub mod env;
 pub mod eval;
 pub mod experiment;
@@ -15,4 +16,5 @@ pub mod fsutil;
 pub mod nn;
 pub mod plot;
 pub mod runtime;
+pub mod seeds;
 pub mod train;

@@ -1,6 +1,5 @@
 //! PNG plots (plotters, bitmap backend). Text is drawn with DejaVu Sans when the system
 //! has it (Debian's fonts-dejavu-core); without it the plot keeps its lines and axes.
-use crate::train::EvalPoint;
 use anyhow::{Result, anyhow};
 use plotters::prelude::*;
 use std::path::Path;
@@ -22,17 +21,25 @@ fn font_ready() -> bool {
     })
 }
 
-/// Evaluation return (mean ± std) against training step, written atomically.
-pub fn learning_curve(path: &Path, title: &str, evals: &[EvalPoint]) -> Result<()> {
+/// Evaluation return (mean ± std) against `x` (updates, env steps, ...), points `(x,
+/// mean, std)`, with an optional vertical line at `switch` (e.g. the offline-to-online
+/// switch, labelled); written atomically.
+pub fn learning_curve(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    points: &[(f64, f64, f64)],
+    switch: Option<(f64, &str)>,
+) -> Result<()> {
     let (w, h) = (800u32, 500u32);
     let mut pixels = vec![0u8; (w * h * 3) as usize];
     {
         let text = font_ready();
         let root = BitMapBackend::with_buffer(&mut pixels, (w, h)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| anyhow!("plot: {e}"))?;
-        let x_max = evals.iter().map(|e| e.step).max().unwrap_or(1).max(1) as f64;
-        let lo = evals.iter().map(|e| e.mean_return - e.std_return).fold(f64::INFINITY, f64::min);
-        let hi = evals.iter().map(|e| e.mean_return + e.std_return).fold(f64::NEG_INFINITY, f64::max);
+        let x_max = points.iter().map(|p| p.0).fold(1.0, f64::max);
+        let lo = points.iter().map(|p| p.1 - p.2).fold(f64::INFINITY, f64::min);
+        let hi = points.iter().map(|p| p.1 + p.2).fold(f64::NEG_INFINITY, f64::max);
         let (lo, hi) =
             if lo.is_finite() && hi > lo { (lo, hi) } else { (lo.min(0.0) - 1.0, hi.max(0.0) + 1.0) };
         let pad = 0.05 * (hi - lo);
@@ -50,27 +57,38 @@ pub fn learning_curve(path: &Path, title: &str, evals: &[EvalPoint]) -> Result<(
             .map_err(|e| anyhow!("plot: {e}"))?;
         let mut mesh = chart.configure_mesh();
         if text {
-            mesh.x_desc("gradient step").y_desc("evaluation return");
+            mesh.x_desc(x_label).y_desc("evaluation return");
         } else {
             mesh.disable_x_axis().disable_y_axis();
         }
         mesh.draw().map_err(|e| anyhow!("plot: {e}"))?;
-        let band: Vec<(f64, f64)> = evals
+        if let Some((x, label)) = switch {
+            let line = chart
+                .draw_series(LineSeries::new([(x, lo - pad), (x, hi + pad)], BLACK.mix(0.5).stroke_width(1)))
+                .map_err(|e| anyhow!("plot: {e}"))?;
+            if text {
+                line.label(label).legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.mix(0.5)));
+                chart
+                    .configure_series_labels()
+                    .background_style(WHITE.mix(0.8))
+                    .border_style(BLACK)
+                    .draw()
+                    .map_err(|e| anyhow!("plot: {e}"))?;
+            }
+        }
+        let band: Vec<(f64, f64)> = points
             .iter()
-            .map(|e| (e.step as f64, e.mean_return + e.std_return))
-            .chain(evals.iter().rev().map(|e| (e.step as f64, e.mean_return - e.std_return)))
+            .map(|p| (p.0, p.1 + p.2))
+            .chain(points.iter().rev().map(|p| (p.0, p.1 - p.2)))
             .collect();
         chart
             .draw_series(std::iter::once(Polygon::new(band, BLUE.mix(0.2))))
             .map_err(|e| anyhow!("plot: {e}"))?;
         chart
-            .draw_series(LineSeries::new(
-                evals.iter().map(|e| (e.step as f64, e.mean_return)),
-                BLUE.stroke_width(2),
-            ))
+            .draw_series(LineSeries::new(points.iter().map(|p| (p.0, p.1)), BLUE.stroke_width(2)))
             .map_err(|e| anyhow!("plot: {e}"))?;
         chart
-            .draw_series(evals.iter().map(|e| Circle::new((e.step as f64, e.mean_return), 3, BLUE.filled())))
+            .draw_series(points.iter().map(|p| Circle::new((p.0, p.1), 3, BLUE.filled())))
             .map_err(|e| anyhow!("plot: {e}"))?;
         root.present().map_err(|e| anyhow!("plot: {e}"))?;
     }

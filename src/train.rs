@@ -6,7 +6,7 @@ use crate::algo::{self, Algorithm, Metrics};
 use crate::data::Dataset;
 use crate::data::batch::DatasetSampler;
 use crate::env::{EnvOptions, make_env};
-use crate::eval::{EvalResult, evaluate};
+use crate::eval::{EvalLog, EvalPhase, EvalResult, EvalRow, evaluate_greedy};
 use crate::fsutil::atomic_write;
 use crate::nn::DeviceKind;
 use anyhow::{Context, Result, bail, ensure};
@@ -35,13 +35,6 @@ pub struct TrainOptions {
 }
 
 #[derive(Clone, Debug, Serialize)]
-pub struct EvalPoint {
-    pub step: usize,
-    pub mean_return: f64,
-    pub std_return: f64,
-}
-
-#[derive(Clone, Debug, Serialize)]
 pub struct TrainReport {
     pub algo: String,
     pub env: String,
@@ -51,7 +44,7 @@ pub struct TrainReport {
     pub seed: u64,
     pub device: String,
     pub final_eval: EvalResult,
-    pub evals: Vec<EvalPoint>,
+    pub evals: Vec<EvalRow>,
     pub final_metrics: Metrics,
     pub seconds: f64,
     pub ms_per_update: f64,
@@ -101,7 +94,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
     } else {
         indicatif::ProgressBar::hidden()
     };
-    let (mut rows, mut row_steps, mut evals) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut rows, mut row_steps) = (Vec::new(), Vec::new());
+    let mut evals = EvalLog::open(&opts.out)?;
     let mut last = Metrics::new();
     let start = std::time::Instant::now();
     let mut update_seconds = 0.0;
@@ -120,19 +114,21 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
             atomic_write(&opts.out.join("metrics.csv"), csv(&rows, &row_steps).as_bytes())?;
         }
         if step % eval_every == 0 || step == opts.steps {
-            let r =
-                evaluate(algo.as_ref(), env.as_mut(), opts.eval_episodes, opts.seed.wrapping_add(1_000_000))?;
+            let r = evaluate_greedy(
+                algo.as_mut(),
+                env.as_mut(),
+                opts.eval_episodes,
+                crate::seeds::seed_of(opts.seed, crate::seeds::Stream::Evaluation, 0),
+            )?;
             bar.set_message(format!("return {:.2} ± {:.2}", r.mean_return, r.std_return));
-            evals.push(EvalPoint { step, mean_return: r.mean_return, std_return: r.std_return });
-            let text: String = std::iter::once("step,mean_return,std_return\n".to_string())
-                .chain(evals.iter().map(|e| format!("{},{},{}\n", e.step, e.mean_return, e.std_return)))
-                .collect();
-            atomic_write(&opts.out.join("evals.csv"), text.as_bytes())?;
+            evals.push(EvalRow::new(EvalPhase::Offline, step as u64, 0, &r))?;
             algo.save(&opts.out.join("checkpoint.safetensors"))?;
             crate::plot::learning_curve(
                 &opts.out.join("learning_curve.png"),
                 &format!("{} on {}", opts.algo, opts.env),
-                &evals,
+                "gradient step",
+                &evals.curve(),
+                None,
             )?;
             final_eval = Some(r);
         }
@@ -148,7 +144,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         seed: opts.seed,
         device: opts.device.name().into(),
         final_eval: final_eval.expect("the last step evaluates"),
-        evals,
+        evals: evals.rows().to_vec(),
         final_metrics: last,
         seconds: start.elapsed().as_secs_f64(),
         ms_per_update: update_seconds * 1e3 / opts.steps as f64,
@@ -181,7 +177,7 @@ pub fn eval_checkpoint(
     }
     let mut algo: Box<dyn Algorithm> = algo::make(&header.algo, env.spec(), device, 0, Some(&header.config))?;
     algo.load(path)?;
-    evaluate(algo.as_ref(), env.as_mut(), episodes, seed)
+    evaluate_greedy(algo.as_mut(), env.as_mut(), episodes, seed)
 }
 
 /// A trained checkpoint acting as a dataset's behaviour policy (`macflow collect --policy <checkpoint>`).
@@ -192,12 +188,28 @@ pub struct CheckpointPolicy {
 
 impl CheckpointPolicy {
     pub fn load(path: &Path, spec: &crate::env::EnvSpec, device: DeviceKind) -> Result<Self> {
+        Self::load_with(path, spec, device, None)
+    }
+
+    /// [`CheckpointPolicy::load`] with fields of the checkpoint's algorithm config
+    /// replaced, e.g. `{"exploration_noise": 0.1}` for MATD3's behaviour noise.
+    pub fn load_with(
+        path: &Path,
+        spec: &crate::env::EnvSpec,
+        device: DeviceKind,
+        overrides: Option<&serde_json::Value>,
+    ) -> Result<Self> {
         let bytes =
             std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
         let header = algo::checkpoint::read_header(&bytes)
             .with_context(|| format!("checkpoint {}", path.display()))?;
         header.check(&header.algo, spec).with_context(|| format!("checkpoint {}", path.display()))?;
-        let mut algo = algo::make(&header.algo, spec, device, 0, Some(&header.config))?;
+        let mut config = header.config.clone();
+        if let (Some(c), Some(o)) = (config.as_object_mut(), overrides.and_then(|o| o.as_object())) {
+            c.extend(o.clone());
+        }
+        let mut algo = algo::make(&header.algo, spec, device, 0, Some(&config))
+            .with_context(|| format!("checkpoint {}", path.display()))?;
         algo.load(path)?;
         Ok(CheckpointPolicy { algo, source: format!("checkpoint {} ({})", path.display(), header.algo) })
     }

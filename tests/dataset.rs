@@ -219,7 +219,8 @@ fn record_steps(
         let state = env.state();
         let joint = RandomPolicy.act(&*env, &mut rng);
         let step = env.step(&joint).unwrap();
-        rec.push(&obs, &state, &legal, &joint, &step).unwrap();
+        let next_legal: Vec<Option<Vec<bool>>> = (0..spec.n_agents()).map(|i| env.legal_actions(i)).collect();
+        rec.push(&obs, &state, &legal, &joint, &step, &next_legal).unwrap();
         obs = if step.terminated || step.truncated { env.reset(seed + 1) } else { step.obs };
     }
 }

@@ -188,6 +188,8 @@ pub struct Matd3Bc {
     /// Inference copy of the actor, rebuilt when first needed after an update.
     deploy: RefCell<Option<AgentMlp>>,
     updates: u64,
+    /// Whether `act` adds the exploration noise ([`Algorithm::set_exploration`]).
+    exploring: bool,
 }
 
 impl Matd3Bc {
@@ -211,6 +213,7 @@ impl Matd3Bc {
             nets: Some(nets),
             deploy: RefCell::new(None),
             updates: 0,
+            exploring: true,
         })
     }
 
@@ -246,7 +249,7 @@ impl Matd3Bc {
     /// agent's own width.
     fn explore(&self, agent: usize, mu: &[f32], noise: &[f32]) -> Action {
         let dim = self.spec.agents[agent].action.width();
-        let s = self.cfg.exploration_noise as f32;
+        let s = if self.exploring { self.cfg.exploration_noise as f32 } else { 0.0 };
         Action::Continuous(
             mu[..dim].iter().zip(noise).map(|(&m, &z)| (m + s * z).clamp(-1.0, 1.0) as f64).collect(),
         )
@@ -366,6 +369,10 @@ impl Algorithm for Matd3Bc {
 
     fn resume_at(&mut self, updates: u64) {
         self.updates = updates;
+    }
+
+    fn set_exploration(&mut self, on: bool) {
+        self.exploring = on;
     }
 
     fn optimizers(&self) -> Vec<&crate::nn::Adam> {

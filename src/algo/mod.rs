@@ -60,6 +60,13 @@ pub trait Algorithm: Send {
         let _ = updates;
     }
 
+    /// Switches an online behaviour learner's exploration noise (MATD3's) off for
+    /// evaluation, or back on. Other algorithms' noise is part of their policy, so the
+    /// default ignores it.
+    fn set_exploration(&mut self, on: bool) {
+        let _ = on;
+    }
+
     /// Every agent's decentralized policy as plain weights, for the runtime's actor
     /// processes (one forward pass per action). Algorithms whose action needs more than
     /// one pass (flows, diffusion) or a joint view are not deployable this way.

@@ -24,25 +24,55 @@ pub fn collect(
     if episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    collect_until(env, policy, Until::Episodes(episodes), seed, agent_obsk, |e, _, r| on_episode(e, r))
+}
+
+/// When a collection stops.
+#[derive(Clone, Copy, Debug)]
+pub enum Until {
+    Episodes(usize),
+    /// Whole episodes until at least this many transitions.
+    Transitions(usize),
+}
+
+/// [`collect`] with a stopping rule; `on_episode(episode, transitions so far, return)`.
+pub fn collect_until(
+    env: &mut dyn MultiAgentEnv,
+    policy: &mut dyn BehaviourPolicy,
+    until: Until,
+    seed: u64,
+    agent_obsk: usize,
+    mut on_episode: impl FnMut(usize, usize, f64),
+) -> Result<Dataset> {
     let mut rec = Recorder::new(env.spec());
     let mut seeds = ChaCha8Rng::seed_from_u64(seed);
     let mut policy_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9E37_79B9_7F4A_7C15);
-    for e in 0..episodes {
+    for e in 0.. {
+        match until {
+            Until::Episodes(n) if e >= n => break,
+            Until::Transitions(n) if rec.len() >= n => break,
+            _ => {}
+        }
         let mut obs = env.reset(seeds.random());
         loop {
             let joint = policy.act(env, &mut policy_rng);
-            let before = (env.state(), (0..obs.len()).map(|i| env.legal_actions(i)).collect::<Vec<_>>());
+            let before = (env.state(), legal_masks(env));
             let step =
                 env.step(&joint).with_context(|| format!("episode {e}: the behaviour policy's action"))?;
-            rec.push(&obs, &before.0, &before.1, &joint, &step)?;
+            rec.push(&obs, &before.0, &before.1, &joint, &step, &legal_masks(env))?;
             if step.terminated || step.truncated {
                 break;
             }
             obs = step.obs;
         }
-        on_episode(e, *rec.returns().last().expect("an episode ended"));
+        on_episode(e, rec.len(), *rec.returns().last().expect("an episode ended"));
     }
     rec.finish(policy.describe(), seed, agent_obsk)
+}
+
+/// Every agent's legal-action mask in `env`'s current state (`None` for continuous agents).
+pub fn legal_masks(env: &dyn MultiAgentEnv) -> Vec<Option<Vec<bool>>> {
+    (0..env.spec().n_agents()).map(|i| env.legal_actions(i)).collect()
 }
 
 /// Accumulates steps `(o_t, s_t, legal_t, a_t, r_t, done_t)` in the dataset's row layout.
@@ -95,7 +125,10 @@ impl Recorder {
     }
 
     /// One step: the observations, state and legal masks before it, the joint action
-    /// taken, and what the env returned.
+    /// taken, what the env returned, and the legal masks after it. The dataset keeps the
+    /// row; the journal also keeps the step's next observation and masks, which a
+    /// truncated row's successor does not hold, so that the journal gives back every
+    /// transition exactly as the env published it ([`read_journal`]).
     pub fn push(
         &mut self,
         obs: &[Vec<f64>],
@@ -103,6 +136,7 @@ impl Recorder {
         legal: &[Option<Vec<bool>>],
         joint: &[Action],
         step: &Step,
+        next_legal: &[Option<Vec<bool>>],
     ) -> Result<()> {
         let (o, a, k) = (self.spec.max_obs_dim(), self.spec.max_action_width(), self.k);
         self.states.extend(state.iter().map(|&x| x as f32));
@@ -136,39 +170,39 @@ impl Recorder {
         if step.terminated || step.truncated {
             self.returns.push(std::mem::take(&mut self.episode_return));
         }
-        self.journal_last_row()
+        self.journal_last_row(step, next_legal)
     }
 
-    /// Bytes of one journal row: observations, actions, rewards and state as f32, then
-    /// the terminal and truncation flags and the legal masks as u8.
-    fn row_bytes(&self) -> usize {
-        let (n, o, a, k) =
-            (self.spec.n_agents(), self.spec.max_obs_dim(), self.spec.max_action_width(), self.k);
-        4 * (n * o + n * a + n + self.spec.state_dim) + 2 + n * k
-    }
-
-    fn journal_last_row(&mut self) -> Result<()> {
-        let capacity = self.row_bytes();
+    fn journal_last_row(&mut self, step: &Step, next_legal: &[Option<Vec<bool>>]) -> Result<()> {
+        let layout = JournalLayout::of(&self.spec);
         let Some(file) = &mut self.journal else { return Ok(()) };
-        let (n, o, a, k, s) = (
-            self.spec.n_agents(),
-            self.spec.max_obs_dim(),
-            self.spec.max_action_width(),
-            self.k,
-            self.spec.state_dim,
-        );
+        let JournalLayout { n, o, a, k, s, .. } = layout;
         let t = self.terminals.len() - 1;
-        let mut row = Vec::with_capacity(capacity);
+        let mut row = Vec::with_capacity(layout.row_bytes());
         for v in [
-            &self.observations[t * n * o..],
-            &self.actions[t * n * a..],
-            &self.rewards[t * n..],
-            &self.states[t * s..],
+            &self.observations[t * n * o..][..n * o],
+            &self.actions[t * n * a..][..n * a],
+            &self.rewards[t * n..][..n],
+            &self.states[t * s..][..s],
         ] {
             row.extend(v.iter().flat_map(|x| x.to_le_bytes()));
         }
         row.extend([self.terminals[t], self.truncations[t]]);
-        row.extend(&self.legal[t * n * k..]);
+        row.extend(&self.legal[t * n * k..][..n * k]);
+        // A terminal step has no next observation to bootstrap from: zeros.
+        for i in 0..n {
+            let next = if step.terminated { &[][..] } else { &step.obs[i][..] };
+            row.extend(next.iter().flat_map(|&x| (x as f32).to_le_bytes()));
+            row.extend(std::iter::repeat_n(0u8, 4 * (o - next.len())));
+        }
+        if k > 0 {
+            for i in 0..n {
+                let mask = next_legal.get(i).cloned().flatten().unwrap_or_else(|| vec![true; k]);
+                row.extend(mask.iter().map(|&m| m as u8));
+                row.extend(std::iter::repeat_n(0u8, k - mask.len()));
+            }
+        }
+        debug_assert_eq!(row.len(), layout.row_bytes());
         // One write per row: a kill leaves every earlier row whole in the file (the page
         // cache keeps it), and at worst a torn last row, which `journaled` drops.
         file.write_all(&row).context("append to the rollout journal")
@@ -187,41 +221,21 @@ impl Recorder {
             .truncate(false)
             .open(path)
             .with_context(|| format!("open the rollout journal {}", path.display()))?;
-        let mut bytes = Vec::new();
-        file.read_to_end(&mut bytes).with_context(|| format!("read {}", path.display()))?;
-        let row = r.row_bytes();
-        let rows = bytes.len() / row;
-        let (n, o, a, k, s) =
-            (spec.n_agents(), spec.max_obs_dim(), spec.max_action_width(), r.k, spec.state_dim);
-        let f32s = |b: &[u8]| {
-            b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect::<Vec<_>>()
-        };
-        for chunk in bytes.chunks_exact(row) {
-            let mut at = 0;
-            let mut next = |len: usize| {
-                let b = &chunk[at..at + len];
-                at += len;
-                b
-            };
-            r.observations.extend(f32s(next(4 * n * o)));
-            r.actions.extend(f32s(next(4 * n * a)));
-            let rewards = f32s(next(4 * n));
-            r.states.extend(f32s(next(4 * s)));
-            let flags = next(2);
-            ensure!(
-                flags[0] <= 1 && flags[1] <= 1,
-                "{}: a row with flags {flags:?} is not a journal row",
-                path.display()
-            );
-            r.legal.extend(next(n * k));
-            r.episode_return += rewards.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
-            r.rewards.extend(rewards);
-            r.terminals.push(flags[0]);
-            r.truncations.push(flags[1]);
-            if flags[0] == 1 || flags[1] == 1 {
+        let rows = read_journal(spec, path, None, |row| {
+            r.observations.extend_from_slice(&row.obs);
+            r.actions.extend_from_slice(&row.actions);
+            r.states.extend_from_slice(&row.state);
+            r.legal.extend_from_slice(&row.legal);
+            r.episode_return += row.rewards.iter().map(|&x| x as f64).sum::<f64>() / row.rewards.len() as f64;
+            r.rewards.extend_from_slice(&row.rewards);
+            r.terminals.push(row.terminal as u8);
+            r.truncations.push(row.truncated as u8);
+            if row.terminal || row.truncated {
                 r.returns.push(std::mem::take(&mut r.episode_return));
             }
-        }
+            Ok(())
+        })?;
+        let row = JournalLayout::of(spec).row_bytes();
         file.set_len((rows * row) as u64).with_context(|| format!("trim {}", path.display()))?;
         file.seek(SeekFrom::End(0))?;
         r.journal = Some(file);
@@ -239,11 +253,10 @@ impl Recorder {
             *t = 1;
             self.returns.push(std::mem::take(&mut self.episode_return));
             if let Some(file) = &self.journal {
-                // The truncation flag is the row's second-last fixed byte.
-                let rows = self.terminals.len() as u64;
-                let row = self.row_bytes() as u64;
-                let at = rows * row - 1 - (self.spec.n_agents() * self.k) as u64;
-                file.write_all_at(&[1], at).context("mark the journal's last row truncated")?;
+                let layout = JournalLayout::of(&self.spec);
+                let last = (self.terminals.len() - 1) * layout.row_bytes();
+                file.write_all_at(&[1], (last + layout.truncated_at()) as u64)
+                    .context("mark the journal's last row truncated")?;
             }
         }
         Ok(())
@@ -271,6 +284,7 @@ impl Recorder {
                 mean_return,
                 std_return,
                 created_by: format!("macflow {}", env!("CARGO_PKG_VERSION")),
+                provenance: None,
             },
             observations: self.observations,
             actions: self.actions,
@@ -283,4 +297,129 @@ impl Recorder {
         ds.validate().context("recorded dataset")?;
         Ok(ds)
     }
+}
+
+/// The byte layout of one journal row: observations, actions, rewards and state as f32,
+/// the terminal and truncation flags and the legal masks as u8, then the step's next
+/// observations (f32, zeros after a terminal step) and next legal masks (u8).
+#[derive(Clone, Copy, Debug)]
+struct JournalLayout {
+    n: usize,
+    o: usize,
+    a: usize,
+    k: usize,
+    s: usize,
+}
+
+impl JournalLayout {
+    fn of(spec: &EnvSpec) -> Self {
+        let a = spec.max_action_width();
+        JournalLayout {
+            n: spec.n_agents(),
+            o: spec.max_obs_dim(),
+            a,
+            k: if spec.is_discrete() { a } else { 0 },
+            s: spec.state_dim,
+        }
+    }
+
+    /// Offset of the terminal flag within a row; the truncation flag follows it.
+    fn terminal_at(&self) -> usize {
+        4 * (self.n * self.o + self.n * self.a + self.n + self.s)
+    }
+
+    fn truncated_at(&self) -> usize {
+        self.terminal_at() + 1
+    }
+
+    fn row_bytes(&self) -> usize {
+        self.terminal_at() + 2 + 2 * self.n * self.k + 4 * self.n * self.o
+    }
+}
+
+/// One step of a rollout journal, as the env published it: the dataset row's fields plus
+/// the next observations and legal masks (each agent's padded to the widest).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct JournalRow {
+    pub obs: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub state: Vec<f32>,
+    pub terminal: bool,
+    pub truncated: bool,
+    pub legal: Vec<u8>,
+    pub next_obs: Vec<f32>,
+    pub next_legal: Vec<u8>,
+}
+
+/// Calls `f` on each whole row of the journal at `path` (at most `limit` rows), in
+/// order, and returns how many it read; a torn last row (a process killed mid-write) is
+/// not a row. A missing journal has none.
+pub fn read_journal(
+    spec: &EnvSpec,
+    path: &Path,
+    limit: Option<usize>,
+    mut f: impl FnMut(&JournalRow) -> Result<()>,
+) -> Result<usize> {
+    let l = JournalLayout::of(spec);
+    let mut bytes = Vec::new();
+    match std::fs::File::open(path) {
+        Ok(mut file) => file.read_to_end(&mut bytes).with_context(|| format!("read {}", path.display()))?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(e).with_context(|| format!("open the rollout journal {}", path.display())),
+    };
+    let f32s = |b: &[u8], out: &mut Vec<f32>| {
+        out.clear();
+        out.extend(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])));
+    };
+    let mut row = JournalRow::default();
+    let rows = (bytes.len() / l.row_bytes()).min(limit.unwrap_or(usize::MAX));
+    for (t, chunk) in bytes.chunks_exact(l.row_bytes()).take(rows).enumerate() {
+        let mut at = 0;
+        let mut next = |len: usize| {
+            let b = &chunk[at..at + len];
+            at += len;
+            b
+        };
+        f32s(next(4 * l.n * l.o), &mut row.obs);
+        f32s(next(4 * l.n * l.a), &mut row.actions);
+        f32s(next(4 * l.n), &mut row.rewards);
+        f32s(next(4 * l.s), &mut row.state);
+        let flags = next(2);
+        ensure!(
+            flags[0] <= 1 && flags[1] <= 1,
+            "{}: row {t} has flags {flags:?}; not a rollout journal of {}",
+            path.display(),
+            spec.id
+        );
+        (row.terminal, row.truncated) = (flags[0] == 1, flags[1] == 1);
+        row.legal = next(l.n * l.k).to_vec();
+        f32s(next(4 * l.n * l.o), &mut row.next_obs);
+        row.next_legal = next(l.n * l.k).to_vec();
+        f(&row)?;
+    }
+    Ok(rows)
+}
+
+/// How many whole rows the journal at `path` holds (0 if it is absent).
+pub fn journal_rows(spec: &EnvSpec, path: &Path) -> Result<usize> {
+    match std::fs::metadata(path) {
+        Ok(m) => Ok(m.len() as usize / JournalLayout::of(spec).row_bytes()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(0),
+        Err(e) => Err(e).with_context(|| format!("stat {}", path.display())),
+    }
+}
+
+/// Cuts the journal at `path` to its first `rows` rows (a run resumed from a checkpoint
+/// that had seen that many); an error if it holds fewer.
+pub fn truncate_journal(spec: &EnvSpec, path: &Path, rows: usize) -> Result<()> {
+    let row = JournalLayout::of(spec).row_bytes();
+    let file = std::fs::OpenOptions::new()
+        .write(true)
+        .open(path)
+        .with_context(|| format!("open the rollout journal {}", path.display()))?;
+    let have = file.metadata()?.len() as usize / row;
+    ensure!(have >= rows, "{} holds {have} whole rows, fewer than the {rows} to resume from", path.display());
+    file.set_len((rows * row) as u64).with_context(|| format!("cut {}", path.display()))?;
+    file.sync_all().with_context(|| format!("fsync {}", path.display()))
 }

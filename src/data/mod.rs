@@ -57,6 +57,11 @@ pub struct DatasetMeta {
     pub std_return: f64,
     /// The program that wrote the file, e.g. `macflow 0.1.0`.
     pub created_by: String,
+    /// Where the data came from, for datasets made by a recipe (`macflow dataset make`):
+    /// kind, recipe, behaviour run, checkpoint and its evaluation, noise, seed; for a
+    /// concatenation, its parts' metadata.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub provenance: Option<serde_json::Value>,
 }
 
 /// A dataset in memory (flat row-major buffers).
@@ -349,6 +354,89 @@ impl Dataset {
     }
 }
 
+impl Dataset {
+    /// The rows of the episodes that ended within the first `rows` rows (whole episodes
+    /// only), with their statistics in the metadata.
+    pub fn whole_episodes_within(&self, rows: usize) -> Result<Dataset> {
+        let end = (0..rows.min(self.meta.transitions))
+            .rev()
+            .find(|&t| self.terminals[t] == 1 || self.truncations[t] == 1)
+            .map_or(0, |t| t + 1);
+        self.rows(0..end)
+    }
+
+    /// Rows `range` as a dataset; the range must end at an episode end.
+    fn rows(&self, range: std::ops::Range<usize>) -> Result<Dataset> {
+        let d = self.dims();
+        let slice = |v: &[f32], w: usize| v[range.start * w..range.end * w].to_vec();
+        let mut ds = Dataset {
+            meta: self.meta.clone(),
+            observations: slice(&self.observations, d.n * d.o),
+            actions: slice(&self.actions, d.n * d.a),
+            rewards: slice(&self.rewards, d.n),
+            terminals: self.terminals[range.clone()].to_vec(),
+            truncations: self.truncations[range.clone()].to_vec(),
+            states: slice(&self.states, d.s),
+            legal_actions: self
+                .legal_actions
+                .as_ref()
+                .map(|l| l[range.start * d.n * d.k..range.end * d.n * d.k].to_vec()),
+        };
+        ds.refresh_statistics();
+        ds.validate()?;
+        Ok(ds)
+    }
+
+    /// `self`'s rows followed by `other`'s, for datasets of one env (same id, partition,
+    /// observation depth, dims and action spaces); the result's provenance lists both
+    /// parts' metadata.
+    pub fn concat(&self, other: &Dataset) -> Result<Dataset> {
+        let (a, b) = (&self.meta, &other.meta);
+        for (field, same) in [
+            ("env_id", a.env_id == b.env_id),
+            ("agent_obsk", a.agent_obsk == b.agent_obsk),
+            ("partition", a.partition == b.partition),
+            ("obs_dims", a.obs_dims == b.obs_dims),
+            ("action_spaces", a.action_spaces == b.action_spaces),
+            ("state_dim", a.state_dim == b.state_dim),
+        ] {
+            if !same {
+                bail!("the datasets differ in metadata.{field}: they are not of one env");
+            }
+        }
+        let cat = |x: &[f32], y: &[f32]| [x, y].concat();
+        let mut ds = Dataset {
+            meta: DatasetMeta {
+                behaviour_policy: format!("{} + {}", a.behaviour_policy, b.behaviour_policy),
+                created_by: format!("macflow {}", env!("CARGO_PKG_VERSION")),
+                provenance: Some(serde_json::json!({ "concatenation_of": [a, b] })),
+                ..a.clone()
+            },
+            observations: cat(&self.observations, &other.observations),
+            actions: cat(&self.actions, &other.actions),
+            rewards: cat(&self.rewards, &other.rewards),
+            terminals: [&self.terminals[..], &other.terminals[..]].concat(),
+            truncations: [&self.truncations[..], &other.truncations[..]].concat(),
+            states: cat(&self.states, &other.states),
+            legal_actions: match (&self.legal_actions, &other.legal_actions) {
+                (Some(x), Some(y)) => Some([&x[..], &y[..]].concat()),
+                _ => None,
+            },
+        };
+        ds.refresh_statistics();
+        ds.validate()?;
+        Ok(ds)
+    }
+
+    /// Recomputes the row and episode counts and return statistics of the metadata.
+    fn refresh_statistics(&mut self) {
+        self.meta.transitions = self.terminals.len();
+        let returns = self.episode_returns();
+        self.meta.episodes = returns.len();
+        (self.meta.mean_return, self.meta.std_return) = mean_std(&returns);
+    }
+}
+
 /// Mean and (population) standard deviation.
 pub fn mean_std(x: &[f64]) -> (f64, f64) {
     if x.is_empty() {
@@ -378,6 +466,10 @@ impl Dataset {
             .collect();
         let terminal = self.terminals.iter().filter(|&&x| x == 1).count();
         let truncated = self.truncations.iter().filter(|&&x| x == 1).count();
+        let provenance = match &m.provenance {
+            Some(p) => format!("\nprovenance        {}", serde_json::to_string_pretty(p).unwrap_or_default()),
+            None => String::new(),
+        };
         format!(
             "env               {env} (agent_obsk {k})\n\
              agents            {n}: {partition}\n\
@@ -388,7 +480,7 @@ impl Dataset {
              episodes          {eps} ({terminal} terminal, {truncated} truncated, mean length {lengths:.1})\n\
              transitions       {t}\n\
              return            mean {mean:.3}  std {std:.3}  min {min:.3}  max {max:.3}\n\
-             format            macflow dataset v{v}, written by {by}",
+             format            macflow dataset v{v}, written by {by}{provenance}",
             env = m.env_id,
             k = m.agent_obsk,
             n = m.obs_dims.len(),

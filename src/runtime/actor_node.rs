@@ -14,8 +14,6 @@ use super::weights::{WeightsSubscriber, spec_of};
 use crate::algo::deploy::AgentPolicy;
 use crate::env::Action;
 use anyhow::{Context, Result, ensure};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -48,11 +46,6 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
     let mut weights = WeightsSubscriber::new(&node, &topics, info.run_id, spec.n_agents())?;
     let process = format!("actor_{agent}");
     let mut lat = Latency::open(run_dir, &process)?;
-    // Seeded per agent; a restarted actor draws a fresh stream (its predecessor's
-    // position is unknown), which only changes the exploration noise.
-    let restarts = std::env::var("MACFLOW_RESTART").ok().and_then(|s| s.parse::<u64>().ok()).unwrap_or(0);
-    let mut rng =
-        ChaCha8Rng::seed_from_u64(g.seed ^ (agent as u64 + 1).wrapping_mul(0x9E37_79B9) ^ (restarts << 48));
     let mut policy: Option<AgentPolicy> = None;
     let mut report = ActorReport {
         agent,
@@ -111,6 +104,9 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
             continue;
         };
         let legal = obs.legal();
+        // The noise of a decision is a function of the agent and the step alone, so a
+        // restarted actor, or a resumed run, draws what the uninterrupted one did.
+        let mut rng = crate::seeds::actor_noise(g.seed, agent, obs.stamp.seq);
         let action = p.act(flat, obs.obs(), legal.as_deref(), &mut rng)?;
         let inference_ns = now_ns() - started;
         let mut m = ActionMsg {

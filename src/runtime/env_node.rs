@@ -17,12 +17,12 @@ use super::messages::{
 };
 use super::ports::{self, Ipc, ix};
 use super::wait::{Waiter, Waker};
-use crate::data::collect::Recorder;
+use crate::data::collect::{Recorder, legal_masks};
 use crate::env::{Action, ActionSpace, EnvOptions, make_env};
+use crate::seeds::{self, Stream};
 use anyhow::{Context, Result, bail};
 use iceoryx2::port::update_connections::UpdateConnections;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use rand::Rng;
 use serde::Serialize;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -51,9 +51,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
     let mut env = make_env(&g.env, &EnvOptions { agent_obsk: g.agent_obsk })?;
     let spec = env.spec().clone();
     let n = spec.n_agents();
-    let (o, a) = (spec.max_obs_dim(), spec.max_action_width());
-    let k = if spec.is_discrete() { a } else { 0 };
-    let layout = TransitionLayout { n, o, a, k };
+    let layout = TransitionLayout::of(&spec);
     let strategy = g.runtime.wait;
 
     let mut obs_pub = Vec::with_capacity(n);
@@ -112,13 +110,14 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
         bail!("{} exists: this run's env already ran (restart it with --resume)", journal.display());
     }
     let mut record = Recorder::journaled(&spec, &journal)?;
-    let restarts = std::env::var("MACFLOW_RESTART").ok().and_then(|s| s.parse::<u64>().ok()).unwrap_or(0);
-    let mut seeds = ChaCha8Rng::seed_from_u64(g.seed ^ 0x0E0E ^ (restarts << 48));
     let mut tally = EnvTally::new(n);
     let (mut episode, mut step, mut seq) = (record.returns().len() as u64, 0u64, record.len() as u64);
     tally.published = seq;
     let mut last_actions: Vec<Action> = spec.agents.iter().map(|ag| zero_action(&ag.action)).collect();
-    let mut obs = env.reset(seeds.random());
+    // Episode e resets with the seed of its number, so a resumed env starts the episode
+    // an uninterrupted one would, and a restarted one never replays an earlier episode.
+    let reset_seed = |episode: u64| seeds::rng(g.seed, Stream::EnvReset, episode).random::<u64>();
+    let mut obs = env.reset(reset_seed(episode));
     let deadline = Duration::from_millis(g.runtime.action_deadline_ms);
     let p = &g.phases;
     let mut interrupted = false;
@@ -153,7 +152,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
             interrupted = true;
             break;
         }
-        let legal: Vec<Option<Vec<bool>>> = (0..n).map(|i| env.legal_actions(i)).collect();
+        let legal = legal_masks(env.as_ref());
         let state = env.state();
         let mut sent_ns = vec![0u64; n];
         for i in 0..n {
@@ -228,7 +227,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
         )?;
         // Journaled after the send: a crash between the two makes the restarted env send
         // this step number again (the learner drops the repeat), never skip one.
-        record.push(&obs, &state, &legal, &joint, &result)?;
+        record.push(&obs, &state, &legal, &joint, &result, &legal_masks(env.as_ref()))?;
         tally.published += 1;
         seq += 1;
         step += 1;
@@ -236,7 +235,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
         if result.terminated || result.truncated {
             episode += 1;
             step = 0;
-            obs = env.reset(seeds.random());
+            obs = env.reset(reset_seed(episode));
             last_actions = spec.agents.iter().map(|ag| zero_action(&ag.action)).collect();
             tally.last_return = *record.returns().last().unwrap_or(&0.0);
         } else {
@@ -253,7 +252,8 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
     finish(run_dir, &mut lat, record, tally, interrupted, &info)
 }
 
-/// The rollout journal in a run directory, removed once `rollouts.safetensors` is written.
+/// The rollout journal in a run directory: every online step as published, kept until the
+/// run is complete (`rollouts.safetensors` holds the same rows as a dataset).
 pub const JOURNAL: &str = "rollouts.journal";
 
 /// Transitions kept for a restarted learner: the whole online phase where that fits in
@@ -399,8 +399,8 @@ fn finish(
         )?;
         ds.save(&run_dir.join("rollouts.safetensors"))?;
     }
-    // Everything journaled is in the rollouts file now.
-    let _ = std::fs::remove_file(run_dir.join(JOURNAL));
+    // The journal stays until the run is complete (the supervisor removes it): a resumed
+    // run refills its learner's replay from it.
     let report = EnvReport {
         env_steps,
         episodes: returns.len() as u64,

@@ -75,9 +75,15 @@ pub struct Phases {
     /// Publish weights to the actors every this many updates.
     #[serde(default = "publish")]
     pub publish_every: usize,
-    /// Episodes of each evaluation (before and after online fine-tuning).
+    /// Episodes of each evaluation (before and after online fine-tuning, and every
+    /// `eval_every` updates).
     #[serde(default = "eval_eps")]
     pub eval_episodes: usize,
+    /// Evaluate every this many updates (counted over both phases; 0: only before and
+    /// after online fine-tuning). Each evaluation is a row of `<run>/evals.csv` and keeps
+    /// the networks in `<run>/policies/` (the policy pool datasets are drawn from).
+    #[serde(default)]
+    pub eval_every: usize,
     /// Checkpoint (atomically) every this many updates.
     #[serde(default = "ckpt")]
     pub checkpoint_every: usize,

@@ -80,7 +80,7 @@ fn load_dir(dir: &Path) -> Result<Vec<(String, String, Histogram<u64>)>> {
 }
 
 /// Percentiles of one histogram, in microseconds.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct Summary {
     pub count: u64,
     pub p50_us: f64,
@@ -103,7 +103,7 @@ impl Summary {
 
 /// One agent's figures: its decision round trip as the env sees it (observation
 /// published → action received) at the top level, and every component under its name.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct AgentProfile {
     pub p50_us: f64,
     pub p90_us: f64,

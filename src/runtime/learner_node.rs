@@ -1,30 +1,41 @@
 //! Learner process: the offline phase on the dataset (the algorithm's own update, e.g.
 //! MAC-Flow's Algorithm 1), then the online phase with the same update on a replay buffer
 //! the env's transitions fill (paper appendix E; offline data can be mixed in), publishing
-//! weights every `publish_every` updates.
+//! weights every `publish_every` updates and evaluating every `eval_every`.
 //!
 //! A receiver thread (its own iceoryx2 node) moves transitions into a crossbeam channel,
-//! so the trainer never waits on IPC. The learner checkpoints atomically every
-//! `checkpoint_every` updates; restarted with `resume`, it continues from the checkpoint
-//! and refills its buffer from the transitions the service keeps in its history.
-use super::graph::RunInfo;
+//! so the trainer never waits on IPC.
+//!
+//! **Checkpoints and resumption.** The learner checkpoints atomically every
+//! `checkpoint_every` updates: the networks, the optimizers' state, the last published
+//! weights and [`LearnerState`], which records how many online transitions the updates
+//! had seen. Its random stream is reseeded from the update count at every checkpoint, so
+//! a learner resumed from one draws what an uninterrupted one would. A resumed learner
+//! refills its replay buffer from the env's rollout journal, which holds every transition
+//! as published. In lockstep, online checkpoints are taken only where an episode has just
+//! ended and every update owed has been made, and only once the journal holds every
+//! transition seen: a run resumed there (`macflow run --resume`) repeats the
+//! uninterrupted run exactly.
+use super::graph::{Phases, RunInfo};
 use super::latency::Recorder as Latency;
 use super::messages::{LearnerStatus, PROTOCOL_VERSION, Topics, TransitionHeader, TransitionLayout, phase};
 use super::ports::{self, ix};
 use super::replay::ReplayBuffer;
-use super::weights::WeightsPublisher;
+use super::weights::{Published, WeightsPublisher};
 use crate::algo::{self, Algorithm, checkpoint};
 use crate::data::Dataset;
-use crate::data::batch::DatasetSampler;
-use crate::env::{EnvOptions, make_env};
-use crate::eval::{EvalResult, evaluate};
+use crate::data::batch::{Batch, DatasetSampler};
+use crate::data::collect::{journal_rows, read_journal};
+use crate::env::{EnvOptions, MultiAgentEnv, make_env};
+use crate::eval::{EvalLog, EvalPhase, EvalResult, EvalRow, evaluate_greedy};
 use crate::fsutil::atomic_write;
+use crate::seeds::{self, Stream};
 use anyhow::{Context, Result, bail, ensure};
 use crossbeam::channel::{Receiver, RecvTimeoutError, bounded};
-use rand::SeedableRng;
+use iceoryx2::prelude::*;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -37,6 +48,29 @@ pub struct LearnerState {
     pub online_updates: usize,
     pub weights_version: u64,
     pub eval_before: Option<EvalResult>,
+    /// Online transitions (env steps 0..transitions) the updates so far have seen.
+    #[serde(default)]
+    pub transitions: u64,
+}
+
+impl LearnerState {
+    pub fn path(run_dir: &Path) -> PathBuf {
+        run_dir.join("learner_state.json")
+    }
+
+    /// The state of the run's last checkpoint, if it has one.
+    pub fn load(run_dir: &Path) -> Result<Option<Self>> {
+        let p = Self::path(run_dir);
+        if !p.exists() {
+            return Ok(None);
+        }
+        let text = std::fs::read_to_string(&p).with_context(|| format!("read {}", p.display()))?;
+        Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}", p.display()))?))
+    }
+
+    pub fn updates(&self) -> u64 {
+        (self.offline_updates + self.online_updates) as u64
+    }
 }
 
 #[derive(Debug, Serialize)]
@@ -55,7 +89,124 @@ pub struct LearnerReport {
     pub resumed: bool,
     /// Whether a resumed learner found the optimizers' state of its checkpoint.
     pub optimizer_state_restored: bool,
+    /// Transitions a resumed learner took back from the rollout journal.
+    pub transitions_refilled: u64,
 }
+
+/// The policy pool: the networks at every periodic evaluation, `policies/update_<u>.safetensors`.
+pub fn pool_checkpoint(run_dir: &Path, updates: u64) -> PathBuf {
+    run_dir.join("policies").join(format!("update_{updates:09}.safetensors"))
+}
+
+/// The learner's algorithm, progress and files.
+struct Learner<'a> {
+    run_dir: &'a Path,
+    p: &'a Phases,
+    seed: u64,
+    algo: Box<dyn Algorithm>,
+    state: LearnerState,
+    rng: ChaCha8Rng,
+    eval_env: Box<dyn MultiAgentEnv>,
+    evals: EvalLog,
+    /// The last weights published (saved with every checkpoint).
+    published: Option<Published>,
+    lat: Latency,
+}
+
+impl Learner<'_> {
+    fn updates(&self) -> u64 {
+        self.state.updates()
+    }
+
+    /// One update on `batch`; an error if any statistic is not finite.
+    fn update(&mut self, batch: &Batch, what: &str) -> Result<()> {
+        let t0 = Instant::now();
+        let (algo, rng) = (&mut self.algo, &mut self.rng);
+        let m = crate::nn::on_compute_pool(|| algo.update(batch, rng))?;
+        self.lat.record_ns(what, t0.elapsed().as_nanos() as u64);
+        if let Some((k, v)) = m.iter().find(|(_, v)| !v.is_finite()) {
+            bail!("{what} diverged at update {}: {k} = {v}", self.updates() + 1);
+        }
+        Ok(())
+    }
+
+    /// Networks, optimizers and published weights into files named by the update count
+    /// (`<run>/resume/`), then the state that names them, the commit point: a crash at
+    /// any moment leaves the previous checkpoint whole. Then `checkpoint.safetensors`
+    /// (the networks, for users) and the older files. The random stream restarts from the
+    /// update count, as a learner resumed here starts it.
+    fn checkpoint(&mut self) -> Result<()> {
+        let updates = self.updates();
+        let files = CheckpointFiles::of(self.run_dir, updates);
+        checkpoint::save_optimizers(&self.algo.optimizers(), updates, &files.optimizers)?;
+        self.algo.save(&files.networks)?;
+        if let Some(w) = &self.published {
+            w.save(&files.published)?;
+        }
+        atomic_write(
+            &LearnerState::path(self.run_dir),
+            serde_json::to_string_pretty(&self.state)?.as_bytes(),
+        )?;
+        let copy = self.run_dir.join(".checkpoint.safetensors.link");
+        let _ = std::fs::remove_file(&copy);
+        std::fs::hard_link(&files.networks, &copy).context("link checkpoint.safetensors")?;
+        std::fs::rename(&copy, self.run_dir.join(CHECKPOINT)).context("replace checkpoint.safetensors")?;
+        for e in std::fs::read_dir(self.run_dir.join(RESUME_DIR))?.flatten() {
+            if !files.holds(&e.path()) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+        self.rng = seeds::rng(self.seed, Stream::Learner, updates);
+        Ok(())
+    }
+
+    fn evaluate(&mut self) -> Result<EvalResult> {
+        let seed = seeds::seed_of(self.seed, Stream::Evaluation, 0);
+        evaluate_greedy(self.algo.as_mut(), self.eval_env.as_mut(), self.p.eval_episodes, seed)
+    }
+
+    /// An evaluation logged to `evals.csv`, with the networks kept in the policy pool.
+    fn evaluate_and_log(&mut self, phase: EvalPhase) -> Result<EvalResult> {
+        let r = self.evaluate()?;
+        let updates = self.updates();
+        if self.evals.rows().last().is_none_or(|row| row.updates != updates) {
+            self.algo.save(&pool_checkpoint(self.run_dir, updates))?;
+            self.evals.push(EvalRow::new(phase, updates, self.state.transitions, &r))?;
+        }
+        Ok(r)
+    }
+
+    /// After each update: the periodic evaluation, if one is due.
+    fn after_update(&mut self, phase: EvalPhase) -> Result<()> {
+        if self.p.eval_every > 0 && self.updates().is_multiple_of(self.p.eval_every as u64) {
+            self.evaluate_and_log(phase)?;
+        }
+        Ok(())
+    }
+}
+
+const CHECKPOINT: &str = "checkpoint.safetensors";
+const RESUME_DIR: &str = "resume";
+
+/// The files of the resumable checkpoint taken after `updates` updates.
+struct CheckpointFiles {
+    networks: PathBuf,
+    optimizers: PathBuf,
+    published: PathBuf,
+}
+
+impl CheckpointFiles {
+    fn of(run_dir: &Path, updates: u64) -> Self {
+        let f = |what: &str| run_dir.join(RESUME_DIR).join(format!("{what}-{updates:09}.safetensors"));
+        CheckpointFiles { networks: f("networks"), optimizers: f("optimizers"), published: f("published") }
+    }
+
+    fn holds(&self, path: &Path) -> bool {
+        [&self.networks, &self.optimizers, &self.published].iter().any(|p| p.as_path() == path)
+    }
+}
+const REFILLED: u8 = 1;
+const RECEIVED: u8 = 2;
 
 pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
     let info = RunInfo::load(run_dir)?;
@@ -63,41 +214,32 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
     let p = &g.phases;
     let topics = Topics::new(info.run_id);
     let node = ports::node(&format!("macflow-{:x}-learner", info.run_id))?;
-    let mut eval_env = make_env(&g.env, &EnvOptions { agent_obsk: g.agent_obsk })?;
+    let eval_env = make_env(&g.env, &EnvOptions { agent_obsk: g.agent_obsk })?;
     let spec = eval_env.spec().clone();
     let overrides = g.algo_overrides()?;
-    let mut algo = algo::make(&g.algo, &spec, g.device()?, g.seed, overrides.as_ref())?;
-    let ckpt = run_dir.join("checkpoint.safetensors");
-    let optim_path = run_dir.join("optimizer_state.safetensors");
-    let state_path = run_dir.join("learner_state.json");
-    let mut state = LearnerState::default();
-    let resumed = resume && state_path.exists();
-    let mut optimizer_restored = false;
-    if resumed {
-        let text = std::fs::read_to_string(&state_path)?;
-        state = serde_json::from_str(&text).with_context(|| format!("{}", state_path.display()))?;
-        algo.load(&ckpt).context("resume from the last checkpoint")?;
-        let updates = (state.offline_updates + state.online_updates) as u64;
-        algo.resume_at(updates);
-        let restored = optim_path.exists()
-            && checkpoint::load_optimizers(&mut algo.optimizers_mut(), updates, &optim_path)?;
-        if !restored {
-            eprintln!(
-                "learner: no optimizer state for update {updates} in {}: Adam moments restart from zero",
-                optim_path.display()
-            );
-        }
-        optimizer_restored = restored;
+    let algo = algo::make(&g.algo, &spec, g.device()?, g.seed, overrides.as_ref())?;
+    let mut l = Learner {
+        run_dir,
+        p,
+        seed: g.seed,
+        algo,
+        state: LearnerState::default(),
+        rng: seeds::rng(g.seed, Stream::Learner, 0),
+        eval_env,
+        evals: EvalLog::open(run_dir)?,
+        published: None,
+        lat: Latency::open(run_dir, "learner")?,
+    };
+    let (resumed, optimizer_restored) = if resume { restore(&mut l)? } else { (false, false) };
+    if !resumed {
+        l.evals.clear()?;
     }
-    let deployed = algo.deployed_weights()?;
+    let deployed = l.algo.deployed_weights()?;
     let mut weights =
         WeightsPublisher::new(&node, &topics, info.run_id, deployed.flat.len(), spec.n_agents())?;
-    weights.resume_from(state.weights_version);
+    weights.resume_from(l.state.weights_version);
     let status_pub =
         ix(ports::learner_status(&node, &topics)?.publisher_builder().create(), "learner status")?;
-    let mut lat = Latency::open(run_dir, "learner")?;
-    let mut rng =
-        ChaCha8Rng::seed_from_u64(g.seed ^ 0x1EA2 ^ (state.offline_updates + state.online_updates) as u64);
     let dataset = match &info.dataset {
         Some(path) => Some(Dataset::load_for(path, &spec)?),
         None => None,
@@ -105,76 +247,88 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
     let sampler = dataset.as_ref().map(DatasetSampler::new).transpose()?;
     let mut status = LearnerStatus { run_id: info.run_id, phase: phase::OFFLINE, ..Default::default() };
     let mut interrupted = false;
-    // Three atomic writes; the optimizer file is tagged with its update count, so a crash
-    // between them leaves at worst an unused optimizer file (moments restart), never a
-    // mismatched one.
-    let checkpoint = |algo: &dyn Algorithm, state: &LearnerState| -> Result<()> {
-        let updates = (state.offline_updates + state.online_updates) as u64;
-        checkpoint::save_optimizers(&algo.optimizers(), updates, &optim_path)?;
-        algo.save(&ckpt)?;
-        atomic_write(&state_path, serde_json::to_string_pretty(state)?.as_bytes())
-    };
 
     // Offline phase.
-    while state.offline_updates < p.offline_steps {
+    if p.offline_steps > 0 && p.eval_every > 0 && !resumed {
+        l.evaluate_and_log(EvalPhase::Offline)?; // the curve's first point: the initial policy
+    }
+    while l.state.offline_updates < p.offline_steps {
         if ports::stop_requested(&node, Duration::ZERO) {
             interrupted = true;
             break;
         }
         let sampler = sampler.as_ref().context("offline_steps > 0 needs a dataset")?;
-        let batch = sampler.sample(p.batch_size, &mut rng);
-        let t0 = Instant::now();
-        let m = crate::nn::on_compute_pool(|| algo.update(&batch, &mut rng))?;
-        lat.record_ns("offline_update", t0.elapsed().as_nanos() as u64);
-        if let Some((k, v)) = m.iter().find(|(_, v)| !v.is_finite()) {
-            bail!("offline training diverged at update {}: {k} = {v}", state.offline_updates + 1);
-        }
-        state.offline_updates += 1;
+        let batch = sampler.sample(p.batch_size, &mut l.rng);
+        l.update(&batch, "offline_update")?;
+        l.state.offline_updates += 1;
+        l.after_update(EvalPhase::Offline)?;
         status.updates = 0;
-        if state.offline_updates.is_multiple_of(50) {
-            status.transitions_received = state.offline_updates as u64;
+        if l.state.offline_updates.is_multiple_of(50) {
+            status.transitions_received = l.state.offline_updates as u64;
             ix(status_pub.send_copy(status), "learner status")?;
         }
-        if state.offline_updates.is_multiple_of(p.checkpoint_every) {
-            checkpoint(algo.as_ref(), &state)?;
+        if l.state.offline_updates.is_multiple_of(p.checkpoint_every) {
+            l.checkpoint()?;
         }
     }
-    let eval_seed = g.seed.wrapping_add(1_000_000);
-    if state.eval_before.is_none() && !interrupted {
-        state.eval_before = Some(evaluate(algo.as_ref(), eval_env.as_mut(), p.eval_episodes, eval_seed)?);
-        checkpoint(algo.as_ref(), &state)?;
+    if l.state.eval_before.is_none() && !interrupted {
+        l.state.eval_before = Some(l.evaluate_and_log(EvalPhase::Offline)?);
+        l.checkpoint()?;
     }
 
     // Online phase.
-    let publish = |weights: &mut WeightsPublisher,
-                   algo: &dyn Algorithm,
-                   updates: u64,
-                   lat: &mut Latency|
-     -> Result<u64> {
-        let t0 = Instant::now();
-        let w = algo.deployed_weights()?;
-        let export = t0.elapsed();
-        let t1 = Instant::now();
-        let v = weights.publish(&w, updates)?;
-        lat.record_ns("weights_export", export.as_nanos() as u64);
-        lat.record_ns("weights_publish", t1.elapsed().as_nanos() as u64);
-        Ok(v)
-    };
-    let n = spec.n_agents();
-    let (o, a) = (spec.max_obs_dim(), spec.max_action_width());
-    let layout = TransitionLayout { n, o, a, k: if spec.is_discrete() { a } else { 0 } };
-    let dims = crate::data::Dims { t: 0, n, o, a, s: spec.state_dim, k: layout.k };
+    let layout = TransitionLayout::of(&spec);
+    let dims =
+        crate::data::Dims { t: 0, n: layout.n, o: layout.o, a: layout.a, s: spec.state_dim, k: layout.k };
     let mut replay = ReplayBuffer::new(layout, dims, p.replay_capacity);
+    // Per env step: 0 not seen, REFILLED taken from the journal, RECEIVED over IPC.
+    let mut seen = vec![0u8; p.online_steps];
+    let journal = run_dir.join(super::env_node::JOURNAL);
+    // A resumed learner takes back every transition the journal holds (a whole-run resume
+    // has cut it to the checkpoint's); the service's history adds any sent since.
+    let refilled = if resumed { refill(&journal, &spec, layout, &mut replay, &mut seen)? } else { 0 };
+    ensure!(
+        refilled >= l.state.transitions,
+        "{} holds {refilled} transitions, fewer than the {} the checkpoint has seen",
+        journal.display(),
+        l.state.transitions
+    );
     let stop = Arc::new(AtomicBool::new(false));
     let (rx, receiver) = spawn_receiver(&info, layout, stop.clone())?;
-    let mut seen = vec![false; p.online_steps];
-    let (mut received, mut duplicates) = (0u64, 0u64);
+    let (mut received, mut duplicates) = (refilled, 0u64);
     let mut env_finished = false;
     let online_start = Instant::now();
-    let updates_at_start = state.online_updates;
+    let updates_at_start = l.state.online_updates;
     let mut last_connect = Instant::now();
+    // Whether the last transition taken ended an episode (lockstep checkpoints go there).
+    let mut at_episode_end = received == l.state.transitions;
+    let mut checkpoint_due = false;
+    let publish = |l: &mut Learner, weights: &mut WeightsPublisher| -> Result<u64> {
+        let t0 = Instant::now();
+        let mut w = l.algo.deployed_weights()?;
+        let export = t0.elapsed();
+        let t1 = Instant::now();
+        let updates = l.state.online_updates as u64;
+        let v = weights.publish(&w, updates)?;
+        l.lat.record_ns("weights_export", export.as_nanos() as u64);
+        l.lat.record_ns("weights_publish", t1.elapsed().as_nanos() as u64);
+        l.published = Some(Published { version: v, updates, flat: std::mem::take(&mut w.flat) });
+        Ok(v)
+    };
     if !interrupted {
-        state.weights_version = publish(&mut weights, algo.as_ref(), state.online_updates as u64, &mut lat)?;
+        // Resumed: the actors get the weights they acted with at the checkpoint.
+        match l.published.take().filter(|_| resumed) {
+            Some(w) => {
+                deployed_check(&w, &deployed)?;
+                let mut d = deployed;
+                d.flat = w.flat;
+                weights.resume_from(w.version.saturating_sub(1));
+                l.state.weights_version = weights.publish(&d, w.updates)?;
+                l.published =
+                    Some(Published { version: l.state.weights_version, updates: w.updates, flat: d.flat });
+            }
+            None => l.state.weights_version = publish(&mut l, &mut weights)?,
+        }
         status.phase = phase::ONLINE;
         let env_status = ix(ports::env_status(&node, &topics)?.subscriber_builder().create(), "env status")?;
         loop {
@@ -186,19 +340,34 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
             let update_due = |replay: &ReplayBuffer, received: u64, updates: usize| {
                 replay.len() >= min_len && (updates as u64) < p.updates_owed(received)
             };
+            if checkpoint_due
+                && (!p.lockstep || (at_episode_end && !update_due(&replay, received, l.state.online_updates)))
+                && journaled(&journal, &spec, received, p.lockstep, &node)?
+            {
+                l.state.transitions = received;
+                l.checkpoint()?;
+                checkpoint_due = false;
+            }
             // Take every transition that has arrived; in lockstep, one, and only once the
-            // updates owed to those before it are done.
+            // updates owed to those before it are done (and a checkpoint due is written).
             let mut wait = Duration::from_millis(if env_finished { 0 } else { 1 });
-            while !(p.lockstep && update_due(&replay, received, state.online_updates)) {
+            while !(p.lockstep
+                && (update_due(&replay, received, l.state.online_updates)
+                    || (checkpoint_due && at_episode_end)))
+            {
                 match rx.recv_timeout(wait) {
                     Ok((h, data)) => {
                         let seq = h.stamp.seq as usize;
                         ensure!(seq < seen.len(), "transition {seq} beyond online_steps {}", seen.len());
-                        if std::mem::replace(&mut seen[seq], true) {
-                            duplicates += 1;
-                        } else {
-                            received += 1;
-                            replay.push(&data, h.terminal != 0);
+                        match std::mem::replace(&mut seen[seq], RECEIVED) {
+                            0 => {
+                                received += 1;
+                                replay.push(&data, h.terminal != 0);
+                                at_episode_end = h.terminal != 0 || h.truncated != 0;
+                            }
+                            // The service's history repeats what the journal gave back.
+                            REFILLED => {}
+                            _ => duplicates += 1,
                         }
                         wait = Duration::ZERO;
                     }
@@ -209,23 +378,20 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
             while let Some(s) = ix(env_status.receive(), "env status")? {
                 env_finished |= s.finished != 0;
             }
-            if update_due(&replay, received, state.online_updates) {
-                let batch =
-                    replay.sample(p.batch_size, sampler.as_ref().map(|s| (s, p.offline_fraction)), &mut rng);
-                let t0 = Instant::now();
-                let m = crate::nn::on_compute_pool(|| algo.update(&batch, &mut rng))?;
-                lat.record_ns("online_update", t0.elapsed().as_nanos() as u64);
-                if let Some((k, v)) = m.iter().find(|(_, v)| !v.is_finite()) {
-                    bail!("online training diverged at update {}: {k} = {v}", state.online_updates + 1);
+            if update_due(&replay, received, l.state.online_updates) {
+                let batch = replay.sample(
+                    p.batch_size,
+                    sampler.as_ref().map(|s| (s, p.offline_fraction)),
+                    &mut l.rng,
+                );
+                l.update(&batch, "online_update")?;
+                l.state.online_updates += 1;
+                l.state.transitions = received;
+                if l.state.online_updates.is_multiple_of(p.publish_every) {
+                    l.state.weights_version = publish(&mut l, &mut weights)?;
                 }
-                state.online_updates += 1;
-                if state.online_updates.is_multiple_of(p.publish_every) {
-                    state.weights_version =
-                        publish(&mut weights, algo.as_ref(), state.online_updates as u64, &mut lat)?;
-                }
-                if state.online_updates.is_multiple_of(p.checkpoint_every) {
-                    checkpoint(algo.as_ref(), &state)?;
-                }
+                l.after_update(EvalPhase::Online)?;
+                checkpoint_due |= l.state.online_updates.is_multiple_of(p.checkpoint_every);
             } else if env_finished && received as usize >= p.online_steps {
                 break;
             }
@@ -233,8 +399,8 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
                 weights.connect_new_subscribers()?;
                 last_connect = Instant::now();
             }
-            status.updates = state.online_updates as u64;
-            status.weights_version = state.weights_version;
+            status.updates = l.state.online_updates as u64;
+            status.weights_version = l.state.weights_version;
             status.transitions_received = received;
             ix(status_pub.send_copy(status), "learner status")?;
         }
@@ -242,33 +408,105 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
     stop.store(true, Ordering::Relaxed);
     let _ = receiver.join();
     let online_seconds = online_start.elapsed().as_secs_f64();
-    let eval_after = if interrupted {
-        None
-    } else {
-        Some(evaluate(algo.as_ref(), eval_env.as_mut(), p.eval_episodes, eval_seed)?)
-    };
-    checkpoint(algo.as_ref(), &state)?;
-    lat.save()?;
+    let eval_after = if interrupted { None } else { Some(l.evaluate_and_log(EvalPhase::Online)?) };
+    l.state.transitions = received;
+    // Interrupted, a lockstep learner keeps its last (exactly resumable) checkpoint; any
+    // other keeps its progress if the journal holds what it has seen.
+    if !interrupted || (!p.lockstep && journal_rows(&spec, &journal)? as u64 >= received) {
+        l.checkpoint()?;
+    }
+    l.lat.save()?;
     status.phase = phase::DONE;
     status.eval_done = eval_after.is_some() as u32;
     status.eval_return = eval_after.as_ref().map_or(f64::NAN, |e| e.mean_return);
     ix(status_pub.send_copy(status), "learner status")?;
     let report = LearnerReport {
-        offline_updates: state.offline_updates,
-        online_updates: state.online_updates,
-        weights_version: state.weights_version,
-        eval_before: state.eval_before.clone(),
+        offline_updates: l.state.offline_updates,
+        online_updates: l.state.online_updates,
+        weights_version: l.state.weights_version,
+        eval_before: l.state.eval_before.clone(),
         eval_after,
         transitions_received: received,
         duplicate_transitions: duplicates,
-        updates_per_second_online: (state.online_updates - updates_at_start) as f64
+        updates_per_second_online: (l.state.online_updates - updates_at_start) as f64
             / online_seconds.max(1e-9),
         interrupted,
         resumed,
         optimizer_state_restored: optimizer_restored,
+        transitions_refilled: refilled,
     };
     atomic_write(&run_dir.join("learner_report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     Ok(report)
+}
+
+/// Restores the last checkpoint, if there is one: networks, optimizers, state, random
+/// stream; evaluations past it are dropped (they will be made again). Returns whether it
+/// resumed and whether the optimizers' state was found.
+fn restore(l: &mut Learner) -> Result<(bool, bool)> {
+    let Some(state) = LearnerState::load(l.run_dir)? else { return Ok((false, false)) };
+    let updates = state.updates();
+    let files = CheckpointFiles::of(l.run_dir, updates);
+    l.algo.load(&files.networks).context("resume from the last checkpoint")?;
+    l.algo.resume_at(updates);
+    let optim = &files.optimizers;
+    let restored =
+        optim.exists() && checkpoint::load_optimizers(&mut l.algo.optimizers_mut(), updates, optim)?;
+    l.published = Published::load(&files.published)?;
+    if !restored {
+        eprintln!(
+            "learner: no optimizer state for update {updates} in {}: Adam moments restart from zero",
+            optim.display()
+        );
+    }
+    l.state = state;
+    l.rng = seeds::rng(l.seed, Stream::Learner, updates);
+    l.evals.keep_until(updates)?;
+    Ok((true, restored))
+}
+
+fn deployed_check(w: &Published, d: &crate::algo::deploy::DeployedWeights) -> Result<()> {
+    ensure!(
+        w.flat.len() == d.flat.len(),
+        "published_weights.safetensors holds {} weights, the policy has {}",
+        w.flat.len(),
+        d.flat.len()
+    );
+    Ok(())
+}
+
+/// Refills `replay` from the rollout journal, in order; returns the transitions taken.
+fn refill(
+    journal: &Path,
+    spec: &crate::env::EnvSpec,
+    layout: TransitionLayout,
+    replay: &mut ReplayBuffer,
+    seen: &mut [u8],
+) -> Result<u64> {
+    let rows = read_journal(spec, journal, Some(seen.len()), |row| {
+        replay.push(&layout.from_journal_row(row), row.terminal);
+        Ok(())
+    })?;
+    seen[..rows].fill(REFILLED);
+    Ok(rows as u64)
+}
+
+/// Whether the rollout journal holds the first `transitions` transitions; in lockstep
+/// this waits for the env to journal them (it does so right after sending each).
+fn journaled(
+    journal: &Path,
+    spec: &crate::env::EnvSpec,
+    transitions: u64,
+    wait: bool,
+    node: &Node<super::ports::Ipc>,
+) -> Result<bool> {
+    loop {
+        if journal_rows(spec, journal)? as u64 >= transitions {
+            return Ok(true);
+        }
+        if !wait || ports::stop_requested(node, Duration::from_micros(200)) {
+            return Ok(false);
+        }
+    }
 }
 
 type Transition = (TransitionHeader, Vec<f32>);

@@ -156,6 +156,34 @@ pub struct TransitionLayout {
 }
 
 impl TransitionLayout {
+    /// The layout of `spec`'s transitions.
+    pub fn of(spec: &crate::env::EnvSpec) -> Self {
+        let a = spec.max_action_width();
+        TransitionLayout {
+            n: spec.n_agents(),
+            o: spec.max_obs_dim(),
+            a,
+            k: if spec.is_discrete() { a } else { 0 },
+        }
+    }
+
+    /// The transition a rollout journal row records, as the env published it.
+    pub fn from_journal_row(&self, row: &crate::data::collect::JournalRow) -> Vec<f32> {
+        let mut data = vec![0.0f32; self.len()];
+        let [obs, act, rew, next, legal, next_legal] = self.split_mut(&mut data);
+        obs.copy_from_slice(&row.obs);
+        act.copy_from_slice(&row.actions);
+        rew.copy_from_slice(&row.rewards);
+        next.copy_from_slice(&row.next_obs);
+        for (d, &m) in legal.iter_mut().zip(&row.legal) {
+            *d = m as f32;
+        }
+        for (d, &m) in next_legal.iter_mut().zip(&row.next_legal) {
+            *d = m as f32;
+        }
+        data
+    }
+
     pub fn len(&self) -> usize {
         2 * self.n * self.o + self.n * self.a + self.n + 2 * self.n * self.k
     }

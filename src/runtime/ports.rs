@@ -5,6 +5,7 @@ use super::messages::{
     ActionMsg, EnvStatus, LearnerStatus, Observation, Topics, TransitionHeader, WeightsHeader,
 };
 use anyhow::{Context, Result};
+use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
@@ -65,6 +66,23 @@ pub fn cleanup_dead_nodes() -> usize {
         CallbackProgression::Continue
     });
     cleaned
+}
+
+/// How many live iceoryx2 nodes belong to run `run_id` (every node of a run is named
+/// `macflow-<run id>-<role>`).
+pub fn live_nodes_of(run_id: u64) -> usize {
+    quiet();
+    let prefix = format!("macflow-{run_id:x}-");
+    let mut live = 0;
+    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
+        if let NodeState::<Ipc>::Alive(view) = &state
+            && view.details().as_ref().is_some_and(|d| d.name().as_str().starts_with(&prefix))
+        {
+            live += 1;
+        }
+        CallbackProgression::Continue
+    });
+    live
 }
 
 /// Agent i's observations: the newest one is kept for a (re)starting actor.

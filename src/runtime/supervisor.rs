@@ -24,7 +24,7 @@ const POLL: Duration = Duration::from_millis(20);
 /// How long a stopping process may take before it is killed.
 const STOP_GRACE: Duration = Duration::from_secs(30);
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct Restart {
     pub process: String,
     /// From the last check that saw it alive to the new process being spawned.
@@ -33,7 +33,7 @@ pub struct Restart {
 }
 
 /// `report.json` of a run.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, serde::Deserialize)]
 pub struct RunReport {
     pub run_id: String,
     pub run_dir: PathBuf,
@@ -49,6 +49,9 @@ pub struct RunReport {
     pub restarts: Vec<Restart>,
     pub dead_nodes_cleaned: usize,
     pub interrupted: bool,
+    /// Continued with `macflow run --resume` (this report covers the last launch).
+    #[serde(default)]
+    pub resumed: bool,
     pub seconds: f64,
 }
 
@@ -84,8 +87,36 @@ impl Prepared {
 /// Everything before the first process starts: the graph is checked, the dataset made if
 /// absent, stale shared memory cleaned, the run directory and its `run.json` written.
 pub fn prepare(graph_file: &Path, progress: bool) -> Result<Prepared> {
+    prepare_in(graph_file, None, progress)
+}
+
+/// [`prepare`], in `run_dir` if given (which must not hold a run yet) instead of a new
+/// `<out>/<name>-<run id>/`.
+pub fn prepare_in(graph_file: &Path, run_dir: Option<&Path>, progress: bool) -> Result<Prepared> {
     let graph = Graph::load(graph_file)?;
     graph.validate(graph_file)?;
+    let bin_dir = binaries()?;
+    let dataset = ensure_dataset(&graph, progress)?;
+    let dead_nodes_cleaned = clean_stale();
+    let run_id: u64 = rand::random::<u64>() ^ std::process::id() as u64;
+    let run_dir = match run_dir {
+        Some(d) => {
+            if RunInfo::path(d).exists() {
+                bail!("{} already holds a run (resume it with macflow run --resume)", d.display());
+            }
+            d.to_path_buf()
+        }
+        None => graph.out.join(format!("{}-{run_id:016x}", graph.name)),
+    };
+    std::fs::create_dir_all(run_dir.join("logs")).with_context(|| format!("create {}", run_dir.display()))?;
+    let info = RunInfo { run_id, graph_file: graph_file.to_path_buf(), graph: graph.clone(), dataset };
+    info.save(&run_dir)?;
+    let n = graph.env_spec()?.n_agents();
+    Ok(Prepared { info, run_dir, bin_dir, n_agents: n, dead_nodes_cleaned })
+}
+
+/// The directory of the runtime's binaries (next to this one), checked.
+fn binaries() -> Result<PathBuf> {
     let bin_dir = std::env::current_exe()?.parent().context("executable directory")?.to_path_buf();
     for b in ["macflow-env", "macflow-actor", "macflow-learner"] {
         if !bin_dir.join(b).exists() {
@@ -96,32 +127,113 @@ pub fn prepare(graph_file: &Path, progress: bool) -> Result<Prepared> {
             );
         }
     }
-    let dataset = ensure_dataset(&graph, progress)?;
-    let dead_nodes_cleaned = ports::cleanup_dead_nodes();
+    Ok(bin_dir)
+}
+
+/// Removes what crashed runs left in shared memory; returns the dead nodes cleaned.
+fn clean_stale() -> usize {
+    let cleaned = ports::cleanup_dead_nodes();
     // Wake-up words no live process holds are a crashed run's (see `futex`).
     super::futex::remove_stale();
-    let run_id: u64 = rand::random::<u64>() ^ std::process::id() as u64;
-    let run_dir = graph.out.join(format!("{}-{run_id:016x}", graph.name));
-    std::fs::create_dir_all(run_dir.join("logs")).with_context(|| format!("create {}", run_dir.display()))?;
-    let info = RunInfo { run_id, graph_file: graph_file.to_path_buf(), graph: graph.clone(), dataset };
-    info.save(&run_dir)?;
-    let n = graph.env_spec()?.n_agents();
-    Ok(Prepared { info, run_dir, bin_dir, n_agents: n, dead_nodes_cleaned })
+    cleaned
 }
 
 /// Checks everything before any process starts, then runs the graph to completion.
 pub fn run(graph_file: &Path, progress: bool) -> Result<RunReport> {
+    launch(prepare(graph_file, progress)?, false, progress)
+}
+
+/// [`run`] in a given run directory (see [`prepare_in`]).
+pub fn run_in(graph_file: &Path, run_dir: &Path, progress: bool) -> Result<RunReport> {
+    launch(prepare_in(graph_file, Some(run_dir), progress)?, false, progress)
+}
+
+/// Whether the run in `run_dir` completed (its learner finished uninterrupted).
+pub fn is_complete(run_dir: &Path) -> bool {
+    let learner = read_json(&run_dir.join("learner_report.json"));
+    learner.get("interrupted").and_then(|v| v.as_bool()) == Some(false)
+        && run_dir.join("report.json").exists()
+}
+
+/// `macflow run --resume <run dir>`: continues a run whose processes all died (a killed
+/// supervisor, a machine restart) under the same run id. The learner resumes from its
+/// last checkpoint; the rollout journal is cut to the transitions that checkpoint had
+/// seen, so the env continues from there and the learner refills its replay buffer from
+/// it; evaluations after the checkpoint are made again. A complete run is left as it is.
+/// In lockstep, the resumed run ends as the uninterrupted one would (see `learner_node`).
+pub fn resume(run_dir: &Path, progress: bool) -> Result<RunReport> {
+    let info = RunInfo::load(run_dir)?;
+    if is_complete(run_dir) {
+        return serde_json::from_value(read_json(&run_dir.join("report.json")))
+            .with_context(|| format!("{}", run_dir.join("report.json").display()));
+    }
+    // The processes of a supervisor that was just killed stop on their own (their
+    // parent-death signal); wait for them before touching their files.
+    let until = Instant::now() + STOP_GRACE;
+    while ports::live_nodes_of(info.run_id) > 0 {
+        if Instant::now() > until {
+            bail!(
+                "run {:016x} in {} is still running; stop it before resuming",
+                info.run_id,
+                run_dir.display()
+            );
+        }
+        std::thread::sleep(POLL);
+    }
+    let spec = info.graph.env_spec()?;
+    let journal = run_dir.join(super::env_node::JOURNAL);
+    let state = super::learner_node::LearnerState::load(run_dir)?;
+    match &state {
+        Some(s) if journal.exists() => {
+            crate::data::collect::truncate_journal(&spec, &journal, s.transitions as usize)
+                .context("resume: the rollout journal is behind the learner's checkpoint")?
+        }
+        Some(s) if s.transitions > 0 => bail!(
+            "resume: {} is missing, but the learner's checkpoint has seen {} transitions",
+            journal.display(),
+            s.transitions
+        ),
+        // No online data behind the checkpoint: the online phase starts afresh.
+        _ => remove_if_present(&journal)?,
+    }
+    for stale in ["rollouts.safetensors", "env_report.json", "learner_report.json", "report.json"] {
+        remove_if_present(&run_dir.join(stale))?;
+    }
+    let dead_nodes_cleaned = clean_stale();
+    let prepared = Prepared {
+        n_agents: spec.n_agents(),
+        info,
+        run_dir: run_dir.to_path_buf(),
+        bin_dir: binaries()?,
+        dead_nodes_cleaned,
+    };
+    launch(prepared, state.is_some(), progress)
+}
+
+fn remove_if_present(path: &Path) -> Result<()> {
+    match std::fs::remove_file(path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            Err(e).with_context(|| format!("remove {}", path.display()))
+        }
+        _ => Ok(()),
+    }
+}
+
+/// Launches the run's processes (the learner resuming from the run's checkpoint when
+/// `resumed`, the env from its journal when there is one) and supervises them to the end.
+fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport> {
     let start = Instant::now();
-    let Prepared { info, run_dir, bin_dir, n_agents: n, dead_nodes_cleaned } = prepare(graph_file, progress)?;
+    let Prepared { info, run_dir, bin_dir, n_agents: n, dead_nodes_cleaned } = prepared;
     let (graph, run_id) = (info.graph.clone(), info.run_id);
     if progress {
         eprintln!(
-            "run {run_id:016x}: {} with {} ({n} agents), {} offline updates then {} online env steps → {}",
+            "run {run_id:016x}: {} with {} ({n} agents), {} offline updates then {} online env steps → {}{}",
             graph.env,
             graph.algo,
             graph.phases.offline_steps,
             graph.phases.online_steps,
-            run_dir.display()
+            run_dir.display(),
+            if resumed { " (resumed)" } else { "" }
         );
         if dead_nodes_cleaned > 0 {
             eprintln!("cleaned the shared-memory resources of {dead_nodes_cleaned} dead iceoryx2 node(s)");
@@ -134,18 +246,25 @@ pub fn run(graph_file: &Path, progress: bool) -> Result<RunReport> {
     let learner_status =
         ix(ports::learner_status(&node, &topics)?.subscriber_builder().create(), "learner status")?;
     let dir = run_dir.display().to_string();
+    let with_resume = |mut args: Vec<String>, yes: bool| {
+        if yes {
+            args.push("--resume".into());
+        }
+        args
+    };
+    let env_resumes = run_dir.join(super::env_node::JOURNAL).exists();
     let mut procs = vec![spawn(
         &bin_dir,
         &run_dir,
         "learner",
         "macflow-learner",
-        vec!["--run-dir".into(), dir.clone()],
-        0,
+        with_resume(vec!["--run-dir".into(), dir.clone()], resumed),
     )?];
-    procs.push(spawn(&bin_dir, &run_dir, "env", "macflow-env", vec!["--run-dir".into(), dir.clone()], 0)?);
+    let env_args = with_resume(vec!["--run-dir".into(), dir.clone()], env_resumes);
+    procs.push(spawn(&bin_dir, &run_dir, "env", "macflow-env", env_args)?);
     for i in 0..n {
         let args = vec!["--run-dir".into(), dir.clone(), "--agent".into(), i.to_string()];
-        procs.push(spawn(&bin_dir, &run_dir, &format!("actor_{i}"), "macflow-actor", args, 0)?);
+        procs.push(spawn(&bin_dir, &run_dir, &format!("actor_{i}"), "macflow-actor", args)?);
     }
     let bar = if progress {
         indicatif::ProgressBar::new_spinner()
@@ -196,7 +315,9 @@ pub fn run(graph_file: &Path, progress: bool) -> Result<RunReport> {
                 "env" => "macflow-env",
                 _ => "macflow-actor",
             };
-            *p = spawn(&bin_dir, &run_dir, &p.name, bin, args, p.restarts + 1)?;
+            let times = p.restarts + 1;
+            *p = spawn(&bin_dir, &run_dir, &p.name, bin, args)?;
+            p.restarts = times;
             restarts.push(Restart {
                 process: p.name.clone(),
                 detected_within_ms: last_seen.elapsed().as_secs_f64() * 1e3,
@@ -223,7 +344,11 @@ pub fn run(graph_file: &Path, progress: bool) -> Result<RunReport> {
     if let Some(e) = failure {
         return Err(e);
     }
-    let report = summarize(&run_dir, &info, restarts, dead_nodes_cleaned, interrupted, start)?;
+    let report = summarize(&run_dir, &info, restarts, dead_nodes_cleaned, interrupted, resumed, start)?;
+    if !report.interrupted {
+        // Complete: the rollouts file holds every journaled row.
+        remove_if_present(&run_dir.join(super::env_node::JOURNAL))?;
+    }
     Ok(report)
 }
 
@@ -263,25 +388,14 @@ impl Rates {
     }
 }
 
-fn spawn(
-    bin_dir: &Path,
-    run_dir: &Path,
-    name: &str,
-    bin: &str,
-    args: Vec<String>,
-    restarts: usize,
-) -> Result<Proc> {
+fn spawn(bin_dir: &Path, run_dir: &Path, name: &str, bin: &str, args: Vec<String>) -> Result<Proc> {
     let log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(run_dir.join("logs").join(format!("{name}.log")))
         .with_context(|| format!("open the log of {name}"))?;
     let mut cmd = Command::new(bin_dir.join(bin));
-    cmd.args(&args)
-        .env("MACFLOW_RESTART", restarts.to_string())
-        .stdin(Stdio::null())
-        .stdout(log.try_clone()?)
-        .stderr(log);
+    cmd.args(&args).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
     // SAFETY: prctl is async-signal-safe; it only sets this child's parent-death signal,
     // so no process outlives a supervisor that was killed.
     unsafe {
@@ -292,7 +406,7 @@ fn spawn(
         });
     }
     let child = cmd.spawn().with_context(|| format!("start {bin}"))?;
-    Ok(Proc { name: name.to_string(), args, child, done: false, restarts })
+    Ok(Proc { name: name.to_string(), args, child, done: false, restarts: 0 })
 }
 
 /// SIGTERM to every live child (iceoryx2 turns it into a termination request each loop
@@ -357,6 +471,7 @@ fn summarize(
     restarts: Vec<Restart>,
     dead_nodes_cleaned: usize,
     interrupted: bool,
+    resumed: bool,
     start: Instant,
 ) -> Result<RunReport> {
     let env_report = read_json(&run_dir.join("env_report.json"));
@@ -379,6 +494,7 @@ fn summarize(
         learner_report,
         restarts,
         dead_nodes_cleaned,
+        resumed,
         seconds: start.elapsed().as_secs_f64(),
     };
     crate::fsutil::atomic_write(

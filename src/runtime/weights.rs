@@ -162,3 +162,45 @@ impl WeightsSubscriber {
         self.current.as_ref().map(|s| (s.user_header(), s.payload()))
     }
 }
+
+/// The last weights a learner published, kept with its checkpoint, so that a resumed run's actors act with the
+/// very weights they would have acted with (in lockstep, those of an earlier update than
+/// the checkpoint's).
+pub struct Published {
+    pub version: u64,
+    pub updates: u64,
+    pub flat: Vec<f32>,
+}
+
+impl Published {
+    pub fn save(&self, path: &std::path::Path) -> Result<()> {
+        use safetensors::tensor::{Dtype, TensorView};
+        let bytes: Vec<u8> = self.flat.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let view = TensorView::new(Dtype::F32, vec![self.flat.len()], &bytes)?;
+        let meta = std::collections::HashMap::from([
+            ("version".to_string(), self.version.to_string()),
+            ("updates".to_string(), self.updates.to_string()),
+        ]);
+        let out = safetensors::serialize([("flat", view)], Some(meta))?;
+        crate::fsutil::atomic_write(path, &out)
+    }
+
+    /// `None` if there is no file at `p`.
+    pub fn load(p: &std::path::Path) -> Result<Option<Self>> {
+        use anyhow::Context;
+        if !p.exists() {
+            return Ok(None);
+        }
+        let bytes = std::fs::read(p).with_context(|| format!("read {}", p.display()))?;
+        let bad = || anyhow::anyhow!("{} is not a published-weights file", p.display());
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|_| bad())?;
+        let meta = header.metadata().as_ref().ok_or_else(bad)?;
+        let num = |k: &str| meta.get(k).and_then(|v| v.parse::<u64>().ok()).ok_or_else(bad);
+        let (version, updates) = (num("version")?, num("updates")?);
+        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|_| bad())?;
+        let flat = st.tensor("flat").map_err(|_| bad())?;
+        let flat =
+            flat.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        Ok(Some(Published { version, updates, flat }))
+    }
+}

@@ -1,0 +1,602 @@
+//! Benchmark datasets of graded quality, made by one command from behaviour policies this
+//! project trains itself (`macflow dataset make <recipe.toml>`), by the recipe D4RL's and
+//! OMAR's datasets follow:
+//!
+//! 1. **Behaviour training**: MATD3 online from scratch through the process graph, in
+//!    lockstep (so a recipe and a seed give the same policies), evaluated every
+//!    `eval_every` updates with its exploration noise off; every evaluation keeps the
+//!    networks (the policy pool, `<behaviour run>/policies/`).
+//! 2. **Expert** = the best-evaluating pool checkpoint; **Medium** = among the checkpoints
+//!    up to the Expert's, the one whose evaluation return is closest to
+//!    `random + medium_fraction × (expert − random)`, where `random` is the uniform random
+//!    policy's return on the same evaluation episodes (D4RL's normalized score: a Medium
+//!    policy scores `100 × medium_fraction`). Each collects at least `transitions`
+//!    transitions (whole episodes) with Gaussian noise of std `collect_noise` on its
+//!    actions, as the behaviour policy explored.
+//! 3. **Medium-Replay** = the behaviour run's own rollouts up to the Medium checkpoint:
+//!    every episode that ended within the env steps that checkpoint had seen.
+//! 4. **Medium-Expert** = Medium's rows followed by Expert's.
+//! 5. **Random** = at least `transitions` transitions of the uniform random policy.
+//!
+//! Everything lands in `<data_dir>/<scenario>/<kind>.safetensors` with provenance in each
+//! file's metadata, and `<data_dir>/<scenario>/datasets.json` indexes them (file, sha256,
+//! transitions, episodes, returns, checkpoint and its evaluation). Every file is written
+//! atomically; a second call finds what is made and skips it; a call after a kill resumes
+//! the behaviour run from its last checkpoint (exactly, as it runs in lockstep) and
+//! collects again a dataset that was being collected.
+use crate::data::Dataset;
+use crate::data::collect::{Until, collect_until};
+use crate::env::{EnvOptions, RandomPolicy, make_env};
+use crate::eval::{EvalLog, EvalRow, evaluate_policy};
+use crate::fsutil::atomic_write;
+use crate::runtime::{learner_node::pool_checkpoint, supervisor};
+use crate::seeds::{self, Stream};
+use anyhow::{Context, Result, bail, ensure};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// The dataset kinds, in the order they are made (a kind's inputs come before it).
+pub const KINDS: &[&str] = &["random", "expert", "medium", "medium-replay", "medium-expert"];
+
+/// A recipe: `configs/datasets/<scenario>.toml`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Recipe {
+    /// Names the output folders: `<data_dir>/<scenario>/`, `<run_dir>/<scenario>/`.
+    pub scenario: String,
+    /// Environment id (`macflow env list`).
+    pub env: String,
+    #[serde(default = "one")]
+    pub agent_obsk: usize,
+    /// Seeds the behaviour run and every collection.
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default = "data_dir")]
+    pub data_dir: PathBuf,
+    #[serde(default = "run_dir")]
+    pub run_dir: PathBuf,
+    /// The kinds to make, a subset of [`KINDS`].
+    pub kinds: Vec<String>,
+    /// Transitions each collected kind holds at least (whole episodes); Medium-Expert
+    /// holds both of its parts.
+    #[serde(default = "transitions")]
+    pub transitions: usize,
+    /// Medium's normalized score: the fraction of the way from the random policy's return
+    /// to the Expert's.
+    #[serde(default = "medium_fraction")]
+    pub medium_fraction: f64,
+    /// Std of the Gaussian noise on the checkpoints' actions while collecting.
+    #[serde(default = "collect_noise")]
+    pub collect_noise: f64,
+    /// The behaviour run: a process graph's algorithm and phases (`offline_steps` is 0).
+    pub behaviour: BehaviourRun,
+}
+
+/// The behaviour run's part of a process graph (see `runtime::graph`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BehaviourRun {
+    #[serde(default = "matd3")]
+    pub algo: String,
+    #[serde(default)]
+    pub algo_config: toml::Table,
+    /// `[phases]` of the graph, without `offline_steps` (always 0 here).
+    pub phases: toml::Table,
+    #[serde(default)]
+    pub runtime: toml::Table,
+}
+
+fn one() -> usize {
+    1
+}
+fn data_dir() -> PathBuf {
+    "data".into()
+}
+fn run_dir() -> PathBuf {
+    "runs/datasets".into()
+}
+fn transitions() -> usize {
+    1_000_000
+}
+fn medium_fraction() -> f64 {
+    0.4
+}
+fn collect_noise() -> f64 {
+    0.1
+}
+fn matd3() -> String {
+    "matd3".into()
+}
+
+impl Recipe {
+    /// Reads and checks `path`; every error names the file and the key.
+    pub fn load(path: &Path) -> Result<Recipe> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read recipe {}", path.display()))?;
+        let r: Recipe = toml::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end()))?;
+        r.check(path)?;
+        Ok(r)
+    }
+
+    fn check(&self, path: &Path) -> Result<()> {
+        let f = path.display();
+        make_env(&self.env, &EnvOptions { agent_obsk: self.agent_obsk })
+            .with_context(|| format!("{f}: env"))?;
+        ensure!(!self.kinds.is_empty(), "{f}: kinds is empty; choose from {}", KINDS.join(", "));
+        for k in &self.kinds {
+            ensure!(
+                KINDS.contains(&k.as_str()),
+                "{f}: kinds: unknown kind '{k}'; known: {}",
+                KINDS.join(", ")
+            );
+        }
+        ensure!(self.transitions > 0, "{f}: transitions must be positive");
+        ensure!(
+            self.medium_fraction > 0.0 && self.medium_fraction < 1.0,
+            "{f}: medium_fraction must be in (0, 1), got {}",
+            self.medium_fraction
+        );
+        ensure!(self.collect_noise >= 0.0, "{f}: collect_noise must be ≥ 0");
+        let ph = &self.behaviour.phases;
+        ensure!(
+            !ph.contains_key("offline_steps"),
+            "{f}: behaviour.phases.offline_steps: a behaviour run trains online from scratch"
+        );
+        ensure!(
+            ph.get("lockstep").is_none_or(|v| v.as_bool() == Some(true)),
+            "{f}: behaviour.phases.lockstep must be true (a recipe and a seed give the same datasets)"
+        );
+        ensure!(
+            ph.get("eval_every").and_then(|v| v.as_integer()).is_some_and(|v| v > 0),
+            "{f}: behaviour.phases.eval_every must be a positive integer (the policy pool)"
+        );
+        if self.needs_behaviour() {
+            let graph: crate::runtime::graph::Graph =
+                toml::Value::Table(self.behaviour_graph())
+                    .try_into()
+                    .map_err(|e| anyhow::anyhow!("{f}: [behaviour]: {}", e.to_string().trim_end()))?;
+            graph.validate(path).with_context(|| format!("{f}: [behaviour]"))?;
+        }
+        Ok(())
+    }
+
+    /// The recipe at toy size (`--tiny`): the same pipeline in a couple of minutes, into
+    /// `<scenario>-tiny` folders so that it never mixes with full-size files.
+    pub fn tiny(mut self) -> Recipe {
+        self.scenario = format!("{}-tiny", self.scenario);
+        self.transitions = 2_000;
+        self.behaviour.algo_config.insert("hidden".into(), toml::Value::Array(vec![32.into(), 32.into()]));
+        for (k, v) in [
+            ("online_steps", 3_000),
+            ("learning_starts", 500),
+            ("batch_size", 64),
+            ("eval_every", 500),
+            ("eval_episodes", 2),
+            ("checkpoint_every", 500),
+            ("publish_every", 50),
+        ] {
+            self.behaviour.phases.insert(k.into(), toml::Value::Integer(v));
+        }
+        self
+    }
+
+    fn needs_behaviour(&self) -> bool {
+        self.kinds.iter().any(|k| k != "random")
+    }
+
+    pub fn out_dir(&self) -> PathBuf {
+        self.data_dir.join(&self.scenario)
+    }
+
+    pub fn behaviour_dir(&self) -> PathBuf {
+        self.run_dir.join(&self.scenario).join("behaviour")
+    }
+
+    /// The behaviour run's process graph (TOML table).
+    fn behaviour_graph(&self) -> toml::Table {
+        let mut phases = self.behaviour.phases.clone();
+        phases.insert("offline_steps".into(), 0.into());
+        phases.insert("lockstep".into(), true.into());
+        let mut g = toml::Table::new();
+        g.insert("name".into(), format!("{}-behaviour", self.scenario).into());
+        g.insert("env".into(), self.env.clone().into());
+        g.insert("agent_obsk".into(), (self.agent_obsk as i64).into());
+        g.insert("algo".into(), self.behaviour.algo.clone().into());
+        g.insert("algo_config".into(), self.behaviour.algo_config.clone().into());
+        g.insert("seed".into(), (self.seed as i64).into());
+        g.insert("out".into(), self.run_dir.join(&self.scenario).display().to_string().into());
+        g.insert("phases".into(), phases.into());
+        g.insert("runtime".into(), self.behaviour.runtime.clone().into());
+        g
+    }
+}
+
+/// One dataset's entry in `datasets.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DatasetEntry {
+    pub file: PathBuf,
+    pub sha256: String,
+    pub transitions: usize,
+    pub episodes: usize,
+    pub return_mean: f64,
+    pub return_std: f64,
+    pub return_min: f64,
+    pub return_max: f64,
+    /// The pool checkpoint the data came from (Expert, Medium; Medium-Replay's cut point).
+    pub checkpoint: Option<CheckpointRef>,
+    pub collect_noise: Option<f64>,
+    pub seed: Option<u64>,
+}
+
+/// A pool checkpoint with its evaluation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointRef {
+    pub path: PathBuf,
+    pub sha256: String,
+    pub eval: EvalRow,
+}
+
+/// `<data_dir>/<scenario>/datasets.json`.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct Index {
+    pub scenario: String,
+    pub env: String,
+    /// The recipe as it was used.
+    pub recipe: Option<Recipe>,
+    pub behaviour_run: Option<PathBuf>,
+    /// The uniform random policy's return on the behaviour run's evaluation episodes.
+    pub random_return: Option<f64>,
+    pub kinds: BTreeMap<String, DatasetEntry>,
+    pub program: String,
+}
+
+impl Index {
+    pub fn path(out_dir: &Path) -> PathBuf {
+        out_dir.join("datasets.json")
+    }
+
+    pub fn load(out_dir: &Path) -> Result<Option<Index>> {
+        let p = Self::path(out_dir);
+        if !p.exists() {
+            return Ok(None);
+        }
+        let text = std::fs::read_to_string(&p).with_context(|| format!("read {}", p.display()))?;
+        Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}", p.display()))?))
+    }
+
+    fn save(&self, out_dir: &Path) -> Result<()> {
+        atomic_write(&Self::path(out_dir), serde_json::to_string_pretty(self)?.as_bytes())
+    }
+}
+
+/// The hex SHA-256 of a file.
+pub fn sha256_file(path: &Path) -> Result<String> {
+    use sha2::{Digest, Sha256};
+    let mut f = std::fs::File::open(path).with_context(|| format!("open {}", path.display()))?;
+    let mut h = Sha256::new();
+    std::io::copy(&mut f, &mut h).with_context(|| format!("read {}", path.display()))?;
+    Ok(format!("{:x}", h.finalize()))
+}
+
+/// The Expert row: the best evaluation return (the earliest of equals).
+pub fn pick_expert(rows: &[EvalRow]) -> Result<&EvalRow> {
+    rows.iter()
+        .reduce(|best, r| if r.mean_return > best.mean_return { r } else { best })
+        .context("the behaviour run has no evaluations")
+}
+
+/// The Medium row: among the rows up to the Expert's update count, the one whose return
+/// is closest to `random + fraction × (expert − random)` (the earliest of equals).
+pub fn pick_medium<'a>(rows: &'a [EvalRow], expert: &'a EvalRow, random: f64, fraction: f64) -> &'a EvalRow {
+    let target = random + fraction * (expert.mean_return - random);
+    rows.iter()
+        .filter(|r| r.updates <= expert.updates)
+        .reduce(
+            |best, r| {
+                if (r.mean_return - target).abs() < (best.mean_return - target).abs() { r } else { best }
+            },
+        )
+        .unwrap_or(expert)
+}
+
+/// What `make` did.
+#[derive(Debug, Serialize)]
+pub struct MakeReport {
+    pub out_dir: PathBuf,
+    pub made: Vec<String>,
+    pub already_present: Vec<String>,
+}
+
+/// `macflow dataset make`: makes the recipe's `kinds` (or `only`, a subset), skipping
+/// what is made.
+pub fn make(
+    recipe_file: &Path,
+    recipe: &Recipe,
+    only: Option<&[String]>,
+    progress: bool,
+) -> Result<MakeReport> {
+    let kinds: Vec<String> = match only {
+        Some(only) => {
+            for k in only {
+                ensure!(
+                    KINDS.contains(&k.as_str()),
+                    "--kinds: unknown kind '{k}'; known: {}",
+                    KINDS.join(", ")
+                );
+            }
+            only.to_vec()
+        }
+        None => recipe.kinds.clone(),
+    };
+    let out = recipe.out_dir();
+    std::fs::create_dir_all(&out).with_context(|| format!("create {}", out.display()))?;
+    let mut index = Index::load(&out)?.unwrap_or_default();
+    index.scenario = recipe.scenario.clone();
+    index.env = recipe.env.clone();
+    index.recipe = Some(recipe.clone());
+    index.program = format!("macflow {}", env!("CARGO_PKG_VERSION"));
+    let mut report = MakeReport { out_dir: out.clone(), made: vec![], already_present: vec![] };
+    // A kind's inputs are made first, in KINDS order.
+    let mut wanted: Vec<&str> = KINDS.iter().copied().filter(|k| kinds.iter().any(|w| w == k)).collect();
+    if wanted.contains(&"medium-expert") {
+        for dep in ["expert", "medium"] {
+            if !wanted.contains(&dep) {
+                wanted.push(dep);
+            }
+        }
+        wanted.sort_by_key(|k| KINDS.iter().position(|x| x == k));
+    }
+    let spec = make_env(&recipe.env, &EnvOptions { agent_obsk: recipe.agent_obsk })?.spec().clone();
+    let mut pool: Option<Pool> = None;
+    for kind in wanted {
+        let file = out.join(format!("{kind}.safetensors"));
+        if let Some(e) = index.kinds.get(kind)
+            && file.exists()
+            && sha256_file(&file)? == e.sha256
+        {
+            report.already_present.push(kind.to_string());
+            continue;
+        }
+        let (ds, checkpoint, noise, seed) = match kind {
+            "random" => {
+                let seed = seeds::seed_of(recipe.seed, Stream::Collection, 0);
+                (collect_kind(recipe, &mut RandomPolicy, seed, "random", progress)?, None, None, Some(seed))
+            }
+            _ => {
+                if pool.is_none() {
+                    pool = Some(Pool::train(recipe_file, recipe, progress)?);
+                }
+                let pool = pool.as_ref().expect("just made");
+                index.behaviour_run = Some(pool.run_dir.clone());
+                index.random_return = Some(pool.random_return);
+                match kind {
+                    "expert" | "medium" => {
+                        let row = if kind == "expert" { &pool.expert } else { &pool.medium };
+                        let ck = pool.checkpoint(row)?;
+                        let seed = seeds::seed_of(
+                            recipe.seed,
+                            Stream::Collection,
+                            if kind == "expert" { 1 } else { 2 },
+                        );
+                        let overrides = serde_json::json!({ "exploration_noise": recipe.collect_noise });
+                        let mut policy = crate::train::CheckpointPolicy::load_with(
+                            &ck.path,
+                            &spec,
+                            crate::nn::DeviceKind::Flex,
+                            Some(&overrides),
+                        )?;
+                        let ds = collect_kind(recipe, &mut policy, seed, kind, progress)?;
+                        (ds, Some(ck), Some(recipe.collect_noise), Some(seed))
+                    }
+                    "medium-replay" => {
+                        let rollouts = Dataset::load_for(&pool.run_dir.join("rollouts.safetensors"), &spec)?;
+                        let ds = rollouts.whole_episodes_within(pool.medium.env_steps as usize)?;
+                        ensure!(
+                            ds.meta.transitions > 0,
+                            "medium-replay: no episode of the behaviour run ended before the Medium checkpoint (env step {})",
+                            pool.medium.env_steps
+                        );
+                        (ds, Some(pool.checkpoint(&pool.medium)?), None, None)
+                    }
+                    "medium-expert" => {
+                        let medium = Dataset::load_for(&out.join("medium.safetensors"), &spec)?;
+                        let expert = Dataset::load_for(&out.join("expert.safetensors"), &spec)?;
+                        (medium.concat(&expert)?, None, None, None)
+                    }
+                    _ => unreachable!("KINDS are matched above"),
+                }
+            }
+        };
+        let mut ds = ds;
+        ds.meta.provenance = Some(serde_json::json!({
+            "kind": kind,
+            "scenario": recipe.scenario,
+            "recipe_file": recipe_file,
+            "recipe": recipe,
+            "behaviour_run": index.behaviour_run,
+            "checkpoint": checkpoint,
+            "collect_noise": noise,
+            "seed": seed,
+            "parts": ds.meta.provenance.take(),
+        }));
+        ds.save(&file)?;
+        let returns = ds.episode_returns();
+        let (min, max) =
+            returns.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &r| (a.min(r), b.max(r)));
+        index.kinds.insert(
+            kind.to_string(),
+            DatasetEntry {
+                file: file.clone(),
+                sha256: sha256_file(&file)?,
+                transitions: ds.meta.transitions,
+                episodes: ds.meta.episodes,
+                return_mean: ds.meta.mean_return,
+                return_std: ds.meta.std_return,
+                return_min: min,
+                return_max: max,
+                checkpoint,
+                collect_noise: noise,
+                seed,
+            },
+        );
+        index.save(&out)?;
+        if progress {
+            eprintln!(
+                "{kind}: {} transitions, {} episodes, return {:.1} ± {:.1} → {}",
+                ds.meta.transitions,
+                ds.meta.episodes,
+                ds.meta.mean_return,
+                ds.meta.std_return,
+                file.display()
+            );
+        }
+        report.made.push(kind.to_string());
+    }
+    Ok(report)
+}
+
+/// Collects one kind with a progress bar.
+fn collect_kind(
+    recipe: &Recipe,
+    policy: &mut dyn crate::env::BehaviourPolicy,
+    seed: u64,
+    kind: &str,
+    progress: bool,
+) -> Result<Dataset> {
+    let mut env = make_env(&recipe.env, &EnvOptions { agent_obsk: recipe.agent_obsk })?;
+    let bar = if progress {
+        indicatif::ProgressBar::new(recipe.transitions as u64).with_style(
+            indicatif::ProgressStyle::with_template(&format!(
+                "collect {kind:<7} {{bar:30}} {{pos}}/{{len}} transitions  eta {{eta}}  {{msg}}"
+            ))
+            .expect("template"),
+        )
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let ds = collect_until(
+        env.as_mut(),
+        policy,
+        Until::Transitions(recipe.transitions),
+        seed,
+        recipe.agent_obsk,
+        |_, rows, ret| {
+            bar.set_position(rows.min(recipe.transitions) as u64);
+            bar.set_message(format!("last return {ret:.1}"));
+        },
+    )?;
+    bar.finish_and_clear();
+    Ok(ds)
+}
+
+/// The finished behaviour run and the checkpoints picked from its pool.
+struct Pool {
+    run_dir: PathBuf,
+    expert: EvalRow,
+    medium: EvalRow,
+    random_return: f64,
+}
+
+impl Pool {
+    /// Runs (or resumes, or finds finished) the behaviour run, then picks Expert and
+    /// Medium from its evaluations.
+    fn train(recipe_file: &Path, recipe: &Recipe, progress: bool) -> Result<Pool> {
+        let run_dir = recipe.behaviour_dir();
+        if !supervisor::is_complete(&run_dir) {
+            if crate::runtime::graph::RunInfo::path(&run_dir).exists() {
+                supervisor::resume(&run_dir, progress)?;
+            } else {
+                let graph_file = recipe.run_dir.join(&recipe.scenario).join("behaviour.toml");
+                atomic_write(&graph_file, toml::to_string(&recipe.behaviour_graph())?.as_bytes())?;
+                supervisor::run_in(&graph_file, &run_dir, progress)
+                    .with_context(|| format!("the behaviour run of {}", recipe_file.display()))?;
+            }
+            ensure!(
+                supervisor::is_complete(&run_dir),
+                "the behaviour run in {} did not complete; run the same command again to resume it",
+                run_dir.display()
+            );
+        }
+        let rows = EvalLog::read(&EvalLog::path(&run_dir))?;
+        let info = crate::runtime::graph::RunInfo::load(&run_dir)?;
+        let random_return = {
+            let mut env = make_env(&recipe.env, &EnvOptions { agent_obsk: recipe.agent_obsk })?;
+            let seed = seeds::seed_of(info.graph.seed, Stream::Evaluation, 0);
+            evaluate_policy(&mut RandomPolicy, env.as_mut(), info.graph.phases.eval_episodes, seed)?
+                .mean_return
+        };
+        let expert = pick_expert(&rows)?.clone();
+        let medium = pick_medium(&rows, &expert, random_return, recipe.medium_fraction).clone();
+        Ok(Pool { run_dir, expert, medium, random_return })
+    }
+
+    fn checkpoint(&self, row: &EvalRow) -> Result<CheckpointRef> {
+        let path = pool_checkpoint(&self.run_dir, row.updates);
+        if !path.exists() {
+            bail!("the policy pool has no checkpoint for update {} ({})", row.updates, path.display());
+        }
+        Ok(CheckpointRef { sha256: sha256_file(&path)?, path, eval: row.clone() })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::EvalPhase;
+
+    fn row(updates: u64, mean_return: f64) -> EvalRow {
+        EvalRow {
+            phase: EvalPhase::Online,
+            updates,
+            env_steps: updates + 100,
+            episodes: 5,
+            mean_return,
+            std_return: 1.0,
+            min_return: mean_return - 1.0,
+            max_return: mean_return + 1.0,
+        }
+    }
+
+    #[test]
+    fn expert_is_the_best_and_medium_the_closest_to_the_fraction_before_it() {
+        // random −100, expert 300 at update 400: the 0.4 target is −100 + 0.4·400 = 60.
+        let rows =
+            [row(0, -90.0), row(100, 20.0), row(200, 70.0), row(300, 55.0), row(400, 300.0), row(500, 62.0)];
+        let expert = pick_expert(&rows).unwrap();
+        assert_eq!(expert.updates, 400);
+        // 55 (|−5|) beats 70 (|10|); 62 (|2|) is after the expert, so not a candidate.
+        assert_eq!(pick_medium(&rows, expert, -100.0, 0.4).updates, 300);
+        // Equals: the earliest.
+        let tie = [row(0, 10.0), row(100, 50.0), row(200, 50.0)];
+        assert_eq!(pick_expert(&tie).unwrap().updates, 100);
+        assert!(pick_expert(&[]).is_err());
+    }
+
+    #[test]
+    fn the_rules_pick_from_a_hand_made_evals_csv() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("evals.csv");
+        std::fs::write(
+            &path,
+            "phase,updates,env_steps,episodes,mean_return,std_return,min_return,max_return\n\
+             offline,0,0,10,-50.0,5.0,-60.0,-40.0\n\
+             online,1000,2000,10,400.0,50.0,300.0,500.0\n\
+             online,2000,3000,10,900.0,80.0,700.0,1000.0\n\
+             online,3000,4000,10,2000.0,90.0,1800.0,2200.0\n\
+             online,4000,5000,10,1800.0,90.0,1600.0,2000.0\n",
+        )
+        .unwrap();
+        let rows = EvalLog::read(&path).unwrap();
+        let expert = pick_expert(&rows).unwrap();
+        assert_eq!((expert.updates, expert.env_steps), (3000, 4000));
+        // random 0: target 0.4 × 2000 = 800, nearest 900 (update 2000).
+        assert_eq!(pick_medium(&rows, expert, 0.0, 0.4).updates, 2000);
+        // random −2000: target −2000 + 0.4 × 4000 = −400, nearest −50 (update 0).
+        assert_eq!(pick_medium(&rows, expert, -2000.0, 0.4).updates, 0);
+        std::fs::write(&path, "phase,updates\nonline,x\n").unwrap();
+        let err = format!("{:#}", EvalLog::read(&path).unwrap_err());
+        assert!(err.contains("evals.csv: row 1"), "{err}");
+    }
+}

@@ -1,0 +1,75 @@
+//! Every random stream of a run, derived from the run's one seed in one place.
+//!
+//! A stream is named by a [`Stream`] and, where it has one, an index (an episode number,
+//! an env step, an agent): `rng(seed, Stream::EnvReset, episode)`. Streams that are
+//! indexed by the position they are used at (a reset seed per episode, a noise draw per
+//! env step) are stateless: a process that restarts, or a run that resumes, draws exactly
+//! what it would have drawn without the interruption.
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// The named streams. The discriminant is part of the derivation: never renumber one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u64)]
+pub enum Stream {
+    /// The env process's reset seed of online episode `index`.
+    EnvReset = 1,
+    /// Actor `agent`'s policy noise at env step `seq`: index `seq`, see [`actor_noise`].
+    ActorNoise = 2,
+    /// The learner's minibatch and update noise, reseeded at each checkpoint: index = the
+    /// update count the checkpoint was taken at.
+    Learner = 3,
+    /// Evaluation episodes (reset seeds and policy noise): index = evaluation number.
+    Evaluation = 4,
+    /// Dataset collection by a behaviour policy: index = the dataset kind's number.
+    Collection = 5,
+}
+
+/// SplitMix64's finalizer: a bijection that spreads every input bit over the output.
+fn mix(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The 64-bit seed of `stream` at `index` for the run seeded `seed`.
+pub fn seed_of(seed: u64, stream: Stream, index: u64) -> u64 {
+    mix(mix(mix(seed) ^ stream as u64) ^ index)
+}
+
+/// A generator for `stream` at `index`.
+pub fn rng(seed: u64, stream: Stream, index: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed_of(seed, stream, index))
+}
+
+/// Agent `agent`'s noise generator for env step `seq`.
+pub fn actor_noise(seed: u64, agent: usize, seq: u64) -> ChaCha8Rng {
+    // The agent goes into the seed, the step into the index, so that no two (agent, step)
+    // pairs share a stream.
+    rng(mix(seed ^ mix(agent as u64 + 1)), Stream::ActorNoise, seq)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::Rng;
+
+    #[test]
+    fn streams_are_repeatable_and_distinct() {
+        let draw = |mut r: ChaCha8Rng| r.random::<u64>();
+        assert_eq!(draw(rng(7, Stream::EnvReset, 3)), draw(rng(7, Stream::EnvReset, 3)));
+        let mut seen = std::collections::HashSet::new();
+        for seed in 0..4 {
+            for stream in [Stream::EnvReset, Stream::ActorNoise, Stream::Learner, Stream::Evaluation] {
+                for index in 0..50 {
+                    assert!(seen.insert(seed_of(seed, stream, index)), "{seed} {stream:?} {index}");
+                }
+            }
+            for agent in 0..6 {
+                for seq in 0..50 {
+                    assert!(seen.insert(draw(actor_noise(seed, agent, seq))), "{seed} {agent} {seq}");
+                }
+            }
+        }
+    }
+}

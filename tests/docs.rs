@@ -1,0 +1,191 @@
+//! docs/configuration.md cannot drift from the graph's serde structs
+//! (`src/runtime/graph.rs`) and MAC-Flow's config (`[algo_config]`): every key a graph
+//! serializes has a row in the doc's table for its TOML table, every row names a key that
+//! exists, a key is documented as `required` exactly when a graph without it fails to
+//! parse, and every other documented default is the value serde fills in.
+use macflow::algo::macflow::MacFlowConfig;
+use macflow::runtime::graph::Graph;
+use serde_json::{Map, Value};
+use std::collections::{BTreeMap, BTreeSet};
+
+/// A graph with only the keys that have no default.
+const MINIMAL: &str = r#"
+name = "docs"
+env = "halfcheetah-6x1"
+algo = "macflow"
+out = "runs/docs"
+
+[phases]
+offline_steps = 0
+online_steps = 1
+"#;
+
+/// The minimal graph with a dataset to collect, again with only the keys without default.
+fn with_dataset() -> String {
+    format!(
+        "{MINIMAL}\n[dataset]\npath = \"data/docs.safetensors\"\n\n\
+         [dataset.collect]\npolicy = \"random\"\nepisodes = 1\n"
+    )
+}
+
+const DOC: &str = "docs/configuration.md";
+
+/// One `| `key` | default | meaning |` row of the doc.
+struct Row {
+    key: String,
+    default: String,
+}
+
+/// The doc's key tables by TOML table name (`""` for the top level): a `## ` heading
+/// names the table in brackets (`## `[phases]``; none for the top level), and its rows
+/// are the lines that start with "| `".
+fn doc_tables() -> BTreeMap<String, Vec<Row>> {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(DOC);
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut tables: BTreeMap<String, Vec<Row>> = BTreeMap::new();
+    let mut section: Option<String> = None;
+    for line in text.lines() {
+        if let Some(heading) = line.strip_prefix("## ") {
+            let name = match (heading.find('['), heading.find(']')) {
+                (Some(a), Some(b)) if a < b => heading[a + 1..b].to_string(),
+                _ => String::new(),
+            };
+            section = Some(name);
+        } else if line.starts_with("| `") {
+            let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+            assert!(cells.len() >= 5, "{DOC}: a key row needs key | default | meaning: {line}");
+            let table =
+                section.clone().unwrap_or_else(|| panic!("{DOC}: a key row before any heading: {line}"));
+            let row = Row { key: cells[1].trim_matches('`').to_string(), default: cells[2].to_string() };
+            tables.entry(table).or_default().push(row);
+        }
+    }
+    tables
+}
+
+/// Every object in `value`, by its dotted TOML table name.
+fn collect_tables(name: &str, value: &Map<String, Value>, out: &mut BTreeMap<String, Map<String, Value>>) {
+    for (key, v) in value {
+        if let Value::Object(inner) = v {
+            let child = if name.is_empty() { key.clone() } else { format!("{name}.{key}") };
+            collect_tables(&child, inner, out);
+        }
+    }
+    out.entry(name.to_string()).or_default().extend(value.clone());
+}
+
+fn to_object(value: impl serde::Serialize) -> Map<String, Value> {
+    match serde_json::to_value(value).unwrap() {
+        Value::Object(map) => map,
+        other => panic!("expected an object, got {other}"),
+    }
+}
+
+/// The serialized tables of both graphs, `[algo_config]` being MAC-Flow's whole config.
+fn graph_tables() -> BTreeMap<String, Map<String, Value>> {
+    let minimal: Graph = toml::from_str(MINIMAL).unwrap();
+    let dataset: Graph = toml::from_str(&with_dataset()).unwrap();
+    let mut tables = BTreeMap::new();
+    // The dataset graph's tables first, so that the minimal graph's values (its defaults,
+    // `dataset` absent) are the ones kept for the tables both have.
+    collect_tables("", &to_object(&dataset), &mut tables);
+    collect_tables("", &to_object(&minimal), &mut tables);
+    tables.retain(|name, _| name != "algo_config" && !name.starts_with("algo_config."));
+    collect_tables("algo_config", &to_object(MacFlowConfig::default()), &mut tables);
+    tables
+}
+
+/// (table, key) pairs of the two input graphs without which a graph does not parse.
+fn required_keys() -> BTreeSet<(String, String)> {
+    fn walk(name: &str, table: &toml::Table, root: &toml::Table, out: &mut BTreeSet<(String, String)>) {
+        for (key, v) in table {
+            let mut without = root.clone();
+            let mut t = &mut without;
+            for part in name.split('.').filter(|p| !p.is_empty()) {
+                t = t.get_mut(part).and_then(toml::Value::as_table_mut).unwrap();
+            }
+            t.remove(key);
+            if without.try_into::<Graph>().is_err() {
+                out.insert((name.to_string(), key.clone()));
+            }
+            if let toml::Value::Table(inner) = v {
+                let child = if name.is_empty() { key.clone() } else { format!("{name}.{key}") };
+                walk(&child, inner, root, out);
+            }
+        }
+    }
+    let mut out = BTreeSet::new();
+    for text in [MINIMAL.to_string(), with_dataset()] {
+        let root: toml::Table = toml::from_str(&text).unwrap();
+        walk("", &root, &root, &mut out);
+    }
+    out
+}
+
+/// Equal as documented: numbers to f32 precision (some fields are f32), the rest exactly.
+fn same(doc: &Value, actual: &Value) -> bool {
+    match (doc, actual) {
+        (Value::Number(a), Value::Number(b)) => {
+            let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
+            (a - b).abs() <= 1e-6 * a.abs().max(b.abs())
+        }
+        (Value::Array(a), Value::Array(b)) => a.len() == b.len() && a.iter().zip(b).all(|(x, y)| same(x, y)),
+        _ => doc == actual,
+    }
+}
+
+fn label(table: &str) -> String {
+    if table.is_empty() { "top level".to_string() } else { format!("[{table}]") }
+}
+
+#[test]
+fn configuration_doc_lists_every_graph_key_and_nothing_else() {
+    let doc = doc_tables();
+    let graph = graph_tables();
+    let doc_names: BTreeSet<&String> = doc.keys().collect();
+    let graph_names: BTreeSet<&String> = graph.keys().collect();
+    assert_eq!(doc_names, graph_names, "{DOC}: the key tables must be the graph's TOML tables");
+    for (table, rows) in &doc {
+        let label = label(table);
+        let documented: Vec<&str> = rows.iter().map(|r| r.key.as_str()).collect();
+        let unique: BTreeSet<&str> = documented.iter().copied().collect();
+        assert_eq!(unique.len(), documented.len(), "{DOC}: {label} lists a key twice: {documented:?}");
+        let actual: BTreeSet<&str> = graph[table].keys().map(String::as_str).collect();
+        let missing: Vec<&&str> = actual.difference(&unique).collect();
+        let extra: Vec<&&str> = unique.difference(&actual).collect();
+        assert!(missing.is_empty(), "{DOC}: {label} lacks a row for {missing:?}");
+        assert!(extra.is_empty(), "{DOC}: {label} documents {extra:?}, which the graph does not have");
+    }
+}
+
+#[test]
+fn configuration_doc_defaults_are_the_serde_defaults() {
+    let doc = doc_tables();
+    let graph = graph_tables();
+    let required = required_keys();
+    for (table, rows) in &doc {
+        let label = label(table);
+        let Some(values) = graph.get(table) else { continue };
+        for row in rows {
+            let key = &row.key;
+            let is_required = required.contains(&(table.clone(), key.clone()));
+            if row.default == "required" || is_required {
+                assert!(is_required, "{DOC}: {label} `{key}` is documented as required but has a default");
+                assert_eq!(row.default, "required", "{DOC}: {label} `{key}` is required (no default)");
+                continue;
+            }
+            let Some(value) = values.get(key) else { continue };
+            if value.is_object() || value.is_null() {
+                continue; // a table of its own, or absent by default
+            }
+            let cell = row.default.trim_matches('`');
+            let documented: Value = serde_json::from_str(cell).unwrap_or_else(|e| {
+                panic!("{DOC}: {label} `{key}`: default {cell} is not a JSON value ({e})")
+            });
+            assert!(
+                same(&documented, value),
+                "{DOC}: {label} `{key}`: documented default {cell}, serde's {value}"
+            );
+        }
+    }
+}
