@@ -214,6 +214,77 @@ fn lockstep_runs_of_one_seed_repeat_exactly() {
     assert_eq!(a.3, b.3);
 }
 
+#[test]
+fn evaluations_in_both_phases_and_online_episodes_are_logged() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    // Hopper, whose early episodes end in tens of steps, so that many finish online.
+    let ds = dir.path().join("hopper.safetensors");
+    let mut env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
+    macflow::data::collect::collect(env.as_mut(), &mut RandomPolicy, 5, 0, 1, |_, _| {})
+        .unwrap()
+        .save(&ds)
+        .unwrap();
+    let text = std::fs::read_to_string(graph(dir.path(), "evals", 300, "lockstep = true\neval_every = 100"))
+        .unwrap()
+        .replace("halfcheetah-6x1", "hopper-3x1")
+        .replace(&dir.path().join("hc.safetensors").display().to_string(), &ds.display().to_string());
+    let g = dir.path().join("evals-hopper.toml");
+    std::fs::write(&g, text).unwrap();
+    finish(launch(&g));
+    let run = run_dir(dir.path());
+    let rows = macflow::eval::EvalLog::read(&macflow::eval::EvalLog::path(&run)).unwrap();
+    let at: Vec<(String, u64, u64)> = rows
+        .iter()
+        .map(|r| {
+            (serde_json::to_value(r.phase).unwrap().as_str().unwrap().to_string(), r.updates, r.env_steps)
+        })
+        .collect();
+    // The initial policy, the end of the 20 offline updates, every 100 updates over both
+    // phases, and the end; in lockstep with one update per step, update u online has seen
+    // u − 20 env steps.
+    let want: Vec<(String, u64, u64)> = [
+        ("offline", 0, 0),
+        ("offline", 20, 0),
+        ("online", 100, 80),
+        ("online", 200, 180),
+        ("online", 300, 280),
+        ("online", 320, 300),
+    ]
+    .iter()
+    .map(|&(p, u, s)| (p.to_string(), u, s))
+    .collect();
+    assert_eq!(at, want);
+    for r in &rows {
+        let pool = macflow::runtime::learner_node::pool_checkpoint(&run, r.updates);
+        assert!(pool.exists(), "{}", pool.display());
+    }
+    let learner = json(&run.join("learner_report.json"));
+    assert_eq!(learner["eval_after"]["mean_return"].as_f64().unwrap(), rows[5].mean_return);
+    assert!(run.join("learning_curve.png").exists());
+
+    // One row per finished online episode, with the returns the rollouts hold.
+    let rollouts = Dataset::load(&run.join("rollouts.safetensors")).unwrap();
+    let mut reader = csv::Reader::from_path(run.join("online_episodes.csv")).unwrap();
+    let logged: Vec<macflow::runtime::env_node::OnlineEpisode> =
+        reader.deserialize().map(|r| r.unwrap()).collect();
+    let finished: Vec<usize> = (0..rollouts.meta.transitions)
+        .filter(|&t| rollouts.terminals[t] == 1 || rollouts.truncations[t] == 1)
+        .collect();
+    let returns = rollouts.episode_returns();
+    // The rollouts end with the episode the end of the online phase cut off, which did not finish.
+    assert!(logged.len() >= 3, "{logged:?}");
+    assert!(logged.len() + 1 == finished.len() || logged.len() == finished.len(), "{logged:?}");
+    for (i, row) in logged.iter().enumerate() {
+        assert_eq!(row.end_step as usize, finished[i] + 1);
+        assert!(
+            (row.return_ - returns[i]).abs() <= 1e-3 * returns[i].abs().max(1.0),
+            "{row:?} vs {}",
+            returns[i]
+        );
+    }
+}
+
 /// An `online_steps = 600` graph named `name`, launched and in its online phase: the
 /// supervisor and the run directory.
 fn launch_online(dir: &Path, name: &str) -> (Child, PathBuf) {

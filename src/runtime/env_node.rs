@@ -110,6 +110,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
         bail!("{} exists: this run's env already ran (restart it with --resume)", journal.display());
     }
     let mut record = Recorder::journaled(&spec, &journal)?;
+    let mut episodes_log = OnlineEpisodes::open(run_dir, record.len() as u64)?;
     let mut tally = EnvTally::new(n);
     let (mut episode, mut step, mut seq) = (record.returns().len() as u64, 0u64, record.len() as u64);
     tally.published = seq;
@@ -233,6 +234,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
         step += 1;
         last_actions = joint;
         if result.terminated || result.truncated {
+            episodes_log.push(episode, seq, step, *record.returns().last().unwrap_or(&0.0))?;
             episode += 1;
             step = 0;
             obs = env.reset(reset_seed(episode));
@@ -250,6 +252,63 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
     }
     ix(status_pub.send_copy(tally.status(info.run_id, seq, episode, !interrupted)), "env status")?;
     finish(run_dir, &mut lat, record, tally, interrupted, &info)
+}
+
+/// One finished online episode: a row of `<run>/online_episodes.csv`.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct OnlineEpisode {
+    pub episode: u64,
+    /// Env steps of the run when it ended (its last step is `end_step - 1`).
+    pub end_step: u64,
+    pub length: u64,
+    /// With the actors' exploration noise; sum over steps of the mean reward over agents.
+    #[serde(rename = "return")]
+    pub return_: f64,
+    /// Env steps per second of wall time over the episode.
+    pub steps_per_second: f64,
+}
+
+/// `<run>/online_episodes.csv`, appended at each episode end (one write per row). A
+/// resumed env keeps the rows of the episodes its journal holds.
+struct OnlineEpisodes {
+    file: std::fs::File,
+    started: Instant,
+}
+
+impl OnlineEpisodes {
+    fn path(run_dir: &Path) -> std::path::PathBuf {
+        run_dir.join("online_episodes.csv")
+    }
+
+    fn open(run_dir: &Path, journaled: u64) -> Result<Self> {
+        let path = Self::path(run_dir);
+        let kept: Vec<OnlineEpisode> = if path.exists() {
+            csv::Reader::from_path(&path)
+                .with_context(|| format!("read {}", path.display()))?
+                .deserialize::<OnlineEpisode>()
+                .filter_map(|r| r.ok())
+                .filter(|r| r.end_step <= journaled)
+                .collect()
+        } else {
+            vec![]
+        };
+        let mut w = csv::WriterBuilder::new().has_headers(false).from_writer(vec![]);
+        w.write_record(["episode", "end_step", "length", "return", "steps_per_second"])?;
+        for r in &kept {
+            w.serialize(r)?;
+        }
+        crate::fsutil::atomic_write(&path, &w.into_inner().map_err(|e| anyhow::anyhow!("{e}"))?)?;
+        let file = std::fs::OpenOptions::new().append(true).open(&path)?;
+        Ok(OnlineEpisodes { file, started: Instant::now() })
+    }
+
+    fn push(&mut self, episode: u64, end_step: u64, length: u64, ret: f64) -> Result<()> {
+        use std::io::Write;
+        let secs = self.started.elapsed().as_secs_f64().max(1e-9);
+        self.started = Instant::now();
+        let row = format!("{episode},{end_step},{length},{ret},{}\n", length as f64 / secs);
+        self.file.write_all(row.as_bytes()).context("append to online_episodes.csv")
+    }
 }
 
 /// The rollout journal in a run directory: every online step as published, kept until the

@@ -111,6 +111,8 @@ struct Learner<'a> {
     /// The last weights published (saved with every checkpoint).
     published: Option<Published>,
     lat: Latency,
+    /// The latest evaluation's mean return (for the status line).
+    last_eval: Option<f64>,
 }
 
 impl Learner<'_> {
@@ -165,14 +167,25 @@ impl Learner<'_> {
         evaluate_greedy(self.algo.as_mut(), self.eval_env.as_mut(), self.p.eval_episodes, seed)
     }
 
-    /// An evaluation logged to `evals.csv`, with the networks kept in the policy pool.
+    /// An evaluation logged to `evals.csv` and drawn in `learning_curve.png`, with the
+    /// networks kept in the policy pool.
     fn evaluate_and_log(&mut self, phase: EvalPhase) -> Result<EvalResult> {
         let r = self.evaluate()?;
         let updates = self.updates();
         if self.evals.rows().last().is_none_or(|row| row.updates != updates) {
             self.algo.save(&pool_checkpoint(self.run_dir, updates))?;
             self.evals.push(EvalRow::new(phase, updates, self.state.transitions, &r))?;
+            let switch = (self.p.offline_steps > 0 && self.p.online_steps > 0)
+                .then_some((self.p.offline_steps as f64, "online fine-tuning starts"));
+            crate::plot::learning_curve(
+                &self.run_dir.join("learning_curve.png"),
+                &format!("{} on {}", self.algo.name(), self.eval_env.spec().id),
+                "updates",
+                &self.evals.curve(),
+                switch,
+            )?;
         }
+        self.last_eval = Some(r.mean_return);
         Ok(r)
     }
 
@@ -229,6 +242,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
         evals: EvalLog::open(run_dir)?,
         published: None,
         lat: Latency::open(run_dir, "learner")?,
+        last_eval: None,
     };
     let (resumed, optimizer_restored) = if resume { restore(&mut l)? } else { (false, false) };
     if !resumed {
@@ -265,6 +279,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
         status.updates = 0;
         if l.state.offline_updates.is_multiple_of(50) {
             status.transitions_received = l.state.offline_updates as u64;
+            status.eval_return = l.last_eval.unwrap_or(f64::NAN);
             ix(status_pub.send_copy(status), "learner status")?;
         }
         if l.state.offline_updates.is_multiple_of(p.checkpoint_every) {
@@ -400,6 +415,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
                 last_connect = Instant::now();
             }
             status.updates = l.state.online_updates as u64;
+            status.eval_return = l.last_eval.unwrap_or(f64::NAN);
             status.weights_version = l.state.weights_version;
             status.transitions_received = received;
             ix(status_pub.send_copy(status), "learner status")?;

@@ -15,12 +15,15 @@ use crate::data::collect::collect;
 use crate::env::{EnvOptions, make_env};
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 /// How often children are checked; a crash is noticed within this (≤ 200 ms).
 const POLL: Duration = Duration::from_millis(20);
+/// How often the status line is appended to `<run>/status.log`.
+const STATUS_LOG_EVERY: Duration = Duration::from_secs(30);
 /// How long a stopping process may take before it is killed.
 const STOP_GRACE: Duration = Duration::from_secs(30);
 
@@ -277,6 +280,12 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
     let mut interrupted = false;
     let mut last_seen = Instant::now();
     let mut rate = Rates::new();
+    let mut status_log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(run_dir.join("status.log"))
+        .with_context(|| format!("open {}", run_dir.join("status.log").display()))?;
+    let mut last_logged = Instant::now() - STATUS_LOG_EVERY;
     let failure: Option<anyhow::Error> = loop {
         if ports::stop_requested(&node, POLL) {
             interrupted = true;
@@ -333,6 +342,12 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
             break None; // the learner finished: the run is complete
         }
         if let Some(msg) = rate.line(&es, &ls) {
+            // Long runs outlive terminals: the line also goes to the run's status.log.
+            if last_logged.elapsed() >= STATUS_LOG_EVERY {
+                status_log
+                    .write_all(format!("{:>8.0} s  {msg}\n", start.elapsed().as_secs_f64()).as_bytes())?;
+                last_logged = Instant::now();
+            }
             bar.set_message(msg);
             bar.tick();
         }
@@ -381,8 +396,9 @@ impl Rates {
         let sps = es.env_steps.saturating_sub(self.steps) as f64 / dt;
         let ups = updates.saturating_sub(self.updates) as f64 / dt;
         (self.at, self.steps, self.updates) = (Instant::now(), es.env_steps, updates);
+        let eval = if ls.eval_return.is_finite() { format!("{:.1}", ls.eval_return) } else { "-".into() };
         Some(format!(
-            "{phase_name:<8} updates {updates:>7} ({ups:>6.0}/s)  env steps {:>7} ({sps:>6.0}/s)  episodes {}  last return {:.1}  weights v{}  fallbacks {}",
+            "{phase_name:<8} updates {updates:>7} ({ups:>6.0}/s)  eval {eval}  env steps {:>7} ({sps:>6.0}/s)  episodes {}  last return {:.1}  weights v{}  fallbacks {}",
             es.env_steps, es.episodes, es.last_episode_return, ls.weights_version, es.fallback_actions
         ))
     }
