@@ -14,6 +14,7 @@ struct Args {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    macflow::nn::flush_subnormals();
     let report = macflow::runtime::actor_node::run(&args.run_dir, args.agent)?;
     eprintln!(
         "actor {}: {} decisions, weights v{}",

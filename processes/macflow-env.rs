@@ -16,6 +16,7 @@ struct Args {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    macflow::nn::flush_subnormals();
     let report = macflow::runtime::env_node::run(&args.run_dir, args.resume)?;
     eprintln!(
         "env: {} steps, {} episodes, fallbacks {:?}",

@@ -15,6 +15,7 @@ struct Args {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    macflow::nn::flush_subnormals();
     let r = macflow::runtime::learner_node::run(&args.run_dir, args.resume)?;
     eprintln!(
         "learner: {} offline + {} online updates, weights v{}",

@@ -101,7 +101,7 @@ enum Command {
         name: String,
         #[arg(long)]
         report: PathBuf,
-        /// Updates per trained model [default: 3000; landmark 1000, as in appendix H.1].
+        /// Updates per trained model [default: 3000; landmark 1000, as in appendix H.4].
         #[arg(long)]
         steps: Option<usize>,
         #[arg(long, default_value_t = 0)]
@@ -263,6 +263,18 @@ enum BenchCommand {
         #[arg(long, default_value = "/tmp")]
         dir: PathBuf,
     },
+    /// A matrix product with normal against 30%-subnormal inputs, with subnormals kept
+    /// (IEEE) and flushed to zero (what every macflow compute thread does).
+    Subnormals {
+        #[arg(long, default_value_t = 768)]
+        rows: usize,
+        #[arg(long, default_value_t = 256)]
+        width: usize,
+        #[arg(long, default_value_t = 20)]
+        reps: usize,
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
     /// In-process env steps/s against the raw mj_step rate of the same model.
     Env {
         #[arg(long, default_value = "halfcheetah-6x1")]
@@ -334,6 +346,7 @@ fn run_collect(
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
+    macflow::nn::flush_subnormals();
     match cli.command {
         None => {
             // The default job: a small random dataset on MA-HalfCheetah 6x1.
@@ -497,6 +510,9 @@ fn main() -> Result<()> {
                 report(&r, report_path)
             }
         }
+        Some(Command::Bench {
+            command: BenchCommand::Subnormals { rows, width, reps, report: report_path },
+        }) => report(&macflow::bench::bench_subnormals(rows, width, reps)?, report_path),
         Some(Command::Bench { command: BenchCommand::Env { env, steps, rounds, report: report_path } }) => {
             report(&macflow::bench::bench_env(&env, steps, rounds)?, report_path)
         }

@@ -491,3 +491,60 @@ pub fn bench_train_algo(
         ms_per_update_rounds: per_round,
     })
 }
+
+/// `macflow bench subnormals`: milliseconds of one `[rows, width] · [width, width]` product
+/// (burn-flex, on one thread) with normal inputs and with 30% of the left input
+/// subnormal, each with subnormals kept (IEEE) and flushed ([`crate::nn::flush_subnormals`]).
+#[derive(Debug, Serialize)]
+pub struct SubnormalBench {
+    pub rows: usize,
+    pub width: usize,
+    pub ms_normal_ieee: f64,
+    pub ms_subnormal_ieee: f64,
+    pub ms_normal_flushed: f64,
+    pub ms_subnormal_flushed: f64,
+    /// `ms_subnormal_ieee / ms_normal_ieee`: what subnormal inputs cost without the flush.
+    pub subnormal_slowdown_ieee: f64,
+}
+
+pub fn bench_subnormals(rows: usize, width: usize, reps: usize) -> Result<SubnormalBench> {
+    use burn::tensor::{Tensor, TensorData};
+    use rand::Rng;
+    anyhow::ensure!(rows > 0 && width > 0 && reps > 0, "--rows, --width and --reps must be positive");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let a: Vec<f32> = (0..rows * width).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    let sub: Vec<f32> = a.iter().map(|&x| if rng.random::<f32>() < 0.3 { 1e-39 } else { x }).collect();
+    let b: Vec<f32> = (0..width * width).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    // A pool of one thread each, whose flag is set as it starts (gemm's parallel loops
+    // run on the calling thread's pool).
+    let time = |left: &[f32], flush: bool| -> Result<f64> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .start_handler(
+                move |_| if flush { crate::nn::flush_subnormals() } else { crate::nn::keep_subnormals() },
+            )
+            .build()?;
+        Ok(pool.install(|| {
+            let dev = crate::nn::DeviceKind::Flex.device();
+            let x = Tensor::<2>::from_data(TensorData::new(left.to_vec(), [rows, width]), &dev);
+            let w = Tensor::<2>::from_data(TensorData::new(b.clone(), [width, width]), &dev);
+            let _ = x.clone().matmul(w.clone()).into_data();
+            let t = Instant::now();
+            for _ in 0..reps {
+                let _ = x.clone().matmul(w.clone()).into_data();
+            }
+            t.elapsed().as_secs_f64() * 1e3 / reps as f64
+        }))
+    };
+    let (ni, si) = (time(&a, false)?, time(&sub, false)?);
+    let (nf, sf) = (time(&a, true)?, time(&sub, true)?);
+    Ok(SubnormalBench {
+        rows,
+        width,
+        ms_normal_ieee: ni,
+        ms_subnormal_ieee: si,
+        ms_normal_flushed: nf,
+        ms_subnormal_flushed: sf,
+        subnormal_slowdown_ieee: si / ni,
+    })
+}

@@ -248,3 +248,41 @@ fn xor_diffusion_bc_fits_each_marginal_but_not_the_joint() {
     let r = xor_marginals("diffusion-bc", json!({"hidden": [64, 64], "adam": {"lr": 1e-3}}), 600);
     assert_bimodal_marginals_and_factorized_joint("diffusion-bc", &r);
 }
+
+/// MATD3 in an env whose actions lie in [0, 1] (continuous MPE Spread): the actors act
+/// inside the box, with and without exploration, and the critic learns from the data's
+/// actions mapped to the actors' [-1, 1].
+#[test]
+fn matd3_acts_inside_boxes_other_than_the_unit_one() {
+    use macflow::algo::nets::ActionBox;
+    let mut env = make_env("mpe-spread", &EnvOptions::default()).unwrap();
+    let spec = env.spec().clone();
+    let b = ActionBox::of(&spec, "test").unwrap();
+    assert_eq!((b.offset[0], b.scale[0]), (0.5, 0.5));
+    assert_eq!(b.normalize(&[0.0, 1.0, 0.25]), [-1.0, 1.0, -0.5]);
+    let over = serde_json::json!({"hidden": [16, 16], "exploration_noise": 2.0});
+    let mut algo = macflow::algo::make("matd3", &spec, DeviceKind::Flex, 1, Some(&over)).unwrap();
+    let ds = collect(env.as_mut(), &mut RandomPolicy, 2, 0, 1, |_, _| {}).unwrap();
+    let sampler = macflow::data::batch::DatasetSampler::new(&ds).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    for _ in 0..3 {
+        let m = algo.update(&sampler.sample(16, &mut rng), &mut rng).unwrap();
+        assert!(m["critic_loss"].is_finite());
+    }
+    for exploring in [true, false] {
+        algo.set_exploration(exploring);
+        let obs = env.reset(3);
+        let legal = vec![None; spec.n_agents()];
+        for _ in 0..20 {
+            for a in algo.act_all(&obs, &legal, &mut rng).unwrap() {
+                let Action::Continuous(v) = a else { panic!("continuous") };
+                assert!(v.iter().all(|x| (0.0..=1.0).contains(x)), "{v:?}");
+            }
+        }
+    }
+    // The unit box maps to itself, bit for bit.
+    let hc = make_env("halfcheetah-6x1", &EnvOptions::default()).unwrap();
+    let unit = ActionBox::of(hc.spec(), "test").unwrap();
+    let x = [-1.0f32, -0.3, 0.0, 0.7, 1.0, 0.123_456_7];
+    assert_eq!(unit.normalize(&x), x);
+}

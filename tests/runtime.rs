@@ -505,6 +505,8 @@ fn deployed_weights_act_as_the_algorithm_does() {
     for (name, env_id) in [
         ("macflow", "halfcheetah-6x1"),
         ("matd3", "halfcheetah-6x1"),
+        // Actions in [0, 1]: the tanh actor is mapped onto the box.
+        ("matd3", "mpe-spread"),
         ("ma-fql", "hopper-3x1"),
         ("bc", "mpe-spread-discrete"),
     ] {
@@ -523,8 +525,13 @@ fn deployed_weights_act_as_the_algorithm_does() {
             let want = algo.act(agent, &o, &noise, legal.as_deref()).unwrap();
             match (got, want) {
                 (Action::Continuous(g), Action::Continuous(w)) => {
+                    let macflow::env::ActionSpace::Continuous { low, high, .. } = spec.agents[agent].action
+                    else {
+                        unreachable!()
+                    };
                     for (x, y) in g.iter().zip(&w) {
                         assert!((x - y).abs() < 1e-5, "{name} agent {agent}: {g:?} vs {w:?}");
+                        assert!((low..=high).contains(x), "{name} on {env_id}: {x} outside [{low}, {high}]");
                     }
                 }
                 (g, w) => assert_eq!(g, w, "{name} agent {agent}"),

@@ -96,6 +96,8 @@ pub struct AgentPolicy {
     agent: usize,
     input: Vec<f32>,
     action_dim: usize,
+    /// This agent's continuous action box `(low, high)`.
+    action_box: (f32, f32),
 }
 
 impl AgentPolicy {
@@ -128,6 +130,10 @@ impl AgentPolicy {
             agent,
             input,
             action_dim: env.agents[agent].action.width(),
+            action_box: match env.agents[agent].action {
+                crate::env::ActionSpace::Continuous { low, high, .. } => (low as f32, high as f32),
+                crate::env::ActionSpace::Discrete { .. } => (-1.0, 1.0),
+            },
         })
     }
 
@@ -253,12 +259,19 @@ impl AgentPolicy {
             Action::Discrete(best)
         } else {
             let std = s.additive_noise_std;
+            let (lo, hi) = self.action_box;
             let act = out[..self.action_dim]
                 .iter()
                 .map(|&x| {
-                    let x = if s.output_tanh { x.tanh() } else { x };
                     let e = if std > 0.0 { std * rng.sample::<f32, _>(StandardNormal) } else { 0.0 };
-                    (x + e).clamp(-1.0, 1.0) as f64
+                    // A tanh policy acts in [-1, 1], mapped onto the box (the identity on
+                    // [-1, 1]); any other acts in the env's units, clipped to the box.
+                    if s.output_tanh {
+                        let u = (x.tanh() + e).clamp(-1.0, 1.0);
+                        ((hi + lo) / 2.0 + (hi - lo) / 2.0 * u) as f64
+                    } else {
+                        (x + e).clamp(lo, hi) as f64
+                    }
                 })
                 .collect();
             Action::Continuous(act)

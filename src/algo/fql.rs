@@ -1,4 +1,4 @@
-//! MA-FQL (appendix G, "MAC-Flow vs. MA-FQL"): flow Q-learning (FQL, Park et al. 2025,
+//! MA-FQL (appendix H.1, "MAC-Flow vs. MA-FQL"): flow Q-learning (FQL, Park et al. 2025,
 //! `agents/fql.py`) run by every agent on its own, "a fully decentralized version of
 //! MAC-Flow ... decentralized Q without IGM and flow decentralized policy". Per agent i:
 //! * an individual BC flow `v_i(t, o_i, x)` trained by flow matching (eq. 5, `flowBC`, on o_i, a_i);
@@ -14,7 +14,7 @@
 //! (one-hot agent id) their sum.
 //!
 //! Choices where the paper is silent:
-//! * α = 3.0, MAC-Flow's BC coefficient (appendix E's table); the paper gives none for
+//! * α = 3.0, MAC-Flow's BC coefficient (appendix G.4's table); the paper gives none for
 //!   MA-FQL. Every other hyperparameter is MAC-Flow's (discount 0.995, τ 0.005, 10 flow
 //!   steps, LayerNorm critics).
 //! * As in MAC-Flow, the critic steps first and the actor maximizes the updated critic

@@ -6,14 +6,14 @@
 //!
 //! One [`MacFlow::update`] on a batch runs, in the order of Algorithm 1:
 //! 1. **flow BC** (eq. 6, `eq: flowMABC`): `‖v_φ(t, o, x_t) − (a − x_0)‖²` on the joint observation and
-//!    joint action (`flow = individual`: per-agent flows, the ablation of appendix G);
+//!    joint action (`flow = individual`: per-agent flows, the ablation of appendix H.1);
 //! 2. **critic**: TD on `Q_tot = mean_i Q_θi(o_i, a_i)` with next joint actions sampled
 //!    from the joint flow by Euler integration (Algorithm 2; `td_actions = one_step` takes
 //!    them from the one-step policies instead, as the authors' released code does);
 //!    twin critics combined by their mean; Polyak-averaged targets;
 //! 3. **distillation** (eq. 9, `eq: distill`): `−Q_tot(o, μ_w(o, z)) / mean|Q_tot| + α Σ_i ‖μ_wi(o_i, z_i) − [μ_φ(o, z)]_i‖²`
 //!    with the *same* noise z in both terms, which is what makes the W2 bound of
-//!    Proposition 3.2 hold: `sqrt` of the distillation term bounds W2(π_w, π_φ) and is
+//!    Proposition 4.2 hold: `sqrt` of the distillation term bounds W2(π_w, π_φ) and is
 //!    logged as `w2_upper_bound`.
 //!
 //! The TD target and the distillation target use the flow (and target critics) as they
@@ -73,7 +73,7 @@ pub enum FlowKind {
     /// `v(t, o, x)` over the joint observation and joint action (the paper).
     #[default]
     Joint,
-    /// One flow per agent on its own observation (ablation, appendix G).
+    /// One flow per agent on its own observation (ablation, appendix H.1).
     Individual,
 }
 
@@ -113,7 +113,7 @@ pub enum ActorQ {
     Snapshot,
 }
 
-/// Every hyperparameter of MAC-Flow with the paper's defaults (appendix E, table of
+/// Every hyperparameter of MAC-Flow with the paper's defaults (appendix G.4, table of
 /// hyperparameters).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -830,11 +830,11 @@ impl MacFlow {
         })
     }
 
-    /// The two mappings of Proposition 3.1 driven by the *same* joint noise: for `b` joint
+    /// The two mappings of Proposition 4.2 driven by the *same* joint noise: for `b` joint
     /// observations `obs` (`[B, N, O]` flat, padded) and noise `z` (`[B, N, A]`), the joint
     /// flow μ_φ(o, z) (as [`Self::sample_joint_flow`] gives it) and the factorized one-step
     /// outputs μ_w(o, z) = [μ_wi(o_i, z_i)]_i, each `[B, N, A]` flat. The one-step outputs
-    /// are raw (before the deployment clip, or logits), as eq. (12)'s distillation term
+    /// are raw (before the deployment clip, or logits), as eq. (9)'s distillation term
     /// sees them. Since the z_i are independent, the second is a sample of π_w itself.
     pub fn joint_and_factorized(&self, obs: &[f32], z: &[f32], b: usize) -> Result<(Vec<f32>, Vec<f32>)> {
         let Shape { n, o, a, .. } = self.shape;
@@ -850,7 +850,7 @@ impl MacFlow {
     }
 
     /// Q_tot(o, a) from the online critics (twin mean; IGM: the mean mixer over agents),
-    /// the value the one-step policies maximize in eq. (12), and its gradient ∇_a Q_tot
+    /// the value the one-step policies maximize in eq. (9), and its gradient ∇_a Q_tot
     /// with respect to the joint action, by autodiff. `obs` is `[B, N, O]` flat, `actions`
     /// `[B, N, A]` (continuous spaces only). Rows are independent (LayerNorm normalizes
     /// each row on its own), so the gradient of Σ_b Q_tot is every row's own gradient.

@@ -19,12 +19,12 @@
 //!   uses head 1. (MAC-Flow itself averages the heads; "clipped double Q-learning" is
 //!   appendix F's wording for this baseline.)
 //! * The BC term is TD3+BC's `F.mse_loss`: a mean over rows, agents and action dimensions.
-//! * Discount 0.995 (appendix E's table, shared by every method) rather than TD3's 0.99;
+//! * Discount 0.995 (appendix G.4's table, shared by every method) rather than TD3's 0.99;
 //!   critics carry LayerNorm as MAC-Flow's do, actors none; no state normalization.
 //! * λ also scales the `bc_weight = 0` actor loss: a positive stop-gradient factor that
 //!   Adam mostly cancels.
 use super::nets::{
-    AgentMlp, Sharing, TwinCritic, check_batch, normal, pad_observations, padded_agent_obs, require_unit_box,
+    ActionBox, AgentMlp, Sharing, TwinCritic, check_batch, normal, pad_observations, padded_agent_obs,
     tensor2, to_vec,
 };
 use super::{Algorithm, Metrics, checkpoint};
@@ -190,12 +190,14 @@ pub struct Matd3Bc {
     updates: u64,
     /// Whether `act` adds the exploration noise ([`Algorithm::set_exploration`]).
     exploring: bool,
+    /// The actors and critics work in `[-1, 1]`; this maps to and from the env's boxes.
+    action_box: ActionBox,
 }
 
 impl Matd3Bc {
     pub fn new(spec: &EnvSpec, cfg: Matd3BcConfig, device_kind: DeviceKind, seed: u64) -> Result<Self> {
         cfg.validate()?;
-        require_unit_box(spec, "MATD3+BC")?;
+        let action_box = ActionBox::of(spec, "MATD3+BC")?;
         let (n, o, a) = (spec.n_agents(), spec.max_obs_dim(), spec.max_action_width());
         let train_device = device_kind.autodiff_device();
         let nets = build_nets(&cfg, n, o, a, seed, &train_device)?;
@@ -214,6 +216,7 @@ impl Matd3Bc {
             deploy: RefCell::new(None),
             updates: 0,
             exploring: true,
+            action_box,
         })
     }
 
@@ -251,7 +254,14 @@ impl Matd3Bc {
         let dim = self.spec.agents[agent].action.width();
         let s = if self.exploring { self.cfg.exploration_noise as f32 } else { 0.0 };
         Action::Continuous(
-            mu[..dim].iter().zip(noise).map(|(&m, &z)| (m + s * z).clamp(-1.0, 1.0) as f64).collect(),
+            mu[..dim]
+                .iter()
+                .zip(noise)
+                .enumerate()
+                .map(|(j, (&m, &z))| {
+                    self.action_box.to_env(agent, self.a, j, (m + s * z).clamp(-1.0, 1.0)) as f64
+                })
+                .collect(),
         )
     }
 }
@@ -292,7 +302,9 @@ impl Algorithm for Matd3Bc {
             1,
             &dev,
         );
-        let data_in = Tensor::cat(vec![obs(), tensor2(batch.actions.clone(), b * n, a, &dev)], 1);
+        // The data's actions in the actors' [-1, 1] units (the identity on [-1, 1] boxes).
+        let data_actions = self.action_box.normalize(&batch.actions);
+        let data_in = Tensor::cat(vec![obs(), tensor2(data_actions.clone(), b * n, a, &dev)], 1);
         let q_tot: Vec<Tensor<2>> =
             nets.critic.forward_each(data_in).into_iter().map(|q| q.reshape([b, n]).mean_dim(1)).collect();
         let q_data = to_vec(q_tot[0].clone().detach());
@@ -315,7 +327,7 @@ impl Algorithm for Matd3Bc {
                 .mean_dim(1);
             let lambda = cfg.alpha / (q.clone().abs().mean().detach().into_scalar::<f32>() as f64).max(1e-6);
             let q_pi = q.mean();
-            let bc = (pi - tensor2(batch.actions.clone(), b * n, a, &dev)).square().mean();
+            let bc = (pi - tensor2(data_actions, b * n, a, &dev)).square().mean();
             m.insert("q_policy".into(), q_pi.clone().into_scalar::<f32>() as f64);
             m.insert("bc_loss".into(), bc.clone().into_scalar::<f32>() as f64);
             m.insert("lambda".into(), lambda);

@@ -199,6 +199,52 @@ pub fn require_unit_box(spec: &EnvSpec, algo: &str) -> Result<()> {
     Ok(())
 }
 
+/// The affine map between a tanh policy's `[-1, 1]` and each agent's action box, per entry
+/// of a padded `[N, A]` joint action: `a = offset + scale · u` (padding: 0 and 1). Exact
+/// (the identity, bit for bit) on `[-1, 1]` boxes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ActionBox {
+    pub offset: Vec<f32>,
+    pub scale: Vec<f32>,
+}
+
+impl ActionBox {
+    /// The boxes of `spec`'s agents; an error for discrete actions or unbounded boxes.
+    pub fn of(spec: &EnvSpec, algo: &str) -> Result<Self> {
+        ensure!(
+            !spec.is_discrete(),
+            "{algo} is implemented for continuous actions only; '{}' has discrete actions",
+            spec.id
+        );
+        let a = spec.max_action_width();
+        let (mut offset, mut scale) = (vec![0.0f32; spec.n_agents() * a], vec![1.0f32; spec.n_agents() * a]);
+        for (i, agent) in spec.agents.iter().enumerate() {
+            let ActionSpace::Continuous { dim, low, high } = agent.action else { unreachable!("continuous") };
+            ensure!(
+                low.is_finite() && high.is_finite() && high > low,
+                "{algo} needs bounded action boxes; agent {i} of '{}' has [{low}, {high}]",
+                spec.id
+            );
+            for j in 0..dim {
+                offset[i * a + j] = ((high + low) / 2.0) as f32;
+                scale[i * a + j] = ((high - low) / 2.0) as f32;
+            }
+        }
+        Ok(ActionBox { offset, scale })
+    }
+
+    /// Env actions (rows of `[N, A]`, flattened) to `[-1, 1]` units.
+    pub fn normalize(&self, actions: &[f32]) -> Vec<f32> {
+        let w = self.offset.len();
+        actions.iter().enumerate().map(|(k, &x)| (x - self.offset[k % w]) / self.scale[k % w]).collect()
+    }
+
+    /// `u` in `[-1, 1]` of agent `agent`'s entry `j` to the env's units.
+    pub fn to_env(&self, agent: usize, a: usize, j: usize, u: f32) -> f32 {
+        self.offset[agent * a + j] + self.scale[agent * a + j] * u
+    }
+}
+
 /// Checks that `batch` has the `[N, O, A]` and the action kind an algorithm was built for.
 pub fn check_batch(batch: &Batch, n: usize, o: usize, a: usize, discrete: bool, env: &str) -> Result<()> {
     let d = batch.dims;

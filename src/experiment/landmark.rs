@@ -1,21 +1,21 @@
 //! Section 4.3 ("Didactic Example: Validating the Wasserstein–Value Gap Relation") and
-//! appendix H.1 (the same game scaled from 3 to 40 agents): landmark covering with the
+//! appendix H.4 (the same game scaled from 3 to 40 agents): landmark covering with the
 //! expert (optimal-assignment) dataset of 50 trajectories, MAC-Flow trained for 1000
 //! updates at batch 64. Expected outcome (paper figure "Theoretical validation in a
 //! didactic example" (c), (d)): at every checkpoint the empirical value gap between the
 //! joint flow policy and the factorized one-step policies stays below the bound of
-//! Proposition 3.2,
+//! Proposition 4.3,
 //!
 //! `|E_{a∼π_w(o)} Q_tot(o, a) − E_{a∼π_φ(o)} Q_tot(o, a)| ≤ L_Q·W2(π_w(o), π_φ(o)) ≤ L_Q·sqrt(E_z ‖μ_w(o, z) − μ_φ(o, z)‖²)`.
 //!
 //! How each term is measured at a checkpoint, on `eval_states` joint observations drawn
 //! once from the dataset and `noise_draws` joint noise draws z per observation:
-//! * **gap** is taken on Q_tot, the quantity Proposition 3.2 is about (an env-return gap
+//! * **gap** is taken on Q_tot, the quantity Proposition 4.3 is about (an env-return gap
 //!   would compare different state distributions, which the proposition says nothing
 //!   of): per observation `|mean_z Q_tot(o, a_w(z)) − mean_z Q_tot(o, a_φ(z))|` with the
 //!   deployed (clipped) actions of both policies and the online critics (twin mean, mean
-//!   mixer, as in eq. (12)), averaged over observations;
-//! * **distill_loss** is eq. (12)'s distillation term on the same o and z: Σ over agents of
+//!   mixer, as in eq. (9)), averaged over observations;
+//! * **distill_loss** is eq. (9)'s distillation term on the same o and z: Σ over agents of
 //!   `‖μ_wi(o_i, z_i) − [μ_φ(o, z)]_i‖²` (raw one-step output, as training sees it),
 //!   averaged; clipping only brings the deployed actions closer, so the bound stays valid;
 //! * **l_q**, the Lipschitz constant of Q_tot(o, ·) in the joint action, is estimated as
@@ -32,7 +32,7 @@
 //!
 //! The paper's panel (a) also has the distillation loss and the gap falling together over
 //! training; [`LandmarkOutcome`] reports that trend and the gap–W2 correlation of panel
-//! (d) as figures, and checks only what Proposition 3.2 states.
+//! (d) as figures, and checks only what Proposition 4.3 states.
 //!
 //! Each checkpoint also rolls both policies out in the env from the same reset seeds
 //! (joint flow acting centrally vs. one-step policies acting per agent) and reports their
@@ -51,15 +51,15 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use std::collections::BTreeMap;
 
-/// Dataset size of appendix H.1: 50 expert trajectories.
+/// Dataset size of appendix H.4: 50 expert trajectories.
 pub const DATASET_EPISODES: usize = 50;
-/// Training length of appendix H.1: 1000 updates (at batch 64, the default).
+/// Training length of appendix H.4: 1000 updates (at batch 64, the default).
 pub const STEPS: usize = 1000;
 
 /// What the landmark experiment measures and how often.
 #[derive(Clone, Debug, Serialize)]
 pub struct LandmarkSettings {
-    /// Agent counts to run (section 4.3 uses 3; appendix H.1 scales to 40).
+    /// Agent counts to run (section 4.3 uses 3; appendix H.4 scales to 40).
     pub agents: Vec<usize>,
     /// Updates between checkpoints (the last update is always a checkpoint).
     pub checkpoint_every: usize,
@@ -107,7 +107,7 @@ pub struct Checkpoint {
 /// The verdicts of one agent count.
 #[derive(Clone, Debug, Serialize)]
 pub struct LandmarkOutcome {
-    /// Proposition 3.2 as the paper plots it: `gap ≤ l_q·sqrt(distill_loss)` at every
+    /// Proposition 4.3 as the paper plots it: `gap ≤ l_q·sqrt(distill_loss)` at every
     /// checkpoint.
     pub gap_below_bound_at_every_checkpoint: bool,
     /// The tighter middle term: `gap ≤ l_q·w2` at every checkpoint.
@@ -115,7 +115,7 @@ pub struct LandmarkOutcome {
     /// The L_Q estimate is at least every observed secant ratio at every checkpoint.
     pub l_q_dominates_secants: bool,
     /// The distillation loss at the last checkpoint is below the first's (the paper's
-    /// panel (a) shows it falling; a trend figure, not a check of Proposition 3.2).
+    /// panel (a) shows it falling; a trend figure, not a check of Proposition 4.3).
     pub distill_loss_decreased: bool,
     /// Pearson correlation of `gap` and `w2` across checkpoints (panel (d)'s "monotonic
     /// trend"; a figure, not a check).
@@ -157,7 +157,7 @@ fn method() -> BTreeMap<&'static str, &'static str> {
             "max of ||grad_a Q_tot(o, a)||_2 by autodiff over the observations and, per noise draw, a_phi(z), a_w(z), a uniform point between them and a uniform point of the action box",
         ),
         ("w2", "exact W2 (lsap assignment) between the two policies' sample sets per observation, averaged"),
-        ("bound", "l_q * sqrt(distill_loss) (Proposition 3.2); bound_w2 = l_q * w2"),
+        ("bound", "l_q * sqrt(distill_loss) (Proposition 4.3); bound_w2 = l_q * w2"),
     ])
 }
 
@@ -195,7 +195,7 @@ fn q_and_grad_norms(
     Ok((q, norms))
 }
 
-/// The Q_tot terms of Proposition 3.2 (see the module docs) at `s` joint observations
+/// The Q_tot terms of Proposition 4.3 (see the module docs) at `s` joint observations
 /// `eval_obs` (`[S, N, O]` flat) with `draws` joint noise draws each.
 fn measure(
     algo: &MacFlow,

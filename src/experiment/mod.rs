@@ -48,7 +48,7 @@ pub const EXPERIMENTS: &[&str] = &["pure-coordination", "xor", "payoff", "landma
 
 impl ExperimentOptions {
     /// The defaults of experiment `name`: [`ExperimentOptions::default`], except the
-    /// landmark game, which follows appendix H.1 (50 expert trajectories, 1000 updates).
+    /// landmark game, which follows appendix H.4 (50 expert trajectories, 1000 updates).
     pub fn for_experiment(name: &str) -> Self {
         match name {
             "landmark" => ExperimentOptions {

@@ -1,4 +1,4 @@
-//! Appendix H.4, the payoff game by interaction strength: the game of H.2 (two agents,
+//! Appendix H.7, the payoff game by interaction strength: the game of H.5 (two agents,
 //! actions {0, 1}, team reward (0,0)=0, (0,1)=(1,0)=1, (1,1)=2) trained on the ζ-mixture
 //! `D^ζ = ζ·{(0,0),(1,1)} + (1−ζ)·{(0,1),(1,0)}` for ζ in {0, 0.25, 0.5, 0.75, 1}. What the
 //! paper claims (figure "Payoff game according to interaction strength"):
@@ -26,7 +26,7 @@
 //! it has no sampling bias beyond the tables' own and costs nothing. Joint actions are
 //! embedded as the concatenated one-hot vectors the flow and the one-step heads work in
 //! (appendix E), so two joint actions are `sqrt(2·h)` apart when `h` agents differ. The
-//! same pairs give Proposition 3.1's bound `sqrt(E_z ‖a_w(z) − a_φ(z)‖²)`, which the exact
+//! same pairs give Proposition 4.2's bound `sqrt(E_z ‖a_w(z) − a_φ(z)‖²)`, which the exact
 //! W2 can never exceed.
 use super::{ExperimentOptions, action_pair, dataset_table, table, train_macflow};
 use crate::algo::macflow::{MacFlow, MacFlowConfig};
@@ -41,7 +41,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use std::collections::BTreeMap;
 
-/// The interaction strengths of appendix H.4.
+/// The interaction strengths of appendix H.7.
 pub const ZETAS: [f64; 5] = [0.0, 0.25, 0.5, 0.75, 1.0];
 
 /// How much the measured quantity must differ between the ends of the ζ range to count
@@ -89,10 +89,10 @@ pub struct ZetaResult {
     /// 1−ζ one and products onto products, so this is symmetric in ζ ↔ 1−ζ up to how
     /// well the flow fits.
     pub w2_best_product: f64,
-    /// Proposition 3.1's same-noise bound on `w2`: `sqrt(E_z ‖a_w(z) − a_φ(z)‖²)` over the
+    /// Proposition 4.2's same-noise bound on `w2`: `sqrt(E_z ‖a_w(z) − a_φ(z)‖²)` over the
     /// deployed one-hot actions of the same draws.
     pub w2_coupling_bound: f64,
-    /// The training distillation loss (the discrete form of eq. (12): cross-entropy against
+    /// The training distillation loss (the discrete form of eq. (9): cross-entropy against
     /// the flow's argmax), mean over the last updates, and its square root, which the
     /// training loop logs as `w2_upper_bound` (a bound in the continuous case only).
     pub distill_loss: f64,
@@ -119,7 +119,7 @@ pub struct PayoffOutcome {
     pub w2_lowest_where_the_data_factorizes: Option<bool>,
     /// Least-squares slope of W2 against ζ over all measured ζ (a trend figure, not a check).
     pub w2_slope: f64,
-    /// Proposition 3.1 on the measured draws: `w2 ≤ w2_coupling_bound` at every ζ (holds
+    /// Proposition 4.2 on the measured draws: `w2 ≤ w2_coupling_bound` at every ζ (holds
     /// by construction; a failure would mean a broken W2 estimator).
     pub w2_within_coupling_bound: bool,
 }

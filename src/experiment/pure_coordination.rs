@@ -1,4 +1,4 @@
-//! Appendix H.2, the pure coordination game: two agents, actions {0, 1}, team reward
+//! Appendix H.5, the pure coordination game: two agents, actions {0, 1}, team reward
 //! (0,0)=0, (0,1)=(1,0)=1, (1,1)=2, and a biased dataset made mostly of (0,1) and (1,0)
 //! with rare (1,1) and (0,0). Expected outcome (paper figure "pure coordination"):
 //! * the joint flow reproduces the dataset frequencies (BC has no reason to prefer (1,1));

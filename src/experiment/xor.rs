@@ -1,4 +1,4 @@
-//! Appendix H.3, the XOR stress test: two agents, one continuous action each in [-1, 1],
+//! Appendix H.6, the XOR stress test: two agents, one continuous action each in [-1, 1],
 //! reward −a₀·a₁ (best at the anti-aligned corners), and a dataset of two sharp modes
 //! around (−1, +1) and (+1, −1). No per-agent value can express the coupling, so IGM
 //! factorization is bound to fail here. Expected outcome: the joint flow keeps both modes;

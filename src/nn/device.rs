@@ -77,6 +77,47 @@ impl FromStr for DeviceKind {
     }
 }
 
+/// Makes this thread treat subnormal floats as zero, in inputs (DAZ) and results (FTZ),
+/// as XLA does on CPU. On this project's Xeons a matrix product whose inputs are 30%
+/// subnormal runs about 60 times slower (`macflow bench subnormals`), and training makes
+/// them: a GELU of a pre-activation below about −10 is subnormal, and so are the gradients
+/// behind it. Every compute thread and every process's main thread sets it; values below
+/// `f32::MIN_POSITIVE` (1.2e-38) become 0, nothing else changes. A no-op off x86-64.
+pub fn flush_subnormals() {
+    set_subnormal_flush(true);
+}
+
+/// Undoes [`flush_subnormals`] on this thread (IEEE subnormals; threads inherit the flag
+/// of the thread that spawns them).
+pub fn keep_subnormals() {
+    set_subnormal_flush(false);
+}
+
+fn set_subnormal_flush(on: bool) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        const FTZ_DAZ: u32 = (1 << 15) | (1 << 6);
+        let mut csr: u32 = 0;
+        // SAFETY: stmxcsr and ldmxcsr read and write this thread's own SSE control and
+        // status register through a pointer to a local; only the FTZ (bit 15) and DAZ
+        // (bit 6) flags change, which decide how subnormal values are read and written
+        // and nothing else (no exception is unmasked).
+        unsafe {
+            std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack, preserves_flags));
+            csr = if on { csr | FTZ_DAZ } else { csr & !FTZ_DAZ };
+            std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack, readonly, preserves_flags));
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = on;
+}
+
+/// Whether this thread flushes subnormals to zero ([`flush_subnormals`]).
+pub fn flushes_subnormals() -> bool {
+    let tiny = std::hint::black_box(f32::MIN_POSITIVE);
+    std::hint::black_box(tiny) / std::hint::black_box(2.0f32) == 0.0
+}
+
 /// Runs `f` on a worker of the compute pool: one thread per core, or `RAYON_NUM_THREADS`.
 ///
 /// burn-flex hands its parallel work to the rayon pool of the calling thread. Called from
@@ -97,6 +138,7 @@ pub fn on_compute_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
         rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("macflow-compute-{i}"))
+            .start_handler(|_| flush_subnormals())
             .build()
             .expect("building the compute thread pool")
     });
@@ -131,6 +173,7 @@ pub fn join_on_own_cores<A: Send, B: Send>(
             rayon::ThreadPoolBuilder::new()
                 .num_threads(threads / 2)
                 .thread_name(move |k| format!("{BRANCH_THREAD}{i}.{k}"))
+                .start_handler(|_| flush_subnormals())
                 .build()
                 .expect("building a branch thread pool")
         })
@@ -145,6 +188,22 @@ pub fn join_on_own_cores<A: Send, B: Send>(
 mod tests {
     use super::*;
     use burn::tensor::Tensor;
+
+    #[test]
+    fn compute_threads_flush_subnormals_to_zero() {
+        assert!(on_compute_pool(flushes_subnormals), "the pool's workers flush");
+        let (a, b) = on_compute_pool(|| join_on_own_cores(flushes_subnormals, flushes_subnormals));
+        assert!(a && b, "so do the branch pools'");
+        std::thread::spawn(|| {
+            keep_subnormals();
+            assert!(!flushes_subnormals(), "IEEE subnormals");
+            flush_subnormals();
+            assert!(flushes_subnormals());
+            assert_eq!(std::hint::black_box(1e-39f32) + 0.0, 0.0, "a subnormal input reads as zero");
+        })
+        .join()
+        .unwrap();
+    }
 
     #[test]
     fn parses_names_and_rejects_others() {

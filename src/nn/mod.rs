@@ -20,7 +20,10 @@ pub mod store;
 pub mod train;
 
 pub use bench::{ForwardBench, Latency, bench_forward};
-pub use device::{DeviceKind, UnknownDevice, join_on_own_cores, on_compute_pool};
+pub use device::{
+    DeviceKind, UnknownDevice, flush_subnormals, flushes_subnormals, join_on_own_cores, keep_subnormals,
+    on_compute_pool,
+};
 pub use infer::{InferenceMlp, LayerShape, MatVec, MlpLayout, Precision, to_f16_bits};
 pub use mlp::{
     FLAX_LAYER_NORM_EPS, GeluKind, LayerWeights, Mlp, MlpConfig, variance_scaling_fan_avg_uniform,

@@ -7,7 +7,7 @@ use burn::optim::{
 use burn::tensor::{Device, Gradients, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
-/// Adam hyperparameters. Defaults are the paper's (appendix E, "Hyperparameters"):
+/// Adam hyperparameters. Defaults are the paper's (appendix G.4, "Hyperparameters"):
 /// learning rate 3e-4, epsilon 1e-5, no weight decay; betas are Adam's usual 0.9/0.999.
 /// burn's Adam computes `m_hat / (sqrt(v_hat) + eps)`, the same update as optax's `adam`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
