@@ -214,23 +214,111 @@ fn lockstep_runs_of_one_seed_repeat_exactly() {
     assert_eq!(a.3, b.3);
 }
 
-#[test]
-fn evaluations_in_both_phases_and_online_episodes_are_logged() {
-    let _g = serial();
-    let dir = tempfile::tempdir().unwrap();
-    // Hopper, whose early episodes end in tens of steps, so that many finish online.
-    let ds = dir.path().join("hopper.safetensors");
+/// [`graph`] on Hopper, whose early episodes end within tens of steps (so that episodes
+/// finish, and lockstep checkpoints happen, within a short online phase).
+fn hopper_graph(dir: &Path, name: &str, online_steps: usize, extra: &str) -> PathBuf {
+    let ds = dir.join("hopper.safetensors");
     let mut env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
     macflow::data::collect::collect(env.as_mut(), &mut RandomPolicy, 5, 0, 1, |_, _| {})
         .unwrap()
         .save(&ds)
         .unwrap();
-    let text = std::fs::read_to_string(graph(dir.path(), "evals", 300, "lockstep = true\neval_every = 100"))
+    let text = std::fs::read_to_string(graph(dir, name, online_steps, extra))
         .unwrap()
         .replace("halfcheetah-6x1", "hopper-3x1")
-        .replace(&dir.path().join("hc.safetensors").display().to_string(), &ds.display().to_string());
-    let g = dir.path().join("evals-hopper.toml");
+        .replace(&dir.join("hc.safetensors").display().to_string(), &ds.display().to_string());
+    let g = dir.join(format!("{name}-hopper.toml"));
     std::fs::write(&g, text).unwrap();
+    g
+}
+
+/// A safetensors file's tensors by name, without its header (burn's parameter ids are new
+/// in every process).
+fn tensors(path: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    st.tensors().into_iter().map(|(k, v)| (k, v.data().to_vec())).collect()
+}
+
+#[test]
+fn a_run_whose_processes_were_all_killed_resumes_to_the_uninterrupted_result() {
+    use std::os::unix::process::CommandExt;
+    let _g = serial();
+    let extra = "lockstep = true\neval_every = 50";
+    // The uninterrupted run.
+    let a = tempfile::tempdir().unwrap();
+    finish(launch(&hopper_graph(a.path(), "whole", 400, extra)));
+    let run_a = run_dir(a.path());
+    // The same graph, its whole process group killed with SIGKILL once the learner has an
+    // online checkpoint (waiting is not a timing assertion), then resumed.
+    let b = tempfile::tempdir().unwrap();
+    let g = hopper_graph(b.path(), "whole", 400, extra);
+    let child = Command::new(env!("CARGO_BIN_EXE_macflow"))
+        .args(["run", "--quiet"])
+        .arg(&g)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    let run_b = run_dir(b.path());
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let online_checkpoint = || {
+        std::fs::read_to_string(run_b.join("learner_state.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .is_some_and(|v| v["transitions"].as_u64().unwrap_or(0) > 0)
+    };
+    while !online_checkpoint() {
+        assert!(Instant::now() < deadline, "no online checkpoint");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    assert_eq!(unsafe { libc::kill(-(child.id() as i32), libc::SIGKILL) }, 0);
+    let _ = child.wait_with_output();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !pids(&[&run_b.display().to_string()]).is_empty() {
+        assert!(Instant::now() < deadline, "processes outlived SIGKILL");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let state = json(&run_b.join("learner_state.json"));
+    let out = Command::new(env!("CARGO_BIN_EXE_macflow"))
+        .args(["run", "--quiet", "--resume"])
+        .arg(&run_b)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+
+    // It completed; every env step is in the rollouts once; the learner went on from its
+    // checkpoint; no evaluation is logged twice.
+    let report = json(&run_b.join("report.json"));
+    assert_eq!(report["resumed"], true);
+    let (_, learner) = assert_transitions(&run_b, 400);
+    assert_eq!(learner["resumed"], true);
+    assert_eq!(learner["transitions_refilled"], state["transitions"], "{learner}");
+    assert_eq!(learner["online_updates"], json(&run_a.join("learner_report.json"))["online_updates"]);
+    let evals = |run: &Path| std::fs::read_to_string(macflow::eval::EvalLog::path(run)).unwrap();
+    let rows: Vec<String> = evals(&run_b).lines().map(String::from).collect();
+    let mut unique = rows.clone();
+    unique.dedup();
+    assert_eq!(rows, unique, "no evaluation twice");
+    // In lockstep, the very result of the uninterrupted run.
+    assert_eq!(evals(&run_a), evals(&run_b));
+    let ra = Dataset::load(&run_a.join("rollouts.safetensors")).unwrap();
+    let rb = Dataset::load(&run_b.join("rollouts.safetensors")).unwrap();
+    assert!(ra.actions == rb.actions && ra.observations == rb.observations && ra.rewards == rb.rewards);
+    assert!(ra.terminals == rb.terminals && ra.truncations == rb.truncations);
+    assert_eq!(
+        tensors(&run_a.join("checkpoint.safetensors")),
+        tensors(&run_b.join("checkpoint.safetensors"))
+    );
+    assert!(!run_b.join(macflow::runtime::env_node::JOURNAL).exists(), "a complete run drops its journal");
+}
+
+#[test]
+fn evaluations_in_both_phases_and_online_episodes_are_logged() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let g = hopper_graph(dir.path(), "evals", 300, "lockstep = true\neval_every = 100");
     finish(launch(&g));
     let run = run_dir(dir.path());
     let rows = macflow::eval::EvalLog::read(&macflow::eval::EvalLog::path(&run)).unwrap();
