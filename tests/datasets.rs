@@ -300,3 +300,17 @@ fn bad_recipes_and_concatenations_are_one_clear_error() {
         2 * Dataset::load(&h).unwrap().meta.transitions
     );
 }
+
+#[test]
+fn every_shipped_recipe_is_valid() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/datasets");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let path = e.unwrap().path();
+        let r =
+            macflow::datasets::Recipe::load(&path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+        assert_eq!(path.file_stem().unwrap().to_str(), Some(r.scenario.as_str()), "{}", path.display());
+        n += 1;
+    }
+    assert_eq!(n, 4, "hopper-3x1, halfcheetah-6x1, ant-2x4, mpe-spread");
+}
