@@ -243,14 +243,18 @@ fn exploration_noise_perturbs_actions_only_when_on() {
 
 #[test]
 fn discrete_and_other_action_boxes_are_refused() {
-    for id in ["mpe-spread-discrete", "mpe-spread"] {
-        let env = make_env(id, &EnvOptions::default()).unwrap();
-        for name in ["matd3bc", "matd3", "ma-fql"] {
-            let e = make(name, env.spec(), DeviceKind::Flex, 0, None).err().expect("refused").to_string();
-            let want = if id.ends_with("discrete") { "continuous actions only" } else { "acts in [-1, 1]" };
-            assert!(e.contains(want) && e.contains(id), "{name} on {id}: {e}");
-        }
+    let discrete = make_env("mpe-spread-discrete", &EnvOptions::default()).unwrap();
+    for name in ["matd3bc", "matd3", "ma-fql"] {
+        let e = make(name, discrete.spec(), DeviceKind::Flex, 0, None).err().expect("refused").to_string();
+        assert!(e.contains("continuous actions only") && e.contains("mpe-spread-discrete"), "{name}: {e}");
     }
+    // MATD3(+BC) maps its tanh actors onto any bounded box; MA-FQL acts in [-1, 1] only.
+    let box01 = make_env("mpe-spread", &EnvOptions::default()).unwrap();
+    for name in ["matd3bc", "matd3"] {
+        assert!(make(name, box01.spec(), DeviceKind::Flex, 0, None).is_ok(), "{name} on [0, 1]");
+    }
+    let e = make("ma-fql", box01.spec(), DeviceKind::Flex, 0, None).err().expect("refused").to_string();
+    assert!(e.contains("acts in [-1, 1]") && e.contains("mpe-spread"), "{e}");
 }
 
 /// The factorizable one-step game of the outcome tests: on the XOR spec, actions drawn
