@@ -349,15 +349,11 @@ fn main() -> Result<()> {
     macflow::nn::flush_subnormals();
     match cli.command {
         None => {
-            // The default job: a small random dataset on MA-HalfCheetah 6x1.
-            let out = PathBuf::from("data/quickstart/halfcheetah-6x1-random.safetensors");
-            if out.exists() {
-                let ds = Dataset::load(&out)?;
-                println!("dataset {} (already collected)\n{}", out.display(), ds.summary());
-                Ok(())
-            } else {
-                run_collect("halfcheetah-6x1", "random", 20, 0, &out, 1, false)
-            }
+            // A bare `macflow` writes nothing: it says what it can do.
+            use clap::CommandFactory;
+            Cli::command().print_help()?;
+            println!();
+            Ok(())
         }
         Some(Command::Collect { env, policy, episodes, seed, out, agent_obsk, force }) => {
             run_collect(&env, &policy, episodes, seed, &out, agent_obsk, force)

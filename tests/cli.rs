@@ -264,3 +264,14 @@ fn experiments_payoff_and_landmark_write_their_reports_and_unknown_names_are_ref
     assert!(!ok && err.contains("known: pure-coordination, xor, payoff, landmark"), "{err}");
     assert!(!dir.path().join("n.json").exists());
 }
+
+#[test]
+fn a_bare_macflow_prints_help_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, out, err) = macflow(&[], dir.path());
+    assert!(ok, "{err}");
+    for sub in ["collect", "dataset", "train", "run", "profile", "bench"] {
+        assert!(out.contains(sub), "help lists {sub}: {out}");
+    }
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "nothing written");
+}

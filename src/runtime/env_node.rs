@@ -10,12 +10,11 @@
 //! has published them.
 use super::graph::{Fallback, RunInfo};
 use super::latency::Recorder as Latency;
-use super::learner_node::CONNECT_EVERY;
 use super::messages::{
     ActionMsg, EnvStatus, MAX_ACTION, Observation, Stamp, Topics, TransitionHeader, TransitionLayout, now_ns,
     phase,
 };
-use super::ports::{self, Ipc, ix};
+use super::ports::{self, CONNECT_EVERY, Ipc, ix};
 use super::wait::{Waiter, Waker};
 use crate::data::collect::{Recorder, legal_masks};
 use crate::env::{Action, ActionSpace, EnvOptions, make_env};
@@ -67,9 +66,8 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
     let obs_wake = Waker::new(&node, strategy, &topics.observations_ready())?;
     let action_waiter =
         Waiter::new(&node, strategy, Duration::from_micros(g.runtime.spin_us), &topics.action_ready())?;
-    let history = transition_history(g.phases.online_steps);
     let trans_pub = ix(
-        ports::transitions(&node, &topics, history)?
+        ports::transitions(&node, &topics, g.phases.online_steps)?
             .publisher_builder()
             .initial_max_slice_len(layout.len())
             .create(),
@@ -314,12 +312,6 @@ impl OnlineEpisodes {
 /// The rollout journal in a run directory: every online step as published, kept until the
 /// run is complete (`rollouts.safetensors` holds the same rows as a dataset).
 pub const JOURNAL: &str = "rollouts.journal";
-
-/// Transitions kept for a restarted learner: the whole online phase where that fits in
-/// a modest shared-memory segment.
-pub fn transition_history(online_steps: usize) -> usize {
-    online_steps.clamp(1, 16_384)
-}
 
 struct EnvTally {
     fallback: Vec<u64>,

@@ -19,7 +19,7 @@
 use super::graph::{Phases, RunInfo};
 use super::latency::Recorder as Latency;
 use super::messages::{LearnerStatus, PROTOCOL_VERSION, Topics, TransitionHeader, TransitionLayout, phase};
-use super::ports::{self, ix};
+use super::ports::{self, CONNECT_EVERY, ix};
 use super::replay::ReplayBuffer;
 use super::weights::{Published, WeightsPublisher};
 use crate::algo::{self, Algorithm, checkpoint};
@@ -527,10 +527,6 @@ fn journaled(
 
 type Transition = (TransitionHeader, Vec<f32>);
 
-/// How often a waiting publisher connects new subscribers (restarted processes), which
-/// then receive the service's history.
-pub const CONNECT_EVERY: Duration = Duration::from_millis(10);
-
 /// The receiver thread: its own node and subscriber (iceoryx2 ports stay on the thread
 /// that made them), forwarding each transition's header and a copy of its payload.
 fn spawn_receiver(
@@ -539,15 +535,14 @@ fn spawn_receiver(
     stop: Arc<AtomicBool>,
 ) -> Result<(Receiver<Transition>, std::thread::JoinHandle<Result<()>>)> {
     let (tx, rx) = bounded::<Transition>(65_536);
-    let (run_id, history) =
-        (info.run_id, super::env_node::transition_history(info.graph.phases.online_steps));
+    let (run_id, online_steps) = (info.run_id, info.graph.phases.online_steps);
     let (ready_tx, ready_rx) = bounded::<Result<()>>(1);
     let handle = std::thread::spawn(move || -> Result<()> {
         let setup = (|| {
             let node = ports::node(&format!("macflow-{run_id:x}-learner-rx"))?;
             let topics = Topics::new(run_id);
             let sub = ix(
-                ports::transitions(&node, &topics, history)?.subscriber_builder().create(),
+                ports::transitions(&node, &topics, online_steps)?.subscriber_builder().create(),
                 "transition subscriber",
             )?;
             Ok::<_, anyhow::Error>((node, sub))

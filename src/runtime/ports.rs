@@ -115,13 +115,25 @@ pub fn action(node: &Node<Ipc>, t: &Topics, agent: usize) -> Result<PortFactory<
     )
 }
 
-/// Joint transitions env → learner. `history` transitions are kept for a restarted
-/// learner, which replays them into its buffer.
+/// How often a waiting publisher connects new subscribers (restarted processes), which
+/// then receive the service's history.
+pub const CONNECT_EVERY: std::time::Duration = std::time::Duration::from_millis(10);
+
+/// Transitions the transitions service keeps for a restarted learner: the whole online
+/// phase where that fits in a modest shared-memory segment (the rollout journal holds
+/// them all).
+pub fn transition_history(online_steps: usize) -> usize {
+    online_steps.clamp(1, 16_384)
+}
+
+/// Joint transitions env → learner, keeping [`transition_history`] of them for a
+/// restarted learner.
 pub fn transitions(
     node: &Node<Ipc>,
     t: &Topics,
-    history: usize,
+    online_steps: usize,
 ) -> Result<PortFactory<Ipc, [f32], TransitionHeader>> {
+    let history = transition_history(online_steps);
     let s = t.transitions();
     ix(
         node.service_builder(&name(&s)?)

@@ -396,7 +396,8 @@ impl Rates {
         let sps = es.env_steps.saturating_sub(self.steps) as f64 / dt;
         let ups = updates.saturating_sub(self.updates) as f64 / dt;
         (self.at, self.steps, self.updates) = (Instant::now(), es.env_steps, updates);
-        let eval = if ls.eval_return.is_finite() { format!("{:.1}", ls.eval_return) } else { "-".into() };
+        let evaluated = ls.phase != phase::STARTING && ls.eval_return.is_finite();
+        let eval = if evaluated { format!("{:.1}", ls.eval_return) } else { "-".into() };
         Some(format!(
             "{phase_name:<8} updates {updates:>7} ({ups:>6.0}/s)  eval {eval}  env steps {:>7} ({sps:>6.0}/s)  episodes {}  last return {:.1}  weights v{}  fallbacks {}",
             es.env_steps, es.episodes, es.last_episode_return, ls.weights_version, es.fallback_actions
