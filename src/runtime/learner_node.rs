@@ -113,6 +113,8 @@ struct Learner<'a> {
     lat: Latency,
     /// The latest evaluation's mean return (for the status line).
     last_eval: Option<f64>,
+    /// The learning curve's title: the graph's algorithm and env.
+    title: String,
 }
 
 impl Learner<'_> {
@@ -179,7 +181,7 @@ impl Learner<'_> {
                 .then_some((self.p.offline_steps as f64, "online fine-tuning starts"));
             crate::plot::learning_curve(
                 &self.run_dir.join("learning_curve.png"),
-                &format!("{} on {}", self.algo.name(), self.eval_env.spec().id),
+                &self.title,
                 "updates",
                 &self.evals.curve(),
                 switch,
@@ -243,6 +245,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
         published: None,
         lat: Latency::open(run_dir, "learner")?,
         last_eval: None,
+        title: format!("{} on {}", g.algo, g.env),
     };
     let (resumed, optimizer_restored) = if resume { restore(&mut l)? } else { (false, false) };
     if !resumed {
