@@ -3,6 +3,8 @@
 //! Medium-Expert is Medium's rows then Expert's, the index matches the files, a second
 //! call does nothing), resumption after kill -9 gives the files an uninterrupted call
 //! writes, and the recipe's and `concat`'s errors.
+mod common;
+use common::pids;
 use macflow::data::Dataset;
 use macflow::datasets::{Index, pick_expert, pick_medium};
 use macflow::eval::EvalLog;
@@ -131,22 +133,6 @@ fn the_pipeline_makes_every_kind_by_the_recipe() {
         .map(|k| std::fs::metadata(out.join(format!("{k}.safetensors"))).unwrap().modified().unwrap())
         .collect();
     assert_eq!(before, after);
-}
-
-/// Pids of live processes whose command line holds every one of `needles`.
-fn pids(needles: &[&str]) -> Vec<i32> {
-    let mut out = vec![];
-    for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
-        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
-        let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
-        let zombie = stat.rsplit(')').next().is_some_and(|s| s.trim_start().starts_with('Z'));
-        if !zombie && needles.iter().all(|n| cmd.contains(n)) {
-            out.push(pid);
-        }
-    }
-    out
 }
 
 #[test]

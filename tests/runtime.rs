@@ -2,6 +2,8 @@
 //! offline-to-online run, kill -9 of an actor and of the learner (counting transitions
 //! end to end), Ctrl-C, two concurrent graphs, stale resources of a crashed run, config
 //! errors; and the actor's in-place policy equal to the algorithm's own `act`.
+mod common;
+use common::pids;
 use macflow::algo::{self, deploy::AgentPolicy};
 use macflow::data::Dataset;
 use macflow::env::{Action, EnvOptions, RandomPolicy, make_env};
@@ -109,22 +111,6 @@ fn wait_online(run: &Path) {
         std::thread::sleep(Duration::from_millis(20));
     }
     std::thread::sleep(Duration::from_millis(300));
-}
-
-/// Pids of live processes whose command line holds every one of `needles`.
-fn pids(needles: &[&str]) -> Vec<i32> {
-    let mut out = vec![];
-    for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
-        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
-        let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
-        let zombie = stat.rsplit(')').next().is_some_and(|s| s.trim_start().starts_with('Z'));
-        if !zombie && needles.iter().all(|n| cmd.contains(n)) {
-            out.push(pid);
-        }
-    }
-    out
 }
 
 fn kill9(pid: i32) {

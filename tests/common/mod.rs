@@ -26,3 +26,19 @@ pub fn assert_close_nested(got: &[Vec<f64>], want: &Value, what: &str) {
         assert_close(g, w, &format!("{what}[agent {i}]"));
     }
 }
+
+/// Pids of live processes whose command line holds every one of `needles`.
+pub fn pids(needles: &[&str]) -> Vec<i32> {
+    let mut out = vec![];
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
+        let zombie = stat.rsplit(')').next().is_some_and(|s| s.trim_start().starts_with('Z'));
+        if !zombie && needles.iter().all(|n| cmd.contains(n)) {
+            out.push(pid);
+        }
+    }
+    out
+}
