@@ -31,6 +31,21 @@ pub fn evaluate(
         algo.spec().id,
         env.spec().id
     );
+    episodes_of(env, episodes, seed, |env, obs, noise| {
+        let legal = crate::data::collect::legal_masks(env);
+        algo.act_all(obs, &legal, noise)
+    })
+}
+
+/// `episodes` episodes of `act(env, observations, noise)`: episode `e` resets with the
+/// `e`-th seed drawn from `seed`, and the policy's noise has a stream of its own.
+fn episodes_of(
+    env: &mut dyn MultiAgentEnv,
+    episodes: usize,
+    seed: u64,
+    mut act: impl FnMut(&dyn MultiAgentEnv, &[Vec<f64>], &mut ChaCha8Rng) -> Result<Vec<crate::env::Action>>,
+) -> Result<EvalResult> {
+    ensure!(episodes > 0, "evaluation needs at least one episode");
     let mut seeds = ChaCha8Rng::seed_from_u64(seed);
     let mut noise = ChaCha8Rng::seed_from_u64(seed ^ 0xA5A5_5A5A_F00D_BEEF);
     let n = env.spec().n_agents();
@@ -39,8 +54,7 @@ pub fn evaluate(
         let mut obs = env.reset(seeds.random());
         let mut ret = 0.0;
         loop {
-            let legal: Vec<Option<Vec<bool>>> = (0..n).map(|i| env.legal_actions(i)).collect();
-            let actions = algo.act_all(&obs, &legal, &mut noise)?;
+            let actions = act(&*env, &obs, &mut noise)?;
             let step = env.step(&actions).with_context(|| format!("evaluation episode {e}"))?;
             ret += step.rewards.iter().sum::<f64>() / n as f64;
             if step.terminated || step.truncated {
@@ -62,26 +76,7 @@ pub fn evaluate_policy(
     episodes: usize,
     seed: u64,
 ) -> Result<EvalResult> {
-    ensure!(episodes > 0, "evaluation needs at least one episode");
-    let mut seeds = ChaCha8Rng::seed_from_u64(seed);
-    let mut noise = ChaCha8Rng::seed_from_u64(seed ^ 0xA5A5_5A5A_F00D_BEEF);
-    let n = env.spec().n_agents();
-    let mut returns = Vec::with_capacity(episodes);
-    for e in 0..episodes {
-        env.reset(seeds.random());
-        let mut ret = 0.0;
-        loop {
-            let actions = policy.act(env, &mut noise);
-            let step = env.step(&actions).with_context(|| format!("evaluation episode {e}"))?;
-            ret += step.rewards.iter().sum::<f64>() / n as f64;
-            if step.terminated || step.truncated {
-                break;
-            }
-        }
-        returns.push(ret);
-    }
-    let (mean_return, std_return) = mean_std(&returns);
-    Ok(EvalResult { episodes, mean_return, std_return, returns })
+    episodes_of(env, episodes, seed, |env, _, noise| Ok(policy.act(env, noise)))
 }
 
 /// Which phase of a run an evaluation was taken in.
