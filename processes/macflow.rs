@@ -74,6 +74,10 @@ enum Command {
         /// Hidden sizes of every network, e.g. 512,512,512,512 (the paper's default).
         #[arg(long, value_delimiter = ',')]
         hidden: Option<Vec<usize>>,
+        /// Matrix products of the Dense layers: f32, or bf16 on the CPU's AMX tiles (f32
+        /// where the CPU has none); the config's `matmul` [default: f32].
+        #[arg(long, value_enum)]
+        matmul: Option<macflow::nn::Matmul>,
         /// Further config overrides as a JSON object, e.g. '{"alpha": 1.0, "td_actions": "one_step"}'.
         #[arg(long)]
         config: Option<String>,
@@ -110,6 +114,9 @@ enum Command {
         hidden: Vec<usize>,
         #[arg(long, default_value = "flex")]
         device: macflow::nn::DeviceKind,
+        /// Matrix products in training: f32, or bf16 on the CPU's AMX tiles.
+        #[arg(long, value_enum, default_value = "f32")]
+        matmul: macflow::nn::Matmul,
         /// Landmark only: agent counts to run [default: 3,40].
         #[arg(long, value_delimiter = ',')]
         agents: Option<Vec<usize>>,
@@ -275,6 +282,32 @@ enum BenchCommand {
         #[arg(long)]
         report: Option<PathBuf>,
     },
+    /// GFLOP/s of a Dense layer's three matrix products (forward, input and weight
+    /// gradients) in f32 (burn-flex) and in bf16 on AMX, beside both engines' peaks.
+    Matmul {
+        /// Batch sizes (rows of X).
+        #[arg(long, value_delimiter = ',', default_value = "64,256,1536")]
+        rows: Vec<usize>,
+        /// The layer's input and output width.
+        #[arg(long, default_value_t = 512)]
+        width: usize,
+        #[arg(long, default_value_t = 50)]
+        reps: usize,
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
+    /// Per-layer gradient error of bf16 products against f32 at MAC-Flow's critic and
+    /// joint-flow shapes, on the same weights and batch (the bf16 numerics study).
+    Bf16Grads {
+        #[arg(long, default_value = "halfcheetah-6x1")]
+        env: String,
+        #[arg(long, value_delimiter = ',', default_value = "512,512,512,512")]
+        hidden: Vec<usize>,
+        #[arg(long, default_value_t = 64)]
+        batch_size: usize,
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
     /// In-process env steps/s against the raw mj_step rate of the same model.
     Env {
         #[arg(long, default_value = "halfcheetah-6x1")]
@@ -417,6 +450,7 @@ fn main() -> Result<()> {
             out,
             device,
             hidden,
+            matmul,
             config,
             agent_obsk,
         }) => {
@@ -428,6 +462,9 @@ fn main() -> Result<()> {
             };
             if let Some(h) = hidden {
                 overrides["hidden"] = serde_json::json!(h);
+            }
+            if let Some(m) = matmul {
+                overrides["matmul"] = serde_json::json!(m.name());
             }
             let opts = macflow::train::TrainOptions {
                 algo,
@@ -465,13 +502,24 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&r)?);
             Ok(())
         }
-        Some(Command::Experiment { name, report, steps, seed, hidden, device, agents, checkpoint_every }) => {
+        Some(Command::Experiment {
+            name,
+            report,
+            steps,
+            seed,
+            hidden,
+            device,
+            matmul,
+            agents,
+            checkpoint_every,
+        }) => {
             let defaults = macflow::experiment::ExperimentOptions::for_experiment(&name);
             let opts = macflow::experiment::ExperimentOptions {
                 steps: steps.unwrap_or(defaults.steps),
                 seed,
                 hidden,
                 device,
+                matmul,
                 ..defaults
             };
             let value = if name == "landmark" {
@@ -509,6 +557,12 @@ fn main() -> Result<()> {
         Some(Command::Bench {
             command: BenchCommand::Subnormals { rows, width, reps, report: report_path },
         }) => report(&macflow::bench::bench_subnormals(rows, width, reps)?, report_path),
+        Some(Command::Bench {
+            command: BenchCommand::Bf16Grads { env, hidden, batch_size, report: report_path },
+        }) => report(&macflow::bench::bench_bf16_gradients(&env, &hidden, batch_size)?, report_path),
+        Some(Command::Bench { command: BenchCommand::Matmul { rows, width, reps, report: report_path } }) => {
+            report(&macflow::bench::bench_matmul(&rows, width, reps)?, report_path)
+        }
         Some(Command::Bench { command: BenchCommand::Env { env, steps, rounds, report: report_path } }) => {
             report(&macflow::bench::bench_env(&env, steps, rounds)?, report_path)
         }

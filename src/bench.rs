@@ -288,8 +288,14 @@ pub struct TrainBench {
     pub hidden: Vec<usize>,
     pub batch_size: usize,
     pub flow_steps: usize,
-    /// One full MAC-Flow update (flow BC, critic, distillation), TD actions from the joint flow.
-    pub ms_per_update: f64,
+    /// One full MAC-Flow update (flow BC, critic, distillation), TD actions from the joint
+    /// flow, with `matmul = "f32"`.
+    pub ms_per_update_f32: f64,
+    /// The same update with `matmul = "bf16"` (the Dense layers on AMX), timed in the same
+    /// interleaved rounds; None where the CPU has no AMX.
+    pub ms_per_update_bf16: Option<f64>,
+    /// `ms_per_update_f32 / ms_per_update_bf16`.
+    pub bf16_speedup: Option<f64>,
     /// The same with `td_actions = one_step` (one Euler rollout fewer per update).
     pub ms_per_update_td_one_step: f64,
     /// The same with `actor_q = snapshot` (the released code's losses from one parameter
@@ -312,10 +318,12 @@ pub struct TrainBench {
     /// One 10-step Euler rollout of the joint flow at this batch size (an update has two
     /// with the paper's TD actions).
     pub ms_per_flow_rollout: f64,
-    /// Where `ms_per_update` goes: mean milliseconds per update of each phase (flow BC,
-    /// the TD target's next actions and target critics, the critic step, the distillation
-    /// target's flow rollout, the actor step, Polyak), over all measured updates.
-    pub phases_ms: BTreeMap<String, f64>,
+    /// Where `ms_per_update_f32` goes: mean milliseconds per update of each phase (flow
+    /// BC, the TD target's next actions and target critics, the critic step, the
+    /// distillation target's flow rollout, the actor step, Polyak), over all measured updates.
+    pub phases_ms_f32: BTreeMap<String, f64>,
+    /// The same for `ms_per_update_bf16`.
+    pub phases_ms_bf16: BTreeMap<String, f64>,
     /// Per phase: CPU time of the process over wall time (2.0: both cores busy here).
     pub phases_cores_busy: BTreeMap<String, f64>,
     pub updates_per_round: usize,
@@ -361,6 +369,13 @@ pub fn bench_train(
     crate::nn::fused::set_enabled(true);
     let mut burn_ops = burn_ops?;
     let mut single = MacFlow::new(&spec, cfg.clone(), DeviceKind::Flex, 0)?;
+    let amx = crate::nn::amx::available();
+    let mut bf16 = MacFlow::new(
+        &spec,
+        MacFlowConfig { matmul: crate::nn::Matmul::Bf16, ..cfg.clone() },
+        DeviceKind::Flex,
+        0,
+    )?;
     let one_thread = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     for (algo, fused) in [
@@ -370,6 +385,7 @@ pub fn bench_train(
         (&mut released, true),
         (&mut burn_ops, false),
         (&mut single, true),
+        (&mut bf16, true),
     ] {
         crate::nn::fused::set_enabled(fused);
         for _ in 0..2 {
@@ -377,8 +393,9 @@ pub fn bench_train(
         }
     }
     paper.record_phases();
-    let (mut a, mut b, mut c, mut d, mut f, mut g, mut h) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    bf16.record_phases();
+    let (mut a, mut b, mut c, mut d, mut f, mut g, mut h, mut k) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for _ in 0..rounds {
         let batches: Vec<_> = (0..updates).map(|_| sampler.sample(batch_size, &mut rng)).collect();
         let mut rng2 = rng.clone();
@@ -387,13 +404,17 @@ pub fn bench_train(
         one_thread
             .install(|| batches.iter().try_for_each(|batch| single.update(batch, &mut rng2).map(drop)))?;
         d.push(t.elapsed().as_secs_f64() * 1e3 / updates as f64);
-        for (algo, out, fused) in [
-            (&mut paper, &mut a, true),
-            (&mut one_step, &mut b, true),
-            (&mut snapshot, &mut g, true),
-            (&mut released, &mut h, true),
-            (&mut burn_ops, &mut c, false),
+        for (algo, out, fused, run_it) in [
+            (&mut paper, &mut a, true, true),
+            (&mut one_step, &mut b, true, true),
+            (&mut snapshot, &mut g, true, true),
+            (&mut released, &mut h, true, true),
+            (&mut burn_ops, &mut c, false, true),
+            (&mut bf16, &mut k, true, amx),
         ] {
+            if !run_it {
+                continue;
+            }
             let batches: Vec<_> = (0..updates).map(|_| sampler.sample(batch_size, &mut rng)).collect();
             let run = |algo: &mut MacFlow, rng: &mut rand_chacha::ChaCha8Rng| {
                 // Per thread: set on the worker that runs the updates.
@@ -417,12 +438,15 @@ pub fn bench_train(
     }
     crate::nn::fused::set_enabled(true);
     let (ms_per_update, ms_per_update_burn_ops, ms_per_update_one_thread) = (median(a), median(c), median(d));
+    let ms_per_update_bf16 = amx.then(|| median(k));
     Ok(TrainBench {
         env: env_id.into(),
         hidden: hidden.to_vec(),
         batch_size,
         flow_steps: cfg.flow_steps,
-        ms_per_update,
+        ms_per_update_f32: ms_per_update,
+        ms_per_update_bf16,
+        bf16_speedup: ms_per_update_bf16.map(|b| ms_per_update / b),
         ms_per_update_td_one_step: median(b),
         ms_per_update_snapshot: median(g),
         ms_per_update_released: median(h),
@@ -430,7 +454,12 @@ pub fn bench_train(
         fused_speedup: ms_per_update_burn_ops / ms_per_update_one_thread,
         ms_per_update_one_thread,
         ms_per_flow_rollout: median(f),
-        phases_ms: paper.phase_times().map(|p| p.mean_ms()).unwrap_or_default(),
+        phases_ms_f32: paper.phase_times().map(|p| p.mean_ms()).unwrap_or_default(),
+        phases_ms_bf16: if amx {
+            bf16.phase_times().map(|p| p.mean_ms()).unwrap_or_default()
+        } else {
+            BTreeMap::new()
+        },
         phases_cores_busy: paper.phase_times().map(|p| p.cores_busy()).unwrap_or_default(),
         updates_per_round: updates,
         rounds,
@@ -446,9 +475,16 @@ pub struct AlgoTrainBench {
     pub env: String,
     pub hidden: Vec<usize>,
     pub batch_size: usize,
-    /// Median over rounds of the mean milliseconds per update.
-    pub ms_per_update: f64,
-    pub ms_per_update_rounds: Vec<f64>,
+    /// Median over rounds of the mean milliseconds per update, `matmul = "f32"`.
+    pub ms_per_update_f32: f64,
+    /// The same with `matmul = "bf16"` (AMX), timed in the same interleaved rounds; None
+    /// where the CPU has no AMX.
+    pub ms_per_update_bf16: Option<f64>,
+    /// `ms_per_update_f32 / ms_per_update_bf16`.
+    pub bf16_speedup: Option<f64>,
+    pub ms_per_update_rounds_f32: Vec<f64>,
+    pub ms_per_update_rounds_bf16: Vec<f64>,
+    pub machine: String,
 }
 
 pub fn bench_train_algo(
@@ -464,31 +500,50 @@ pub fn bench_train_algo(
     let mut env = crate::env::make_env(env_id, &crate::env::EnvOptions::default())?;
     let ds = crate::data::collect::collect(env.as_mut(), &mut RandomPolicy, 2, 0, 1, |_, _| {})?;
     let sampler = DatasetSampler::new(&ds)?;
-    let overrides = serde_json::json!({ "hidden": hidden });
-    let mut learner = crate::algo::make(algo, env.spec(), crate::nn::DeviceKind::Flex, 0, Some(&overrides))?;
+    let settings: &[crate::nn::Matmul] = if crate::nn::amx::available() {
+        &[crate::nn::Matmul::F32, crate::nn::Matmul::Bf16]
+    } else {
+        &[crate::nn::Matmul::F32]
+    };
+    let mut learners = settings
+        .iter()
+        .map(|m| {
+            let overrides = serde_json::json!({ "hidden": hidden, "matmul": m.name() });
+            crate::algo::make(algo, env.spec(), crate::nn::DeviceKind::Flex, 0, Some(&overrides))
+        })
+        .collect::<Result<Vec<_>>>()?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    for _ in 0..2 {
-        let batch = sampler.sample(batch_size, &mut rng);
-        crate::nn::on_compute_pool(|| learner.update(&batch, &mut rng))?;
+    for learner in learners.iter_mut() {
+        for _ in 0..2 {
+            let batch = sampler.sample(batch_size, &mut rng);
+            crate::nn::on_compute_pool(|| learner.update(&batch, &mut rng))?;
+        }
     }
-    let mut per_round = Vec::with_capacity(rounds);
+    let mut per_round = vec![Vec::with_capacity(rounds); learners.len()];
     for _ in 0..rounds {
         let batches: Vec<_> = (0..updates).map(|_| sampler.sample(batch_size, &mut rng)).collect();
-        let t = Instant::now();
-        for batch in &batches {
-            crate::nn::on_compute_pool(|| learner.update(batch, &mut rng))?;
+        for (learner, times) in learners.iter_mut().zip(per_round.iter_mut()) {
+            let mut rng = rng.clone();
+            let t = Instant::now();
+            for batch in &batches {
+                crate::nn::on_compute_pool(|| learner.update(batch, &mut rng))?;
+            }
+            times.push(t.elapsed().as_secs_f64() * 1e3 / updates as f64);
         }
-        per_round.push(t.elapsed().as_secs_f64() * 1e3 / updates as f64);
     }
-    let mut sorted = per_round.clone();
-    sorted.sort_by(f64::total_cmp);
+    let f32_ms = median(per_round[0].clone());
+    let bf16_ms = per_round.get(1).map(|r| median(r.clone()));
     Ok(AlgoTrainBench {
         algo: algo.to_string(),
         env: env_id.to_string(),
         hidden: hidden.to_vec(),
         batch_size,
-        ms_per_update: sorted[sorted.len() / 2],
-        ms_per_update_rounds: per_round,
+        ms_per_update_f32: f32_ms,
+        ms_per_update_bf16: bf16_ms,
+        bf16_speedup: bf16_ms.map(|b| f32_ms / b),
+        ms_per_update_rounds_f32: per_round[0].clone(),
+        ms_per_update_rounds_bf16: per_round.get(1).cloned().unwrap_or_default(),
+        machine: machine(),
     })
 }
 
@@ -546,5 +601,320 @@ pub fn bench_subnormals(rows: usize, width: usize, reps: usize) -> Result<Subnor
         ms_normal_flushed: nf,
         ms_subnormal_flushed: sf,
         subnormal_slowdown_ieee: si / ni,
+    })
+}
+
+/// One matrix product of `macflow bench matmul`: `[m × k] · [k × n]` in the layout one of
+/// a Dense layer's three products uses.
+#[derive(Debug, Serialize)]
+pub struct MatmulCase {
+    /// `forward` (X·W), `input_grad` (dY·Wᵀ) or `weight_grad` (Xᵀ·dY).
+    pub product: &'static str,
+    pub m: usize,
+    pub k: usize,
+    pub n: usize,
+    /// burn-flex's f32 product (the gemm crate, AVX-512 FMAs) on one thread.
+    pub gflops_f32: f64,
+    /// The AMX kernel on operands already packed.
+    pub gflops_amx_kernel: Option<f64>,
+    /// The AMX kernel including the rounding and packing of both operands (what a Dense
+    /// layer pays when neither operand is cached).
+    pub gflops_amx_packed: Option<f64>,
+    /// Microseconds of packing both operands.
+    pub pack_us: f64,
+}
+
+/// `macflow bench matmul`: GFLOP/s of the products training uses, f32 against bf16 AMX,
+/// beside the peaks of both engines on one core.
+#[derive(Debug, Serialize)]
+pub struct MatmulBench {
+    pub amx_available: bool,
+    /// `TDPBF16PS` on registers only ([`crate::nn::amx::peak_gflops`]).
+    pub amx_peak_gflops: Option<f64>,
+    /// AVX-512 f32 FMAs on registers only (16 independent accumulators).
+    pub fma_peak_gflops: Option<f64>,
+    pub cases: Vec<MatmulCase>,
+    pub machine: String,
+}
+
+/// GFLOP/s of AVX-512 FMAs on registers only, or None without AVX-512.
+pub fn fma_peak_gflops(iters: usize) -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !is_x86_feature_detected!("avx512f") {
+            return None;
+        }
+        #[target_feature(enable = "avx512f")]
+        fn run(iters: usize) -> f32 {
+            use std::arch::x86_64::*;
+            let mut acc = [_mm512_set1_ps(0.0); 16];
+            let (x, y) = (_mm512_set1_ps(0.999), _mm512_set1_ps(1e-3));
+            for _ in 0..iters {
+                for a in acc.iter_mut() {
+                    *a = _mm512_fmadd_ps(*a, x, y);
+                }
+            }
+            acc.iter().map(|a| _mm512_reduce_add_ps(*a)).sum()
+        }
+        let t = Instant::now();
+        // SAFETY: AVX-512F was detected at run time.
+        let sink = unsafe { run(iters) };
+        let s = t.elapsed().as_secs_f64();
+        std::hint::black_box(sink);
+        Some(iters as f64 * 16.0 * 16.0 * 2.0 / s / 1e9)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = iters;
+        None
+    }
+}
+
+pub fn bench_matmul(rows: &[usize], width: usize, reps: usize) -> Result<MatmulBench> {
+    use crate::nn::amx;
+    use burn::tensor::{Tensor, TensorData};
+    use rand::Rng;
+    anyhow::ensure!(!rows.is_empty() && width > 0 && reps > 0, "--rows, --width and --reps must be positive");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let mut random = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .start_handler(|_| crate::nn::flush_subnormals())
+        .build()?;
+    let dev = crate::nn::DeviceKind::Flex.device();
+    let time = |f: &mut dyn FnMut()| -> f64 {
+        f();
+        let t = Instant::now();
+        for _ in 0..reps {
+            f();
+        }
+        t.elapsed().as_secs_f64() / reps as f64
+    };
+    let mut cases = Vec::new();
+    for &b in rows {
+        // (product, m, k, n, A transposed, B transposed) for a width×width Dense layer at
+        // batch b: the source arrays are row-major X [b×w], W [w×w], dY [b×w].
+        for (product, m, k, n, ta, tb) in [
+            ("forward", b, width, width, false, false),
+            ("input_grad", b, width, width, false, true),
+            ("weight_grad", width, b, width, true, false),
+        ] {
+            let (a, bm) = (random(m * k), random(k * n));
+            let flops = 2.0 * (m * k * n) as f64;
+            let gflops_f32 = pool.install(|| {
+                let ta_t = Tensor::<2>::from_data(
+                    TensorData::new(a.clone(), if ta { [k, m] } else { [m, k] }),
+                    &dev,
+                );
+                let tb_t = Tensor::<2>::from_data(
+                    TensorData::new(bm.clone(), if tb { [n, k] } else { [k, n] }),
+                    &dev,
+                );
+                let (at, bt) =
+                    (if ta { ta_t.transpose() } else { ta_t }, if tb { tb_t.transpose() } else { tb_t });
+                flops / time(&mut || drop(at.clone().matmul(bt.clone()).into_data())) / 1e9
+            });
+            let pack_s = time(&mut || {
+                std::hint::black_box((amx::pack_a(&a, m, k, ta), amx::pack_b(&bm, k, n, tb)));
+            });
+            let (mut kernel, mut packed) = (None, None);
+            if amx::available() {
+                let (pa, pb) = (amx::pack_a(&a, m, k, ta), amx::pack_b(&bm, k, n, tb));
+                let mut out = vec![0.0f32; m * n];
+                kernel = Some(flops / time(&mut || amx::matmul(&pa, &pb, &mut out)) / 1e9);
+                packed = Some(
+                    flops
+                        / time(&mut || {
+                            let (pa, pb) = (amx::pack_a(&a, m, k, ta), amx::pack_b(&bm, k, n, tb));
+                            amx::matmul(&pa, &pb, &mut out)
+                        })
+                        / 1e9,
+                );
+            }
+            cases.push(MatmulCase {
+                product,
+                m,
+                k,
+                n,
+                gflops_f32,
+                gflops_amx_kernel: kernel,
+                gflops_amx_packed: packed,
+                pack_us: pack_s * 1e6,
+            });
+        }
+    }
+    Ok(MatmulBench {
+        amx_available: amx::available(),
+        amx_peak_gflops: amx::peak_gflops(2_000_000),
+        fma_peak_gflops: fma_peak_gflops(20_000_000),
+        cases,
+        machine: machine(),
+    })
+}
+
+/// One layer's gradient under bf16 products against f32, on the same weights and batch.
+#[derive(Debug, Serialize)]
+pub struct LayerGradientError {
+    pub layer: usize,
+    pub input: usize,
+    pub output: usize,
+    /// `‖g_bf16 − g_f32‖ / ‖g_f32‖` of the kernel's gradient.
+    pub weight_rel_error: f64,
+    pub bias_rel_error: f64,
+    /// Cosine between the two kernel gradients.
+    pub weight_cosine: f64,
+}
+
+/// `macflow bench bf16-grads`: per-layer gradient error of bf16 products at MAC-Flow's
+/// shapes, for the critic (per-agent input, LayerNorm) and the joint flow (all agents'
+/// observations and actions), on observations from the env and MSE losses to fixed
+/// random targets.
+#[derive(Debug, Serialize)]
+pub struct Bf16GradientBench {
+    pub env: String,
+    pub hidden: Vec<usize>,
+    pub batch_size: usize,
+    /// Whether the bf16 side ran on AMX (else on its f32 emulation, same numbers).
+    pub amx: bool,
+    /// Relative error of the network outputs.
+    pub critic_output_rel_error: f64,
+    pub critic: Vec<LayerGradientError>,
+    pub flow_output_rel_error: f64,
+    pub joint_flow: Vec<LayerGradientError>,
+}
+
+fn rel_error(a: &[f32], b: &[f32]) -> f64 {
+    let num: f64 = a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum();
+    let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+    (num / den.max(1e-300)).sqrt()
+}
+
+fn cosine(a: &[f32], b: &[f32]) -> f64 {
+    let dot: f64 = a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum();
+    let na: f64 = a.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+    let nb: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum::<f64>().sqrt();
+    dot / (na * nb).max(1e-300)
+}
+
+/// Gradients of `mean (net(x) − target)²` for one network under both settings.
+fn gradient_errors(
+    cfg: &crate::nn::MlpConfig,
+    rows: usize,
+    x: &[f32],
+    target: &[f32],
+) -> Result<(f64, Vec<LayerGradientError>)> {
+    use crate::nn::{DeviceKind, Matmul};
+    use burn::tensor::{Tensor, TensorData};
+    let dev = DeviceKind::Flex.autodiff_device();
+    let mut runs = Vec::new();
+    for m in [Matmul::F32, Matmul::Bf16] {
+        let c = cfg.clone().with_matmul(m);
+        // Force the bf16 kernels' host path even where the CPU has no AMX: the dense op
+        // emulates them, so the study's numbers hold for every machine.
+        let net = c.init(7, &dev)?;
+        let xt = Tensor::<2>::from_data(TensorData::new(x.to_vec(), [rows, cfg.input]), &dev);
+        let tt = Tensor::<2>::from_data(TensorData::new(target.to_vec(), [rows, cfg.output]), &dev);
+        let y = if m == Matmul::Bf16 && !crate::nn::amx::available() {
+            let mut h = xt;
+            for (i, layer) in net.layers.iter().enumerate() {
+                h = crate::nn::bf16_dense::dense(h, layer.weight.val(), layer.bias.as_ref().unwrap().val());
+                if i + 1 < net.layers.len() {
+                    h = match net.norms.get(i) {
+                        Some(n) => crate::nn::fused::gelu_layer_norm(
+                            h,
+                            n.gamma.val(),
+                            n.beta.as_ref().expect("LayerNorm beta").val(),
+                            c.layer_norm_eps,
+                            c.gelu,
+                        ),
+                        None => crate::nn::fused::gelu(h, c.gelu),
+                    };
+                }
+            }
+            h
+        } else {
+            net.forward(xt)
+        };
+        let out = crate::algo::nets::to_vec(y.clone());
+        let grads = (y - tt).powf_scalar(2.0).mean().backward();
+        let per_layer: Vec<(Vec<f32>, Vec<f32>)> = net
+            .layers
+            .iter()
+            .map(|l| {
+                let w = crate::algo::nets::to_vec(l.weight.val().grad(&grads).expect("weight grad"));
+                let b = crate::algo::nets::to_vec(
+                    l.bias.as_ref().unwrap().val().grad(&grads).expect("bias grad"),
+                );
+                (w, b)
+            })
+            .collect();
+        runs.push((out, per_layer));
+    }
+    let (f32_run, bf16_run) = (&runs[0], &runs[1]);
+    let layers = cfg
+        .layer_dims()
+        .into_iter()
+        .enumerate()
+        .map(|(i, (input, output))| LayerGradientError {
+            layer: i,
+            input,
+            output,
+            weight_rel_error: rel_error(&bf16_run.1[i].0, &f32_run.1[i].0),
+            bias_rel_error: rel_error(&bf16_run.1[i].1, &f32_run.1[i].1),
+            weight_cosine: cosine(&bf16_run.1[i].0, &f32_run.1[i].0),
+        })
+        .collect();
+    Ok((rel_error(&bf16_run.0, &f32_run.0), layers))
+}
+
+pub fn bench_bf16_gradients(env_id: &str, hidden: &[usize], batch_size: usize) -> Result<Bf16GradientBench> {
+    use rand::Rng;
+    anyhow::ensure!(batch_size > 0 && !hidden.is_empty(), "--batch-size and --hidden must be positive");
+    let mut env = crate::env::make_env(env_id, &crate::env::EnvOptions::default())?;
+    let ds = crate::data::collect::collect(env.as_mut(), &mut RandomPolicy, 4, 0, 1, |_, _| {})?;
+    let spec = env.spec().clone();
+    let (n, o) = (spec.n_agents(), spec.max_obs_dim());
+    let a = spec.max_action_width();
+    let t = ds.meta.transitions;
+    anyhow::ensure!(
+        t >= batch_size,
+        "{env_id}: a random dataset of {t} transitions is smaller than the batch"
+    );
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let picks: Vec<usize> = (0..batch_size).map(|_| rng.random_range(0..t)).collect();
+    let obs = |s: usize, i: usize| &ds.observations[(s * n + i) * o..(s * n + i + 1) * o];
+    // Critic rows: [o_i, a_i, one-hot i] per agent of each sample (shared network).
+    let mut critic_x = Vec::new();
+    for &s in &picks {
+        for i in 0..n {
+            critic_x.extend_from_slice(obs(s, i));
+            critic_x.extend((0..a).map(|_| rng.random_range(-1.0f32..1.0)));
+            critic_x.extend((0..n).map(|j| if i == j { 1.0 } else { 0.0 }));
+        }
+    }
+    let critic_target: Vec<f32> = (0..batch_size * n).map(|_| rng.random_range(-50.0f32..50.0)).collect();
+    let critic_cfg = crate::nn::MlpConfig::new(o + a + n, hidden, 1, true);
+    let (critic_out, critic) = gradient_errors(&critic_cfg, batch_size * n, &critic_x, &critic_target)?;
+    // Joint flow rows: [all observations, x_t, t], target velocity a − x_0.
+    let mut flow_x = Vec::new();
+    for &s in &picks {
+        for i in 0..n {
+            flow_x.extend_from_slice(obs(s, i));
+        }
+        flow_x.extend((0..n * a).map(|_| rng.random_range(-1.0f32..1.0)));
+        flow_x.push(rng.random::<f32>());
+    }
+    let flow_target: Vec<f32> = (0..batch_size * n * a).map(|_| rng.random_range(-2.0f32..2.0)).collect();
+    let flow_cfg = crate::nn::MlpConfig::new(n * o + n * a + 1, hidden, n * a, false);
+    let (flow_out, joint_flow) = gradient_errors(&flow_cfg, batch_size, &flow_x, &flow_target)?;
+    Ok(Bf16GradientBench {
+        env: env_id.into(),
+        hidden: hidden.to_vec(),
+        batch_size,
+        amx: crate::nn::amx::available(),
+        critic_output_rel_error: critic_out,
+        critic,
+        flow_output_rel_error: flow_out,
+        joint_flow,
     })
 }

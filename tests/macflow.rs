@@ -348,11 +348,22 @@ fn discrete_macflow_trains_on_mpe_spread_discrete() {
 
 #[test]
 fn pure_coordination_outcome_at_small_size() {
+    pure_coordination_outcome(macflow::nn::Matmul::F32);
+}
+
+/// The same outcome with the Dense layers in bf16 on AMX (f32 on a CPU without AMX).
+#[test]
+fn pure_coordination_outcome_in_bf16() {
+    pure_coordination_outcome(macflow::nn::Matmul::Bf16);
+}
+
+fn pure_coordination_outcome(matmul: macflow::nn::Matmul) {
     let opts = macflow::experiment::ExperimentOptions {
         steps: 800,
         hidden: vec![64, 64],
         dataset_episodes: 2000,
         samples: 2000,
+        matmul,
         ..Default::default()
     };
     let r = macflow::experiment::pure_coordination::run(&opts).unwrap();
@@ -411,12 +422,12 @@ fn lean_deployment_path_matches_act() {
 #[test]
 fn benchmarks_run_at_tiny_size() {
     let b = macflow::bench::bench_train("hopper-3x1", &[16], 8, 2, 1).unwrap();
-    assert!(b.ms_per_update > 0.0 && b.ms_per_update_td_one_step > 0.0 && b.ms_per_flow_rollout > 0.0);
+    assert!(b.ms_per_update_f32 > 0.0 && b.ms_per_update_td_one_step > 0.0 && b.ms_per_flow_rollout > 0.0);
     assert!(b.ms_per_update_snapshot > 0.0 && b.ms_per_update_released > 0.0);
     assert!(b.ms_per_update_burn_ops > 0.0 && b.fused_speedup > 0.0);
     assert!(macflow::nn::fused::enabled(), "the benchmark leaves the fused ops on");
     // Every phase of Algorithm 1's update is accounted for.
-    let phases: Vec<&str> = b.phases_ms.keys().map(String::as_str).collect();
+    let phases: Vec<&str> = b.phases_ms_f32.keys().map(String::as_str).collect();
     assert_eq!(
         phases,
         [
@@ -431,7 +442,7 @@ fn benchmarks_run_at_tiny_size() {
         ]
     );
     // Cores busy per phase: the process's CPU time over the phase's wall time.
-    assert_eq!(b.phases_cores_busy.keys().collect::<Vec<_>>(), b.phases_ms.keys().collect::<Vec<_>>());
+    assert_eq!(b.phases_cores_busy.keys().collect::<Vec<_>>(), b.phases_ms_f32.keys().collect::<Vec<_>>());
     assert!(b.phases_cores_busy.values().all(|&c| c.is_finite() && c >= 0.0), "{:?}", b.phases_cores_busy);
     let i = macflow::bench::bench_inference("hopper-3x1", &[16], 5).unwrap();
     assert!(i.one_step_us_p50 > 0.0 && i.flow10_us_p50 > 0.0 && i.ddpm200_us_p50 > 0.0);
@@ -441,11 +452,22 @@ fn benchmarks_run_at_tiny_size() {
 
 #[test]
 fn xor_joint_flow_keeps_both_modes_and_factorized_policies_collapse() {
+    xor_outcome(macflow::nn::Matmul::F32);
+}
+
+/// The same outcome with the Dense layers in bf16 on AMX (f32 on a CPU without AMX).
+#[test]
+fn xor_outcome_in_bf16() {
+    xor_outcome(macflow::nn::Matmul::Bf16);
+}
+
+fn xor_outcome(matmul: macflow::nn::Matmul) {
     let opts = macflow::experiment::ExperimentOptions {
         steps: 1500,
         hidden: vec![64, 64],
         dataset_episodes: 2000,
         samples: 2000,
+        matmul,
         ..Default::default()
     };
     let r = macflow::experiment::xor::run(&opts).unwrap();

@@ -9,7 +9,7 @@ use super::nets::{
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
-use crate::nn::{Adam, AdamSettings, DeviceKind, MlpConfig};
+use crate::nn::{Adam, AdamSettings, DeviceKind, Matmul, MlpConfig};
 use anyhow::{Context, Result, ensure};
 use burn::module::Module;
 use burn::tensor::Device;
@@ -25,6 +25,9 @@ pub struct BcConfig {
     pub layer_norm: bool,
     pub adam: AdamSettings,
     pub sharing: Sharing,
+    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's AMX
+    /// tiles (f32 accumulation and f32 weights; f32 where the CPU has no AMX).
+    pub matmul: Matmul,
 }
 
 impl Default for BcConfig {
@@ -34,6 +37,7 @@ impl Default for BcConfig {
             layer_norm: false,
             adam: AdamSettings::default(),
             sharing: Sharing::Shared,
+            matmul: Matmul::F32,
         }
     }
 }
@@ -61,7 +65,7 @@ impl Bc {
         let policy = AgentMlp::new(
             cfg.sharing,
             n,
-            &MlpConfig::new(o, &cfg.hidden, a, cfg.layer_norm),
+            &MlpConfig::new(o, &cfg.hidden, a, cfg.layer_norm).with_matmul(cfg.matmul),
             seed,
             &train_device,
         )?;
@@ -166,7 +170,8 @@ impl Algorithm for Bc {
     }
 
     fn load(&mut self, path: &Path) -> Result<()> {
-        let net = MlpConfig::new(self.o, &self.cfg.hidden, self.a, self.cfg.layer_norm);
+        let net = MlpConfig::new(self.o, &self.cfg.hidden, self.a, self.cfg.layer_norm)
+            .with_matmul(self.cfg.matmul);
         let fresh = AgentMlp::new(self.cfg.sharing, self.n, &net, 0, &self.train_device)?;
         self.policy = Some(checkpoint::load(fresh, "bc", &self.spec, path)?);
         Ok(())

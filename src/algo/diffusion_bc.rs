@@ -37,7 +37,7 @@ use super::nets::{
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
-use crate::nn::{Adam, AdamSettings, DeviceKind, InferenceMlp, MlpConfig};
+use crate::nn::{Adam, AdamSettings, DeviceKind, InferenceMlp, Matmul, MlpConfig};
 use anyhow::{Result, ensure};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -64,6 +64,9 @@ pub struct DiffusionBcConfig {
     pub cosine_offset: f64,
     /// Cap on every β_k (the last one would be 1).
     pub max_beta: f64,
+    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's AMX
+    /// tiles (f32 accumulation and f32 weights; f32 where the CPU has no AMX).
+    pub matmul: Matmul,
 }
 
 impl Default for DiffusionBcConfig {
@@ -77,6 +80,7 @@ impl Default for DiffusionBcConfig {
             time_embedding_dim: 16,
             cosine_offset: 0.008,
             max_beta: 0.999,
+            matmul: Matmul::F32,
         }
     }
 }
@@ -101,6 +105,7 @@ impl DiffusionBcConfig {
     fn net(&self, o: usize, a: usize) -> MlpConfig {
         // Input [o_i, x_k, emb(k)], output ε̂.
         MlpConfig::new(o + a + self.time_embedding_dim, &self.hidden, a, self.layer_norm)
+            .with_matmul(self.matmul)
     }
 }
 

@@ -21,7 +21,7 @@ use super::nets::{
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
-use crate::nn::{Adam, AdamSettings, DeviceKind, InferenceMlp, MlpConfig};
+use crate::nn::{Adam, AdamSettings, DeviceKind, InferenceMlp, Matmul, MlpConfig};
 use anyhow::{Result, ensure};
 use burn::module::Module;
 use burn::tensor::Device;
@@ -41,6 +41,9 @@ pub struct FlowBcConfig {
     /// Euler steps M of Algorithm 2 at act time.
     pub flow_steps: usize,
     pub sharing: Sharing,
+    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's AMX
+    /// tiles (f32 accumulation and f32 weights; f32 where the CPU has no AMX).
+    pub matmul: Matmul,
 }
 
 impl Default for FlowBcConfig {
@@ -51,6 +54,7 @@ impl Default for FlowBcConfig {
             adam: AdamSettings::default(),
             flow_steps: 10,
             sharing: Sharing::Shared,
+            matmul: Matmul::F32,
         }
     }
 }
@@ -58,7 +62,7 @@ impl Default for FlowBcConfig {
 impl FlowBcConfig {
     fn net(&self, o: usize, a: usize) -> MlpConfig {
         // Input [o_i, x, t], output the velocity.
-        MlpConfig::new(o + a + 1, &self.hidden, a, self.layer_norm)
+        MlpConfig::new(o + a + 1, &self.hidden, a, self.layer_norm).with_matmul(self.matmul)
     }
 }
 

@@ -27,7 +27,7 @@ use super::nets::{
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
-use crate::nn::{Adam, AdamSettings, DeviceKind, MlpConfig, polyak_update};
+use crate::nn::{Adam, AdamSettings, DeviceKind, Matmul, MlpConfig, polyak_update};
 use anyhow::{Result, ensure};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -52,6 +52,12 @@ pub struct MaFqlConfig {
     /// Scale each agent's Q term by `1 / mean|Q_i|` (stop-gradient), FQL's `normalize_q_loss`.
     pub normalize_q: bool,
     pub sharing: Sharing,
+    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's AMX
+    /// tiles (f32 accumulation and f32 weights; f32 where the CPU has no AMX).
+    pub matmul: Matmul,
+    /// The critics' products, if they differ from `matmul` (e.g. `f32` critics with `bf16`
+    /// policies).
+    pub critic_matmul: Option<Matmul>,
 }
 
 impl Default for MaFqlConfig {
@@ -67,11 +73,18 @@ impl Default for MaFqlConfig {
             flow_steps: 10,
             normalize_q: true,
             sharing: Sharing::Shared,
+            matmul: Matmul::F32,
+            critic_matmul: None,
         }
     }
 }
 
 impl MaFqlConfig {
+    /// The critics' matrix products.
+    pub fn critic_matmul(&self) -> Matmul {
+        self.critic_matmul.unwrap_or(self.matmul)
+    }
+
     pub fn validate(&self) -> Result<()> {
         ensure!(
             !self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0),
@@ -123,17 +136,23 @@ fn build_nets(
 ) -> Result<MaFqlNets> {
     let (h, s) = (&cfg.hidden, cfg.sharing);
     let critic = |seed: u64| -> Result<TwinCritic> {
-        let net = MlpConfig::new(o + a, h, 1, cfg.critic_layer_norm);
+        let net = MlpConfig::new(o + a, h, 1, cfg.critic_layer_norm).with_matmul(cfg.critic_matmul());
         Ok(TwinCritic {
             heads: (0..2).map(|k| AgentMlp::new(s, n, &net, seed + k, device)).collect::<Result<_>>()?,
         })
     };
     Ok(MaFqlNets {
-        flow: AgentMlp::new(s, n, &MlpConfig::new(o + a + 1, h, a, cfg.actor_layer_norm), seed, device)?,
+        flow: AgentMlp::new(
+            s,
+            n,
+            &MlpConfig::new(o + a + 1, h, a, cfg.actor_layer_norm).with_matmul(cfg.matmul),
+            seed,
+            device,
+        )?,
         one_step_policy: AgentMlp::new(
             s,
             n,
-            &MlpConfig::new(o + a, h, a, cfg.actor_layer_norm),
+            &MlpConfig::new(o + a, h, a, cfg.actor_layer_norm).with_matmul(cfg.matmul),
             seed + 100,
             device,
         )?,

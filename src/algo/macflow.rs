@@ -55,7 +55,7 @@ use super::phases::{Laps, PhaseTimes};
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
-use crate::nn::{Adam, AdamSettings, DeviceKind, Mlp, MlpConfig, fresh_leaves, polyak_update};
+use crate::nn::{Adam, AdamSettings, DeviceKind, Matmul, Mlp, MlpConfig, fresh_leaves, polyak_update};
 use anyhow::{Context, Result, bail, ensure};
 use burn::module::Module;
 use burn::tensor::activation::{log_softmax, softmax};
@@ -140,6 +140,12 @@ pub struct MacFlowConfig {
     pub q_max: bool,
     /// Ablation switch: `false` skips Stage II; the joint flow itself acts (centralized).
     pub distill: bool,
+    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's AMX
+    /// tiles (f32 accumulation and f32 weights; f32 where the CPU has no AMX).
+    pub matmul: Matmul,
+    /// The critics' products, if they differ from `matmul` (e.g. `f32` critics with `bf16`
+    /// policies).
+    pub critic_matmul: Option<Matmul>,
     pub sharing: Sharing,
     /// Discrete deployment: 0 takes the argmax, > 0 samples softmax(logits / T).
     pub temperature: f64,
@@ -163,6 +169,8 @@ impl Default for MacFlowConfig {
             actor_q: ActorQ::Updated,
             q_max: true,
             distill: true,
+            matmul: Matmul::F32,
+            critic_matmul: None,
             sharing: Sharing::Shared,
             temperature: 0.0,
         }
@@ -170,6 +178,11 @@ impl Default for MacFlowConfig {
 }
 
 impl MacFlowConfig {
+    /// The critics' matrix products.
+    pub fn critic_matmul(&self) -> Matmul {
+        self.critic_matmul.unwrap_or(self.matmul)
+    }
+
     pub fn validate(&self) -> Result<()> {
         ensure!(
             !self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0),
@@ -238,7 +251,11 @@ fn build_nets(cfg: &MacFlowConfig, s: Shape, seed: u64, device: &Device) -> Resu
     let (n, o, a) = (s.n, s.o, s.a);
     let (joint_flow, individual_flow) = match cfg.flow {
         FlowKind::Joint => (
-            Some(MlpConfig::new(n * o + n * a + 1, h, n * a, cfg.actor_layer_norm).init(seed, device)?),
+            Some(
+                MlpConfig::new(n * o + n * a + 1, h, n * a, cfg.actor_layer_norm)
+                    .with_matmul(cfg.matmul)
+                    .init(seed, device)?,
+            ),
             None,
         ),
         FlowKind::Individual => (
@@ -246,7 +263,7 @@ fn build_nets(cfg: &MacFlowConfig, s: Shape, seed: u64, device: &Device) -> Resu
             Some(AgentMlp::new(
                 cfg.sharing,
                 n,
-                &MlpConfig::new(o + a + 1, h, a, cfg.actor_layer_norm),
+                &MlpConfig::new(o + a + 1, h, a, cfg.actor_layer_norm).with_matmul(cfg.matmul),
                 seed,
                 device,
             )?),
@@ -255,7 +272,7 @@ fn build_nets(cfg: &MacFlowConfig, s: Shape, seed: u64, device: &Device) -> Resu
     let one_step_policy = AgentMlp::new(
         cfg.sharing,
         n,
-        &MlpConfig::new(o + a, h, a, cfg.actor_layer_norm),
+        &MlpConfig::new(o + a, h, a, cfg.actor_layer_norm).with_matmul(cfg.matmul),
         seed + 100,
         device,
     )?;
@@ -269,7 +286,7 @@ fn build_nets(cfg: &MacFlowConfig, s: Shape, seed: u64, device: &Device) -> Resu
                     AgentMlp::new(
                         cfg.sharing,
                         n,
-                        &MlpConfig::new(cin, h, cout, cfg.critic_layer_norm),
+                        &MlpConfig::new(cin, h, cout, cfg.critic_layer_norm).with_matmul(cfg.critic_matmul()),
                         seed + k,
                         device,
                     )
@@ -280,7 +297,11 @@ fn build_nets(cfg: &MacFlowConfig, s: Shape, seed: u64, device: &Device) -> Resu
     let central = |seed: u64| -> Result<TwinJoint> {
         Ok(TwinJoint {
             heads: (0..2)
-                .map(|k| MlpConfig::new(n * o + n * a, h, 1, cfg.critic_layer_norm).init(seed + k, device))
+                .map(|k| {
+                    MlpConfig::new(n * o + n * a, h, 1, cfg.critic_layer_norm)
+                        .with_matmul(cfg.critic_matmul())
+                        .init(seed + k, device)
+                })
                 .collect::<Result<_>>()?,
         })
     };

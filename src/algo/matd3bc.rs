@@ -30,7 +30,7 @@ use super::nets::{
 use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
-use crate::nn::{Adam, AdamSettings, DeviceKind, MlpConfig, polyak_update};
+use crate::nn::{Adam, AdamSettings, DeviceKind, Matmul, MlpConfig, polyak_update};
 use anyhow::{Result, ensure};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -61,6 +61,12 @@ pub struct Matd3BcConfig {
     /// Std of the Gaussian noise `act` adds to the deterministic action (online
     /// exploration as a behaviour policy; 0 offline).
     pub exploration_noise: f64,
+    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's AMX
+    /// tiles (f32 accumulation and f32 weights; f32 where the CPU has no AMX).
+    pub matmul: Matmul,
+    /// The critics' products, if they differ from `matmul` (e.g. `f32` critics with `bf16`
+    /// policies).
+    pub critic_matmul: Option<Matmul>,
     pub sharing: Sharing,
 }
 
@@ -79,6 +85,8 @@ impl Default for Matd3BcConfig {
             noise_clip: 0.5,
             policy_delay: 2,
             exploration_noise: 0.0,
+            matmul: Matmul::F32,
+            critic_matmul: None,
             sharing: Sharing::Shared,
         }
     }
@@ -88,6 +96,11 @@ impl Matd3BcConfig {
     /// MATD3: no BC term, Gaussian exploration noise 0.1 (TD3's `expl_noise`).
     pub fn matd3() -> Self {
         Matd3BcConfig { bc_weight: 0.0, exploration_noise: 0.1, ..Self::default() }
+    }
+
+    /// The critics' matrix products.
+    pub fn critic_matmul(&self) -> Matmul {
+        self.critic_matmul.unwrap_or(self.matmul)
     }
 
     pub fn validate(&self) -> Result<()> {
@@ -153,10 +166,17 @@ fn build_nets(
     device: &Device,
 ) -> Result<Matd3BcNets> {
     let actor = |s| {
-        AgentMlp::new(cfg.sharing, n, &MlpConfig::new(o, &cfg.hidden, a, cfg.actor_layer_norm), s, device)
+        AgentMlp::new(
+            cfg.sharing,
+            n,
+            &MlpConfig::new(o, &cfg.hidden, a, cfg.actor_layer_norm).with_matmul(cfg.matmul),
+            s,
+            device,
+        )
     };
     let critic = |s: u64| -> Result<TwinCritic> {
-        let net = MlpConfig::new(o + a, &cfg.hidden, 1, cfg.critic_layer_norm);
+        let net =
+            MlpConfig::new(o + a, &cfg.hidden, 1, cfg.critic_layer_norm).with_matmul(cfg.critic_matmul());
         Ok(TwinCritic {
             heads: (0..2)
                 .map(|k| AgentMlp::new(cfg.sharing, n, &net, s + k, device))

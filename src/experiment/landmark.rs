@@ -306,7 +306,7 @@ fn one_run(n: usize, opts: &ExperimentOptions, settings: &LandmarkSettings) -> R
     let rows: Vec<usize> =
         (0..settings.eval_states).map(|_| sampler.rows()[pick.random_range(0..sampler.len())]).collect();
     let eval_obs = sampler.gather(&rows).obs;
-    let cfg = MacFlowConfig { hidden: opts.hidden.clone(), ..MacFlowConfig::default() };
+    let cfg = MacFlowConfig { hidden: opts.hidden.clone(), matmul: opts.matmul, ..MacFlowConfig::default() };
     let mut measure_rng = ChaCha8Rng::seed_from_u64(opts.seed + 4);
     let mut checkpoints = Vec::new();
     let mut window = Vec::new();

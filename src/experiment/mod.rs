@@ -27,6 +27,8 @@ pub struct ExperimentOptions {
     pub seed: u64,
     #[serde(skip)]
     pub device: DeviceKind,
+    /// The Dense layers' products in training (`bf16`: on AMX where the CPU has it).
+    pub matmul: crate::nn::Matmul,
 }
 
 impl Default for ExperimentOptions {
@@ -39,6 +41,7 @@ impl Default for ExperimentOptions {
             samples: 4000,
             seed: 0,
             device: DeviceKind::Flex,
+            matmul: crate::nn::Matmul::F32,
         }
     }
 }

@@ -197,7 +197,7 @@ fn one_zeta(zeta: f64, opts: &ExperimentOptions) -> Result<ZetaResult> {
     let sampler = DatasetSampler::new(&ds)?;
     let dataset = dataset_table(&ds, &sampler);
     let spec = env.spec().clone();
-    let cfg = MacFlowConfig { hidden: opts.hidden.clone(), ..MacFlowConfig::default() };
+    let cfg = MacFlowConfig { hidden: opts.hidden.clone(), matmul: opts.matmul, ..MacFlowConfig::default() };
     let mut distill = Vec::with_capacity(opts.steps);
     let (algo, _) = train_macflow(cfg, opts, &spec, &sampler, |_, _, m| {
         distill.push(m["distill_loss"]);

@@ -65,7 +65,7 @@ pub fn run(opts: &ExperimentOptions) -> Result<PureCoordinationReport> {
     let dataset = dataset_table(&ds, &sampler);
     let spec = env.spec().clone();
     let obs = env.reset(0);
-    let base = MacFlowConfig { hidden: opts.hidden.clone(), ..MacFlowConfig::default() };
+    let base = MacFlowConfig { hidden: opts.hidden.clone(), matmul: opts.matmul, ..MacFlowConfig::default() };
     let (macflow, _) = train_macflow(base.clone(), opts, &spec, &sampler, |_, _, _| Ok(()))?;
     let no_igm_cfg = MacFlowConfig { q_max: false, ..base };
     let (no_igm, _) = train_macflow(no_igm_cfg, opts, &spec, &sampler, |_, _, _| Ok(()))?;

@@ -51,7 +51,7 @@ pub fn run(opts: &ExperimentOptions) -> Result<XorReport> {
     let dataset: Vec<[f64; 2]> =
         sampler.rows().iter().map(|&t| [ds.actions[t * 2] as f64, ds.actions[t * 2 + 1] as f64]).collect();
     let spec = env.spec().clone();
-    let cfg = MacFlowConfig { hidden: opts.hidden.clone(), ..MacFlowConfig::default() };
+    let cfg = MacFlowConfig { hidden: opts.hidden.clone(), matmul: opts.matmul, ..MacFlowConfig::default() };
     let (algo, mut rng) = train_macflow(cfg, opts, &spec, &sampler, |_, _, _| Ok(()))?;
     let obs = env.reset(0);
     let flow = algo.sample_joint_flow(&obs, opts.samples, &mut rng);

@@ -34,6 +34,33 @@ pub enum GeluKind {
     Erf,
 }
 
+/// How the Dense layers multiply during training.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Matmul {
+    /// f32 products (burn-flex's gemm, AVX-512 FMAs).
+    #[default]
+    F32,
+    /// bf16 inputs with f32 accumulation on the CPU's AMX tiles ([`crate::nn::bf16_dense`]);
+    /// f32 where the CPU has no AMX.
+    Bf16,
+}
+
+impl Matmul {
+    /// The name configs and the CLI use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Matmul::F32 => "f32",
+            Matmul::Bf16 => "bf16",
+        }
+    }
+
+    /// Whether the layers really run in bf16 here: [`Matmul::Bf16`] on a CPU with AMX.
+    pub fn runs_bf16(self) -> bool {
+        self == Matmul::Bf16 && crate::nn::amx::available()
+    }
+}
+
 fn default_eps() -> f64 {
     FLAX_LAYER_NORM_EPS
 }
@@ -55,6 +82,9 @@ pub struct MlpConfig {
     /// LayerNorm epsilon (default: Flax's 1e-6).
     #[serde(default = "default_eps")]
     pub layer_norm_eps: f64,
+    /// Matrix products of the Dense layers in training (default f32).
+    #[serde(default)]
+    pub matmul: Matmul,
 }
 
 impl MlpConfig {
@@ -67,7 +97,13 @@ impl MlpConfig {
             layer_norm,
             gelu: GeluKind::default(),
             layer_norm_eps: FLAX_LAYER_NORM_EPS,
+            matmul: Matmul::default(),
         }
+    }
+
+    /// The same network with its Dense layers' products in `matmul`.
+    pub fn with_matmul(self, matmul: Matmul) -> Self {
+        Self { matmul, ..self }
     }
 
     /// `(fan_in, fan_out)` of each linear layer, input to output.
@@ -190,9 +226,13 @@ impl Mlp {
     /// Forward pass over `[..., input]`, giving `[..., output]`.
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         let last = self.layers.len() - 1;
+        let bf16 = self.config.matmul.runs_bf16();
         let mut x = x;
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward(x);
+            x = match (&layer.bias, bf16) {
+                (Some(bias), true) => crate::nn::bf16_dense::dense(x, layer.weight.val(), bias.val()),
+                _ => layer.forward(x),
+            };
             if i < last {
                 // One fused op per hidden activation (`nn::fused`), same function as
                 // `gelu` then burn's `LayerNorm`.

@@ -6,10 +6,14 @@
 //! * [`store`]: safetensors save/load, atomic.
 //! * [`fused`]: GELU (+ LayerNorm) as one training op with its own backward;
 //!   [`elementwise`]: the scalar math it and [`infer`] share.
+//! * [`amx`]: bf16 matrix products on the CPU's AMX tiles; [`bf16_dense`]: the Dense layer
+//!   on them (an [`Mlp`] whose config says [`Matmul::Bf16`]).
 //! * [`infer`]: the lean batch-1 deployment path ([`InferenceMlp`]); [`int8`]: its int8
 //!   hidden layers.
 //! * [`bench`]: [`bench_forward`], latency of all of the above.
+pub mod amx;
 pub mod bench;
+pub mod bf16_dense;
 pub mod device;
 pub mod elementwise;
 pub mod fused;
@@ -26,7 +30,7 @@ pub use device::{
 };
 pub use infer::{InferenceMlp, LayerShape, MatVec, MlpLayout, Precision, to_f16_bits};
 pub use mlp::{
-    FLAX_LAYER_NORM_EPS, GeluKind, LayerWeights, Mlp, MlpConfig, variance_scaling_fan_avg_uniform,
+    FLAX_LAYER_NORM_EPS, GeluKind, LayerWeights, Matmul, Mlp, MlpConfig, variance_scaling_fan_avg_uniform,
 };
 pub use store::{
     MLP_CONFIG_KEY, load_mlp, load_module, module_from_bytes, module_to_bytes, save_mlp, save_module,

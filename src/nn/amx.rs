@@ -1,0 +1,659 @@
+//! Matrix products on the CPU's AMX tile engine: bf16 inputs (rounded to nearest even),
+//! f32 accumulation in the tiles, f32 output.
+//!
+//! Why: a MAC-Flow or MATD3 update is mostly matrix products, and on AVX-512 f32 FMAs one
+//! core peaks near 160-190 GFLOP/s, while `TDPBF16PS` on four accumulator tiles reaches
+//! about ten times that (`macflow bench amx` measures both on the machine at hand). Only
+//! the products' inputs are rounded; master weights, gradients, optimizer state and
+//! activations stay f32 (see [`crate::nn::fused::linear`], which runs the Dense layers on
+//! these kernels).
+//!
+//! Layout. A product `C[M×N] = A[M×K] · B[K×N]` is computed on packed operands:
+//! * [`PackedA`]: A as bf16, row-major `[Mp × Kp]`, zero-padded to multiples of 32 rows and
+//!   32 columns (a tile row is 32 bf16 = 64 bytes);
+//! * [`PackedB`]: B in the pair-interleaved ("VNNI") layout the instruction wants: row `r`
+//!   holds `(B[2r][n], B[2r+1][n])` for every column `n`, `[Kp/2 × Np × 2]`, zero-padded.
+//!
+//! Both packers read a row-major f32 source either as it is or transposed, which covers
+//! the three products of a Dense layer: forward `X·W`, and backward `dY·Wᵀ` and `Xᵀ·dY`.
+//! The kernel keeps a 32×32 block of C in four accumulator tiles (tmm0-3) and streams
+//! two A tiles (tmm4-5) and two B tiles (tmm6-7) over K, so each loaded tile serves two
+//! products.
+//!
+//! [`matmul_emulated`] computes the same product in plain f32 from the same rounded
+//! inputs and in the same summation order over K pairs, so the AMX path is checked against
+//! it on machines with AMX, and the rounding and packing on every machine.
+use std::sync::OnceLock;
+
+/// Rows and columns of the tile grid: operands are padded to multiples of this.
+pub const BLOCK: usize = 32;
+
+fn round_up(x: usize, to: usize) -> usize {
+    x.div_ceil(to) * to
+}
+
+/// `x` as bf16 bits, rounded to nearest even (NaN stays a quiet NaN).
+#[inline(always)]
+pub fn to_bf16(x: f32) -> u16 {
+    let bits = x.to_bits();
+    if x.is_nan() {
+        return ((bits >> 16) | 0x40) as u16;
+    }
+    let round = 0x7fff + ((bits >> 16) & 1);
+    (bits.wrapping_add(round) >> 16) as u16
+}
+
+/// The f32 a bf16 stands for (exact).
+#[inline(always)]
+pub fn from_bf16(b: u16) -> f32 {
+    f32::from_bits((b as u32) << 16)
+}
+
+/// Whether this process can run the AMX kernels: the CPU has AMX-TILE and AMX-BF16 and
+/// Linux granted the tile state (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`,
+/// asked once per process, on the first call). Setting `MACFLOW_AMX=0` in the environment
+/// answers false, which runs the f32 path on an AMX machine.
+pub fn available() -> bool {
+    static AVAILABLE: OnceLock<bool> = OnceLock::new();
+    *AVAILABLE.get_or_init(|| std::env::var("MACFLOW_AMX").as_deref() != Ok("0") && detect_and_request())
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn detect_and_request() -> bool {
+    use std::arch::x86_64::__cpuid_count;
+    // SAFETY: `cpuid` exists on every x86_64 CPU; leaf 7 is read only if the CPU has it.
+    let (max_leaf, leaf7_edx) = (__cpuid_count(0, 0).eax, __cpuid_count(7, 0).edx);
+    if max_leaf < 7 {
+        return false;
+    }
+    let amx_bf16 = leaf7_edx & (1 << 22) != 0;
+    let amx_tile = leaf7_edx & (1 << 24) != 0;
+    if !(amx_bf16 && amx_tile) {
+        return false;
+    }
+    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+    const XFEATURE_XTILEDATA: libc::c_long = 18;
+    // SAFETY: arch_prctl with these arguments only changes which XSAVE features this
+    // process may use; it fails cleanly (returns -1) where the kernel does not allow it.
+    let rc = unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) };
+    rc == 0
+}
+
+#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+fn detect_and_request() -> bool {
+    false
+}
+
+/// The left operand, packed (see the module docs).
+#[derive(Clone, Debug, Default)]
+pub struct PackedA {
+    pub rows: usize,
+    pub k: usize,
+    /// `[round_up(rows, 32) × kp]` bf16 bits.
+    pub data: Vec<u16>,
+    /// `k` rounded up to 32.
+    pub kp: usize,
+}
+
+/// The right operand, packed pair-interleaved (see the module docs).
+#[derive(Clone, Debug, Default)]
+pub struct PackedB {
+    pub k: usize,
+    pub cols: usize,
+    /// `[kp / 2 × np]` pairs of bf16 bits: the low half is the even row of B.
+    pub data: Vec<u32>,
+    pub kp: usize,
+    /// `cols` rounded up to 32.
+    pub np: usize,
+}
+
+/// Packs `A[rows × k]` from row-major `src`: `src` is `[rows × k]`, or `[k × rows]` read
+/// transposed if `transposed`.
+pub fn pack_a(src: &[f32], rows: usize, k: usize, transposed: bool) -> PackedA {
+    let mut packed = PackedA::default();
+    pack_a_into(&mut packed, src, rows, k, transposed);
+    packed
+}
+
+/// [`pack_a`] into `dst`, reusing its memory (only the padding is zeroed, not the whole
+/// buffer).
+pub fn pack_a_into(dst: &mut PackedA, src: &[f32], rows: usize, k: usize, transposed: bool) {
+    assert_eq!(src.len(), rows * k, "pack_a: {} values for a {rows}×{k} operand", src.len());
+    let (mp, kp) = (round_up(rows, BLOCK), round_up(k, BLOCK));
+    let data = &mut dst.data;
+    data.resize(mp * kp, 0);
+    if kp > k {
+        for row in data.chunks_exact_mut(kp).take(rows) {
+            row[k..].fill(0);
+        }
+    }
+    data[rows * kp..].fill(0);
+    if rows > 0 && k > 0 {
+        if transposed {
+            TMP16.with_borrow_mut(|rounded| {
+                rounded.resize(src.len(), 0);
+                round_into(src, rounded);
+                // rounded[j * rows + i] = A[i][j].
+                transpose_into(rounded, k, rows, data, kp);
+            });
+        } else {
+            for (dst, src_row) in data.chunks_exact_mut(kp).zip(src.chunks_exact(k)) {
+                round_into(src_row, &mut dst[..k]);
+            }
+        }
+    }
+    (dst.rows, dst.k, dst.kp) = (rows, k, kp);
+}
+
+thread_local! {
+    /// Staging for the transposing packers, kept per thread so that packing allocates
+    /// nothing once a thread has seen its largest operand.
+    static TMP16: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
+    static TMP32: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Packs `B[k × cols]` from row-major `src`: `src` is `[k × cols]`, or `[cols × k]` read
+/// transposed if `transposed`.
+pub fn pack_b(src: &[f32], k: usize, cols: usize, transposed: bool) -> PackedB {
+    let mut packed = PackedB::default();
+    pack_b_into(&mut packed, src, k, cols, transposed);
+    packed
+}
+
+/// [`pack_b`] into `dst`, reusing its memory (only the padding is zeroed).
+pub fn pack_b_into(dst: &mut PackedB, src: &[f32], k: usize, cols: usize, transposed: bool) {
+    assert_eq!(src.len(), k * cols, "pack_b: {} values for a {k}×{cols} operand", src.len());
+    let (kp, np) = (round_up(k, BLOCK), round_up(cols, BLOCK));
+    let half = k.div_ceil(2);
+    let data = &mut dst.data;
+    data.resize(kp / 2 * np, 0);
+    if np > cols {
+        for row in data.chunks_exact_mut(np).take(half) {
+            row[cols..].fill(0);
+        }
+    }
+    data[half * np..].fill(0);
+    if k > 0 && cols > 0 {
+        if transposed {
+            // src row n is column n of B; two neighbours in it are one pair. Round every
+            // row into an even-length row of pairs, then transpose the pairs.
+            TMP16.with_borrow_mut(|row| {
+                TMP32.with_borrow_mut(|pairs| {
+                    row.resize(2 * half, 0);
+                    row[k..].fill(0);
+                    pairs.resize(cols * half, 0);
+                    for (dst, src_row) in pairs.chunks_exact_mut(half).zip(src.chunks_exact(k)) {
+                        round_into(src_row, &mut row[..k]);
+                        for (d, p) in dst.iter_mut().zip(row.chunks_exact(2)) {
+                            *d = p[0] as u32 | (p[1] as u32) << 16;
+                        }
+                    }
+                    transpose_into(pairs, cols, half, data, np);
+                })
+            });
+        } else {
+            let zeros = vec![0.0f32; if k % 2 == 1 { cols } else { 0 }];
+            for (p, dst) in data.chunks_exact_mut(np).enumerate().take(half) {
+                let even = &src[2 * p * cols..(2 * p + 1) * cols];
+                let odd = if 2 * p + 1 < k { &src[(2 * p + 1) * cols..(2 * p + 2) * cols] } else { &zeros };
+                interleave_into(even, odd, &mut dst[..cols]);
+            }
+        }
+    }
+    (dst.k, dst.cols, dst.kp, dst.np) = (k, cols, kp, np);
+}
+
+/// `dst[i] = to_bf16(src[i])`, sixteen at a time where the CPU has AVX-512.
+fn round_into(src: &[f32], dst: &mut [u16]) {
+    assert_eq!(src.len(), dst.len());
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") {
+        // SAFETY: the features were detected at run time.
+        return unsafe { simd::round_into(src, dst) };
+    }
+    for (d, &x) in dst.iter_mut().zip(src) {
+        *d = to_bf16(x);
+    }
+}
+
+/// `dst[n] = to_bf16(even[n]) | to_bf16(odd[n]) << 16`.
+fn interleave_into(even: &[f32], odd: &[f32], dst: &mut [u32]) {
+    assert!(even.len() == dst.len() && odd.len() == dst.len());
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw") {
+        // SAFETY: the features were detected at run time.
+        return unsafe { simd::interleave_into(even, odd, dst) };
+    }
+    for ((d, &e), &o) in dst.iter_mut().zip(even).zip(odd) {
+        *d = to_bf16(e) as u32 | (to_bf16(o) as u32) << 16;
+    }
+}
+
+/// `dst[c * dst_stride + r] = src[r * cols + c]` for the `[rows × cols]` matrix `src`, in
+/// 16×16 blocks so that both sides stay in cache.
+fn transpose_into<T: Copy>(src: &[T], rows: usize, cols: usize, dst: &mut [T], dst_stride: usize) {
+    const T_BLOCK: usize = 16;
+    assert!(src.len() >= rows * cols && (cols == 0 || dst.len() >= (cols - 1) * dst_stride + rows));
+    for r0 in (0..rows).step_by(T_BLOCK) {
+        let r1 = (r0 + T_BLOCK).min(rows);
+        for c0 in (0..cols).step_by(T_BLOCK) {
+            for c in c0..(c0 + T_BLOCK).min(cols) {
+                let out = &mut dst[c * dst_stride + r0..c * dst_stride + r1];
+                for (o, r) in out.iter_mut().zip(r0..r1) {
+                    *o = src[r * cols + c];
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    use std::arch::x86_64::*;
+
+    /// Sixteen f32 as bf16 bits in the low halves of 32-bit lanes, exactly as
+    /// [`super::to_bf16`]: add `0x7fff` plus the lowest kept bit, keep the top half; NaNs
+    /// keep their top half with the quiet bit set.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    fn round16(x: __m512) -> __m512i {
+        let bits = _mm512_castps_si512(x);
+        let top = _mm512_srli_epi32::<16>(bits);
+        let lsb = _mm512_and_si512(top, _mm512_set1_epi32(1));
+        let rounded =
+            _mm512_srli_epi32::<16>(_mm512_add_epi32(bits, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7fff))));
+        let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
+        _mm512_mask_or_epi32(rounded, nan, top, _mm512_set1_epi32(0x40))
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(super) fn round_into(src: &[f32], dst: &mut [u16]) {
+        let n = src.len();
+        let mut i = 0;
+        while i + 16 <= n {
+            // SAFETY: i + 16 <= n for both slices (equal lengths, checked by the caller).
+            unsafe {
+                let r = round16(_mm512_loadu_ps(src.as_ptr().add(i)));
+                _mm256_storeu_si256(dst.as_mut_ptr().add(i) as *mut __m256i, _mm512_cvtepi32_epi16(r));
+            }
+            i += 16;
+        }
+        for j in i..n {
+            dst[j] = super::to_bf16(src[j]);
+        }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(super) fn interleave_into(even: &[f32], odd: &[f32], dst: &mut [u32]) {
+        let n = dst.len();
+        let mut i = 0;
+        while i + 16 <= n {
+            // SAFETY: i + 16 <= n for all three slices (equal lengths, checked by the caller).
+            unsafe {
+                let e = round16(_mm512_loadu_ps(even.as_ptr().add(i)));
+                let o = round16(_mm512_loadu_ps(odd.as_ptr().add(i)));
+                let pair = _mm512_or_si512(e, _mm512_slli_epi32::<16>(o));
+                _mm512_storeu_si512(dst.as_mut_ptr().add(i) as *mut __m512i, pair);
+            }
+            i += 16;
+        }
+        for j in i..n {
+            dst[j] = super::to_bf16(even[j]) as u32 | (super::to_bf16(odd[j]) as u32) << 16;
+        }
+    }
+}
+
+/// `out[rows × cols] = A · B` (overwritten), on AMX. Large products are split by rows
+/// over the calling rayon pool's threads (two at most: the kernel is near its peak on one
+/// core, and the callers already run independent networks on their own cores).
+///
+/// # Panics
+/// If the operands do not fit each other or `out`, or if [`available`] is false.
+pub fn matmul(a: &PackedA, b: &PackedB, out: &mut [f32]) {
+    check_shapes(a, b, out.len());
+    // SAFETY: `out` holds rows × cols f32 (checked).
+    unsafe { matmul_raw(a, b, out.as_mut_ptr()) }
+}
+
+/// `A · B` as a new `[rows × cols]` vector (written once, never zeroed first).
+pub fn product_vec(a: &PackedA, b: &PackedB) -> Vec<f32> {
+    let n = a.rows * b.cols;
+    if !available() {
+        let mut out = vec![0.0f32; n];
+        matmul_emulated(a, b, &mut out);
+        return out;
+    }
+    let mut out = Vec::with_capacity(n);
+    // SAFETY: the capacity holds n f32; `matmul_raw` writes every one of them, after which
+    // the length may cover them.
+    unsafe {
+        matmul_raw(a, b, out.as_mut_ptr());
+        out.set_len(n);
+    }
+    out
+}
+
+/// # Safety
+/// `out` must be valid for writes of `a.rows × b.cols` f32.
+unsafe fn matmul_raw(a: &PackedA, b: &PackedB, out: *mut f32) {
+    check_shapes(a, b, a.rows * b.cols);
+    assert!(available(), "AMX matmul called where AMX is not available");
+    let (mp, np) = (round_up(a.rows, BLOCK), b.np);
+    if a.rows == 0 || b.cols == 0 {
+        return;
+    }
+    if a.k == 0 {
+        // SAFETY: `out` is valid for rows × cols writes (the caller's contract).
+        unsafe { std::ptr::write_bytes(out, 0, a.rows * b.cols) };
+        return;
+    }
+    // The kernel writes whole 32×32 blocks: straight into `out` when its shape is a whole
+    // number of blocks, else into a per-thread padded buffer whose corner is then copied.
+    let direct = mp == a.rows && np == b.cols;
+    PADDED_C.with_borrow_mut(|padded| {
+        let c = if direct {
+            out
+        } else {
+            padded.resize(mp * np, 0.0);
+            padded.as_mut_ptr()
+        };
+        let blocks = mp / BLOCK;
+        let flops = 2 * mp * a.kp * np;
+        if blocks >= 2 && flops >= PARALLEL_FLOPS && rayon::current_num_threads() > 1 {
+            let half = blocks / 2;
+            // Raw pointers are not Send; the two halves are disjoint rows of C.
+            let (top, bottom) = (c as usize, c.wrapping_add(half * BLOCK * np) as usize);
+            // SAFETY: AMX is available (asserted); each half of C holds its row blocks'
+            // 32 × np f32; the packed operands are padded by their packers.
+            rayon::join(
+                || unsafe { kernel(a, b, 0..half, top as *mut f32) },
+                || unsafe { kernel(a, b, half..blocks, bottom as *mut f32) },
+            );
+        } else {
+            // SAFETY: as above, with all of C.
+            unsafe { kernel(a, b, 0..blocks, c) };
+        }
+        if !direct {
+            for (i, src) in padded.chunks_exact(np).take(a.rows).enumerate() {
+                // SAFETY: row i of `out` has b.cols f32 (the caller's contract).
+                unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), out.add(i * b.cols), b.cols) };
+            }
+        }
+    });
+}
+
+thread_local! {
+    /// The padded product of a shape that is not a whole number of blocks, per thread.
+    static PADDED_C: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Products below this many flops stay on one thread (splitting costs more than it saves).
+const PARALLEL_FLOPS: usize = 1 << 24;
+
+/// [`matmul`] where AMX is available, else [`matmul_emulated`]: the same numbers (within
+/// the hardware's summation rounding) on every machine, fast only on AMX ones.
+pub fn product(a: &PackedA, b: &PackedB, out: &mut [f32]) {
+    if available() { matmul(a, b, out) } else { matmul_emulated(a, b, out) }
+}
+
+fn check_shapes(a: &PackedA, b: &PackedB, out_len: usize) {
+    assert_eq!(a.k, b.k, "matmul: A has {} columns, B {} rows", a.k, b.k);
+    assert_eq!(out_len, a.rows * b.cols, "matmul: output of {out_len} for {}×{}", a.rows, b.cols);
+}
+
+/// The tile configuration `ldtilecfg` loads (palette 1): eight 16-row tiles of 64 bytes.
+#[repr(C, align(64))]
+struct TileConfig {
+    palette: u8,
+    start_row: u8,
+    reserved: [u8; 14],
+    colsb: [u16; 16],
+    rows: [u8; 16],
+}
+
+const TILE_CONFIG: TileConfig = TileConfig {
+    palette: 1,
+    start_row: 0,
+    reserved: [0; 14],
+    colsb: [64, 64, 64, 64, 64, 64, 64, 64, 0, 0, 0, 0, 0, 0, 0, 0],
+    rows: [16, 16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0],
+};
+
+/// The tile loop over the 32-row blocks `row_blocks` of C, written to `c` (those blocks'
+/// rows, `b.np` f32 each).
+///
+/// # Safety
+/// AMX must be [`available`]; `c` must be valid for writes of `row_blocks.len() × 32 ×
+/// b.np` f32; `a` and `b` must be as their packers made them.
+#[cfg(target_arch = "x86_64")]
+unsafe fn kernel(a: &PackedA, b: &PackedB, row_blocks: std::ops::Range<usize>, c: *mut f32) {
+    use std::arch::asm;
+    let (kp, np) = (a.kp, b.np);
+    assert!(row_blocks.end * BLOCK * kp <= a.data.len() && kp / 2 * np <= b.data.len());
+    let a_stride = kp * 2; // bytes per row of A
+    let b_stride = np * 4; // bytes per row of B (np pairs of bf16)
+    let c_stride = np * 4; // bytes per row of C
+    let (ap, bp, cp) = (a.data.as_ptr(), b.data.as_ptr(), c);
+    // SAFETY (every block below): the tiles are configured by `ldtilecfg` first and
+    // released at the end; each `tileloadd` reads 16 rows of 64 bytes at the given stride,
+    // inside the padded operands (the offsets stay under mp × kp and kp/2 × np); each
+    // `tilestored` writes 16 rows of 16 f32 inside `c` (the caller's contract). The compiler never
+    // uses the tile registers itself, so naming them in the templates clobbers nothing it
+    // relies on.
+    unsafe {
+        asm!("ldtilecfg [{}]", in(reg) &TILE_CONFIG as *const TileConfig, options(nostack, readonly));
+        for (i, mb) in row_blocks.map(|blk| blk * BLOCK).enumerate() {
+            for nb in (0..np).step_by(BLOCK) {
+                asm!(
+                    "tilezero tmm0",
+                    "tilezero tmm1",
+                    "tilezero tmm2",
+                    "tilezero tmm3",
+                    options(nostack, nomem)
+                );
+                for kb in (0..kp).step_by(BLOCK) {
+                    let a0 = ap.add(mb * kp + kb);
+                    let a1 = a0.add(16 * kp);
+                    let b0 = bp.add((kb / 2) * np + nb);
+                    let b1 = b0.add(16);
+                    asm!(
+                        "tileloadd tmm4, [{a0} + {sa}*1]",
+                        "tileloadd tmm5, [{a1} + {sa}*1]",
+                        "tileloadd tmm6, [{b0} + {sb}*1]",
+                        "tileloadd tmm7, [{b1} + {sb}*1]",
+                        "tdpbf16ps tmm0, tmm4, tmm6",
+                        "tdpbf16ps tmm1, tmm4, tmm7",
+                        "tdpbf16ps tmm2, tmm5, tmm6",
+                        "tdpbf16ps tmm3, tmm5, tmm7",
+                        a0 = in(reg) a0, a1 = in(reg) a1, b0 = in(reg) b0, b1 = in(reg) b1,
+                        sa = in(reg) a_stride, sb = in(reg) b_stride,
+                        options(nostack, readonly),
+                    );
+                }
+                let c0 = cp.add(i * BLOCK * np + nb);
+                let c2 = c0.add(16 * np);
+                asm!(
+                    "tilestored [{c0} + {sc}*1], tmm0",
+                    "tilestored [{c1} + {sc}*1], tmm1",
+                    "tilestored [{c2} + {sc}*1], tmm2",
+                    "tilestored [{c3} + {sc}*1], tmm3",
+                    c0 = in(reg) c0, c1 = in(reg) c0.add(16), c2 = in(reg) c2, c3 = in(reg) c2.add(16),
+                    sc = in(reg) c_stride,
+                    options(nostack),
+                );
+            }
+        }
+        asm!("tilerelease", options(nostack, nomem));
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn kernel(_: &PackedA, _: &PackedB, _: std::ops::Range<usize>, _: *mut f32) {
+    unreachable!("AMX is x86_64 only; `available` is false elsewhere")
+}
+
+/// GFLOP/s of `TDPBF16PS` alone on this core: `iters` rounds of four products on tiles
+/// already in registers (no loads), the ceiling the kernel can approach. None where AMX is
+/// not [`available`].
+pub fn peak_gflops(iters: usize) -> Option<f64> {
+    if !available() {
+        return None;
+    }
+    let t = std::time::Instant::now();
+    // SAFETY: AMX is available; the tiles are configured before use and released after;
+    // nothing is read or written in memory except the tile configuration.
+    #[cfg(target_arch = "x86_64")]
+    unsafe {
+        use std::arch::asm;
+        asm!("ldtilecfg [{}]", in(reg) &TILE_CONFIG as *const TileConfig, options(nostack, readonly));
+        asm!("tilezero tmm4", "tilezero tmm5", "tilezero tmm6", "tilezero tmm7", options(nostack, nomem));
+        for _ in 0..iters {
+            asm!(
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                options(nostack, nomem),
+            );
+        }
+        asm!("tilerelease", options(nostack, nomem));
+    }
+    let flops = iters as f64 * 4.0 * (16 * 16 * 32 * 2) as f64;
+    Some(flops / t.elapsed().as_secs_f64() / 1e9)
+}
+
+/// The AMX product's reference in plain f32: the same rounded inputs, summed over K in the
+/// kernel's order (pairs of K in order, each pair `a₀b₀ + a₁b₁` added to the running f32
+/// sum). Runs on every machine.
+pub fn matmul_emulated(a: &PackedA, b: &PackedB, out: &mut [f32]) {
+    check_shapes(a, b, out.len());
+    let np = b.np;
+    for i in 0..a.rows {
+        let arow = &a.data[i * a.kp..(i + 1) * a.kp];
+        for n in 0..b.cols {
+            let mut acc = 0.0f32;
+            for p in 0..a.kp / 2 {
+                let pair = b.data[p * np + n];
+                acc += from_bf16(arow[2 * p]) * from_bf16(pair as u16);
+                acc += from_bf16(arow[2 * p + 1]) * from_bf16((pair >> 16) as u16);
+            }
+            out[i * b.cols + n] = acc;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+        (0..n).map(|_| rng.random_range(-2.0f32..2.0)).collect()
+    }
+
+    #[test]
+    fn bf16_rounds_to_nearest_even() {
+        // 1 + 2^-8 lies halfway between bf16 neighbours 1 and 1 + 2^-7: ties go to even (1).
+        assert_eq!(to_bf16(1.0 + 2f32.powi(-8)), 0x3f80);
+        // 1 + 3·2^-8 is halfway between 1 + 2^-7 (odd) and 1 + 2^-6: goes up to even.
+        assert_eq!(to_bf16(1.0 + 3.0 * 2f32.powi(-8)), 0x3f82);
+        // Just above the halfway point rounds up.
+        assert_eq!(to_bf16(1.0 + 2f32.powi(-8) + 2f32.powi(-20)), 0x3f81);
+        assert_eq!(to_bf16(-2.5), 0xc020);
+        assert_eq!(from_bf16(to_bf16(3.140625)), 3.140625);
+        assert!(from_bf16(to_bf16(f32::NAN)).is_nan());
+        assert_eq!(from_bf16(to_bf16(f32::INFINITY)), f32::INFINITY);
+        // The largest finite f32 rounds to infinity, as round-to-nearest-even must.
+        assert_eq!(from_bf16(to_bf16(f32::MAX)), f32::INFINITY);
+    }
+
+    #[test]
+    fn the_vector_rounding_is_the_scalar_rounding() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut xs: Vec<f32> = (0..1000).map(|_| f32::from_bits(rng.random())).collect();
+        xs.extend([0.0, -0.0, 1e-40, -1e-40, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, f32::MAX]);
+        xs.extend((0..64).map(|i| 1.0 + (2 * i + 1) as f32 * 2f32.powi(-8)));
+        let mut got = vec![0u16; xs.len()];
+        round_into(&xs, &mut got);
+        for (x, g) in xs.iter().zip(&got) {
+            assert_eq!(*g, to_bf16(*x), "{x:e} ({:#x})", x.to_bits());
+        }
+        let (even, odd) = (&xs[..500], &xs[500..1000]);
+        let mut pairs = vec![0u32; 500];
+        interleave_into(even, odd, &mut pairs);
+        for ((p, e), o) in pairs.iter().zip(even).zip(odd) {
+            assert_eq!(*p, to_bf16(*e) as u32 | (to_bf16(*o) as u32) << 16);
+        }
+    }
+
+    /// f64 product of the bf16-rounded operands.
+    fn exact_product(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f64> {
+        let r = |x: f32| from_bf16(to_bf16(x)) as f64;
+        (0..m * n).map(|ij| (0..k).map(|p| r(a[ij / n * k + p]) * r(b[p * n + ij % n])).sum()).collect()
+    }
+
+    fn transpose(x: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+        (0..rows * cols).map(|ij| x[(ij % rows) * cols + ij / rows]).collect()
+    }
+
+    #[test]
+    fn packing_and_emulation_match_the_rounded_product_on_ragged_shapes() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        for &(m, k, n) in &[(1, 1, 1), (3, 5, 7), (33, 65, 31), (16, 32, 16), (40, 9, 70), (64, 100, 1)] {
+            let (a, b) = (random(&mut rng, m * k), random(&mut rng, k * n));
+            let want = exact_product(&a, &b, m, k, n);
+            for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+                let pa = if ta { pack_a(&transpose(&a, m, k), m, k, true) } else { pack_a(&a, m, k, false) };
+                let pb = if tb { pack_b(&transpose(&b, k, n), k, n, true) } else { pack_b(&b, k, n, false) };
+                let mut got = vec![0.0f32; m * n];
+                matmul_emulated(&pa, &pb, &mut got);
+                for (g, w) in got.iter().zip(&want) {
+                    assert!(
+                        (*g as f64 - w).abs() <= 1e-5 * (k as f64).sqrt() * 4.0,
+                        "{m}×{k}×{n}: {g} vs {w}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn reused_buffers_pack_as_fresh_ones() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let (mut pa, mut pb) = (PackedA::default(), PackedB::default());
+        for &(m, k, n, t) in &[(70, 90, 50, false), (5, 7, 3, false), (70, 90, 50, true), (9, 33, 17, true)] {
+            let (a, b) = (random(&mut rng, m * k), random(&mut rng, k * n));
+            pack_a_into(&mut pa, &a, m, k, t);
+            pack_b_into(&mut pb, &b, k, n, t);
+            let (fa, fb) = (pack_a(&a, m, k, t), pack_b(&b, k, n, t));
+            assert_eq!((pa.data.as_slice(), pa.kp), (fa.data.as_slice(), fa.kp), "A {m}×{k} {t}");
+            assert_eq!((pb.data.as_slice(), pb.np), (fb.data.as_slice(), fb.np), "B {k}×{n} {t}");
+        }
+    }
+
+    #[test]
+    fn amx_matches_the_emulation_where_the_cpu_has_it() {
+        if !available() {
+            eprintln!("no AMX here: the kernel's comparison is skipped (the emulation is tested above)");
+            return;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        for &(m, k, n) in
+            &[(1, 1, 1), (32, 32, 32), (33, 65, 31), (256, 512, 512), (7, 300, 96), (64, 512, 1)]
+        {
+            let (a, b) = (random(&mut rng, m * k), random(&mut rng, k * n));
+            let (pa, pb) = (pack_a(&a, m, k, false), pack_b(&b, k, n, false));
+            let (mut amx, mut emu) = (vec![f32::NAN; m * n], vec![0.0f32; m * n]);
+            matmul(&pa, &pb, &mut amx);
+            matmul_emulated(&pa, &pb, &mut emu);
+            assert_eq!(product_vec(&pa, &pb), amx, "{m}×{k}×{n}: product_vec");
+            let scale: f32 = (k as f32) * 4.0;
+            for (x, y) in amx.iter().zip(&emu) {
+                // Same inputs and order; the hardware may round the pair sum once instead
+                // of twice, so allow a few f32 ulps of the sum's scale.
+                assert!((x - y).abs() <= scale * 4.0 * f32::EPSILON, "{m}×{k}×{n}: {x} vs {y}");
+            }
+        }
+    }
+}
