@@ -89,10 +89,13 @@ fn detect_and_request() -> bool {
 pub struct PackedA {
     pub rows: usize,
     pub k: usize,
-    /// `[round_up(rows, 32) × kp]` bf16 bits.
+    /// `[round_up(rows, 32) × stride]` bf16 bits.
     pub data: Vec<u16>,
     /// `k` rounded up to 32.
     pub kp: usize,
+    /// Elements per row: `kp` plus one tile row, so that the 16 rows a tile load reads do
+    /// not fall into the same few L1 sets when `kp` is a power of two.
+    pub stride: usize,
 }
 
 /// The right operand, packed pair-interleaved (see the module docs).
@@ -100,11 +103,13 @@ pub struct PackedA {
 pub struct PackedB {
     pub k: usize,
     pub cols: usize,
-    /// `[kp / 2 × np]` pairs of bf16 bits: the low half is the even row of B.
+    /// `[kp / 2 × stride]` pairs of bf16 bits: the low half is the even row of B.
     pub data: Vec<u32>,
     pub kp: usize,
     /// `cols` rounded up to 32.
     pub np: usize,
+    /// Pairs per row: `np` plus one tile row (as [`PackedA::stride`]).
+    pub stride: usize,
 }
 
 /// Packs `A[rows × k]` from row-major `src`: `src` is `[rows × k]`, or `[k × rows]` read
@@ -120,29 +125,28 @@ pub fn pack_a(src: &[f32], rows: usize, k: usize, transposed: bool) -> PackedA {
 pub fn pack_a_into(dst: &mut PackedA, src: &[f32], rows: usize, k: usize, transposed: bool) {
     assert_eq!(src.len(), rows * k, "pack_a: {} values for a {rows}×{k} operand", src.len());
     let (mp, kp) = (round_up(rows, BLOCK), round_up(k, BLOCK));
+    let stride = kp + BLOCK;
     let data = &mut dst.data;
-    data.resize(mp * kp, 0);
-    if kp > k {
-        for row in data.chunks_exact_mut(kp).take(rows) {
-            row[k..].fill(0);
-        }
+    data.resize(mp * stride, 0);
+    for row in data.chunks_exact_mut(stride).take(rows) {
+        row[k..].fill(0);
     }
-    data[rows * kp..].fill(0);
+    data[rows * stride..].fill(0);
     if rows > 0 && k > 0 {
         if transposed {
             TMP16.with_borrow_mut(|rounded| {
                 rounded.resize(src.len(), 0);
                 round_into(src, rounded);
                 // rounded[j * rows + i] = A[i][j].
-                transpose_into(rounded, k, rows, data, kp);
+                transpose_into(rounded, k, rows, data, stride);
             });
         } else {
-            for (dst, src_row) in data.chunks_exact_mut(kp).zip(src.chunks_exact(k)) {
+            for (dst, src_row) in data.chunks_exact_mut(stride).zip(src.chunks_exact(k)) {
                 round_into(src_row, &mut dst[..k]);
             }
         }
     }
-    (dst.rows, dst.k, dst.kp) = (rows, k, kp);
+    (dst.rows, dst.k, dst.kp, dst.stride) = (rows, k, kp, stride);
 }
 
 thread_local! {
@@ -165,14 +169,13 @@ pub fn pack_b_into(dst: &mut PackedB, src: &[f32], k: usize, cols: usize, transp
     assert_eq!(src.len(), k * cols, "pack_b: {} values for a {k}×{cols} operand", src.len());
     let (kp, np) = (round_up(k, BLOCK), round_up(cols, BLOCK));
     let half = k.div_ceil(2);
+    let stride = np + BLOCK / 2;
     let data = &mut dst.data;
-    data.resize(kp / 2 * np, 0);
-    if np > cols {
-        for row in data.chunks_exact_mut(np).take(half) {
-            row[cols..].fill(0);
-        }
+    data.resize(kp / 2 * stride, 0);
+    for row in data.chunks_exact_mut(stride).take(half) {
+        row[cols..].fill(0);
     }
-    data[half * np..].fill(0);
+    data[half * stride..].fill(0);
     if k > 0 && cols > 0 {
         if transposed {
             // src row n is column n of B; two neighbours in it are one pair. Round every
@@ -188,19 +191,19 @@ pub fn pack_b_into(dst: &mut PackedB, src: &[f32], k: usize, cols: usize, transp
                             *d = p[0] as u32 | (p[1] as u32) << 16;
                         }
                     }
-                    transpose_into(pairs, cols, half, data, np);
+                    transpose_into(pairs, cols, half, data, stride);
                 })
             });
         } else {
             let zeros = vec![0.0f32; if k % 2 == 1 { cols } else { 0 }];
-            for (p, dst) in data.chunks_exact_mut(np).enumerate().take(half) {
+            for (p, dst) in data.chunks_exact_mut(stride).enumerate().take(half) {
                 let even = &src[2 * p * cols..(2 * p + 1) * cols];
                 let odd = if 2 * p + 1 < k { &src[(2 * p + 1) * cols..(2 * p + 2) * cols] } else { &zeros };
                 interleave_into(even, odd, &mut dst[..cols]);
             }
         }
     }
-    (dst.k, dst.cols, dst.kp, dst.np) = (k, cols, kp, np);
+    (dst.k, dst.cols, dst.kp, dst.np, dst.stride) = (k, cols, kp, np, stride);
 }
 
 /// `dst[i] = to_bf16(src[i])`, sixteen at a time where the CPU has AVX-512.
@@ -429,14 +432,14 @@ const TILE_CONFIG: TileConfig = TileConfig {
 unsafe fn kernel(a: &PackedA, b: &PackedB, row_blocks: std::ops::Range<usize>, c: *mut f32) {
     use std::arch::asm;
     let (kp, np) = (a.kp, b.np);
-    assert!(row_blocks.end * BLOCK * kp <= a.data.len() && kp / 2 * np <= b.data.len());
-    let a_stride = kp * 2; // bytes per row of A
-    let b_stride = np * 4; // bytes per row of B (np pairs of bf16)
+    assert!(row_blocks.end * BLOCK * a.stride <= a.data.len() && kp / 2 * b.stride <= b.data.len());
+    let a_stride = a.stride * 2; // bytes per row of A
+    let b_stride = b.stride * 4; // bytes per row of B (pairs of bf16)
     let c_stride = np * 4; // bytes per row of C
     let (ap, bp, cp) = (a.data.as_ptr(), b.data.as_ptr(), c);
     // SAFETY (every block below): the tiles are configured by `ldtilecfg` first and
     // released at the end; each `tileloadd` reads 16 rows of 64 bytes at the given stride,
-    // inside the padded operands (the offsets stay under mp × kp and kp/2 × np); each
+    // inside the padded operands (the offsets stay under their lengths, asserted); each
     // `tilestored` writes 16 rows of 16 f32 inside `c` (the caller's contract). The compiler never
     // uses the tile registers itself, so naming them in the templates clobbers nothing it
     // relies on.
@@ -452,9 +455,9 @@ unsafe fn kernel(a: &PackedA, b: &PackedB, row_blocks: std::ops::Range<usize>, c
                     options(nostack, nomem)
                 );
                 for kb in (0..kp).step_by(BLOCK) {
-                    let a0 = ap.add(mb * kp + kb);
-                    let a1 = a0.add(16 * kp);
-                    let b0 = bp.add((kb / 2) * np + nb);
+                    let a0 = ap.add(mb * a.stride + kb);
+                    let a1 = a0.add(16 * a.stride);
+                    let b0 = bp.add((kb / 2) * b.stride + nb);
                     let b1 = b0.add(16);
                     asm!(
                         "tileloadd tmm4, [{a0} + {sa}*1]",
@@ -527,13 +530,12 @@ pub fn peak_gflops(iters: usize) -> Option<f64> {
 /// sum). Runs on every machine.
 pub fn matmul_emulated(a: &PackedA, b: &PackedB, out: &mut [f32]) {
     check_shapes(a, b, out.len());
-    let np = b.np;
     for i in 0..a.rows {
-        let arow = &a.data[i * a.kp..(i + 1) * a.kp];
+        let arow = &a.data[i * a.stride..i * a.stride + a.kp];
         for n in 0..b.cols {
             let mut acc = 0.0f32;
             for p in 0..a.kp / 2 {
-                let pair = b.data[p * np + n];
+                let pair = b.data[p * b.stride + n];
                 acc += from_bf16(arow[2 * p]) * from_bf16(pair as u16);
                 acc += from_bf16(arow[2 * p + 1]) * from_bf16((pair >> 16) as u16);
             }
