@@ -83,6 +83,10 @@ enum Command {
         config: Option<String>,
         #[arg(long, default_value_t = 1)]
         agent_obsk: usize,
+        /// Continue the run in --out from its last evaluation (start it if there is none),
+        /// with the same options it was started with.
+        #[arg(long)]
+        resume: bool,
     },
     /// Evaluate a checkpoint in its environment.
     Eval {
@@ -453,6 +457,7 @@ fn main() -> Result<()> {
             matmul,
             config,
             agent_obsk,
+            resume,
         }) => {
             let mut overrides = match &config {
                 Some(text) => {
@@ -481,6 +486,7 @@ fn main() -> Result<()> {
                 overrides: Some(overrides),
                 agent_obsk,
                 progress: true,
+                resume,
             };
             let r = macflow::train::train(&opts)?;
             println!(

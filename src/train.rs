@@ -2,6 +2,11 @@
 //! statistics every `log_every` updates), `evals.csv` (evaluation returns),
 //! `learning_curve.png`, `checkpoint.safetensors` (the latest weights) and `report.json`
 //! (the final figures); every file is written atomically.
+//!
+//! Every evaluation is also a resume point: the networks and the optimizers' state go to
+//! `resume/`, then `train_state.json` (the run's options and the step) commits them, and
+//! the random stream restarts from the step ([`crate::seeds`]). `--resume` continues a
+//! killed run from there, and its files end as an uninterrupted run's.
 use crate::algo::{self, Algorithm, Metrics};
 use crate::data::Dataset;
 use crate::data::batch::DatasetSampler;
@@ -10,8 +15,6 @@ use crate::eval::{EvalLog, EvalPhase, EvalResult, EvalRow, evaluate_greedy};
 use crate::fsutil::atomic_write;
 use crate::nn::DeviceKind;
 use anyhow::{Context, Result, bail, ensure};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
@@ -32,6 +35,93 @@ pub struct TrainOptions {
     pub overrides: Option<serde_json::Value>,
     pub agent_obsk: usize,
     pub progress: bool,
+    /// Continue the run in `out` from its last resume point (start it if `out` has none).
+    pub resume: bool,
+}
+
+impl TrainOptions {
+    /// What a resumed run must agree on with the run it continues.
+    fn identity(&self) -> serde_json::Value {
+        serde_json::json!({
+            "algo": self.algo,
+            "env": self.env,
+            "dataset": self.dataset,
+            "steps": self.steps,
+            "seed": self.seed,
+            "batch_size": self.batch_size,
+            "eval_every": self.eval_every,
+            "eval_episodes": self.eval_episodes,
+            "log_every": self.log_every,
+            "device": self.device.name(),
+            "overrides": self.overrides,
+            "agent_obsk": self.agent_obsk,
+        })
+    }
+}
+
+/// `train_state.json`: the commit point of a resume point.
+#[derive(Debug, Serialize, serde::Deserialize)]
+struct TrainState {
+    options: serde_json::Value,
+    step: usize,
+    update_seconds: f64,
+}
+
+const TRAIN_STATE: &str = "train_state.json";
+
+fn resume_files(out: &Path, step: usize) -> (PathBuf, PathBuf) {
+    let dir = out.join("resume");
+    (
+        dir.join(format!("networks-{step:09}.safetensors")),
+        dir.join(format!("optimizers-{step:09}.safetensors")),
+    )
+}
+
+/// Writes a resume point after `step` updates (networks, optimizers, then the state that
+/// names them) and removes the previous one's files.
+fn save_resume_point(out: &Path, algo: &dyn Algorithm, state: &TrainState) -> Result<()> {
+    let (networks, optimizers) = resume_files(out, state.step);
+    std::fs::create_dir_all(out.join("resume"))?;
+    crate::algo::checkpoint::save_optimizers(&algo.optimizers(), state.step as u64, &optimizers)?;
+    algo.save(&networks)?;
+    atomic_write(&out.join(TRAIN_STATE), serde_json::to_string_pretty(state)?.as_bytes())?;
+    for e in std::fs::read_dir(out.join("resume"))?.flatten() {
+        if e.path() != networks && e.path() != optimizers {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+    Ok(())
+}
+
+/// The rows of `metrics.csv` up to `step` (a resumed run rewrites the file from them).
+fn read_metrics(out: &Path, step: usize) -> Result<(Vec<Metrics>, Vec<usize>)> {
+    let path = out.join("metrics.csv");
+    let (mut rows, mut steps) = (Vec::new(), Vec::new());
+    if !path.exists() {
+        return Ok((rows, steps));
+    }
+    let mut reader = csv::Reader::from_path(&path).with_context(|| format!("{}", path.display()))?;
+    let headers = reader.headers()?.clone();
+    for record in reader.records() {
+        let record = record.with_context(|| format!("{}", path.display()))?;
+        let at: usize =
+            record[0].parse().with_context(|| format!("{}: step {:?}", path.display(), &record[0]))?;
+        if at > step {
+            break;
+        }
+        let mut row = Metrics::new();
+        for (key, value) in headers.iter().zip(record.iter()).skip(1) {
+            if !value.is_empty() {
+                row.insert(
+                    key.to_string(),
+                    value.parse().with_context(|| format!("{}: {key}", path.display()))?,
+                );
+            }
+        }
+        rows.push(row);
+        steps.push(at);
+    }
+    Ok((rows, steps))
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -82,8 +172,47 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
     let ds = Dataset::load_for(&opts.dataset, env.spec())?;
     let mut algo = algo::make(&opts.algo, env.spec(), opts.device, opts.seed, opts.overrides.as_ref())?;
     let sampler = DatasetSampler::new(&ds).with_context(|| format!("dataset {}", opts.dataset.display()))?;
-    prepare_out(&opts.out)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    let state_path = opts.out.join(TRAIN_STATE);
+    ensure!(
+        !(opts.resume && opts.out.join("report.json").exists()),
+        "{} holds a finished run (report.json); nothing to resume",
+        opts.out.display()
+    );
+    let resumed: Option<TrainState> = if opts.resume && state_path.exists() {
+        let text = std::fs::read_to_string(&state_path)?;
+        let state: TrainState =
+            serde_json::from_str(&text).with_context(|| format!("{}", state_path.display()))?;
+        ensure!(
+            state.options == opts.identity(),
+            "{} was started with other options: {} (now {})",
+            opts.out.display(),
+            state.options,
+            opts.identity()
+        );
+        Some(state)
+    } else {
+        prepare_out(&opts.out)?;
+        None
+    };
+    let first = resumed.as_ref().map_or(0, |s| s.step);
+    if let Some(state) = &resumed {
+        let (networks, optimizers) = resume_files(&opts.out, state.step);
+        algo.load(&networks).with_context(|| format!("resume {}", opts.out.display()))?;
+        algo.resume_at(state.step as u64);
+        ensure!(
+            crate::algo::checkpoint::load_optimizers(
+                &mut algo.optimizers_mut(),
+                state.step as u64,
+                &optimizers
+            )?,
+            "{}: no optimizer state for step {}",
+            optimizers.display(),
+            state.step
+        );
+    }
+    // The stream restarts at every resume point, so a resumed run draws what an
+    // uninterrupted one does.
+    let mut rng = crate::seeds::rng(opts.seed, crate::seeds::Stream::Learner, first as u64);
     let eval_every = if opts.eval_every == 0 { opts.steps } else { opts.eval_every };
     let log_every = opts.log_every.max(1);
     let bar = if opts.progress {
@@ -94,13 +223,15 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
     } else {
         indicatif::ProgressBar::hidden()
     };
-    let (mut rows, mut row_steps) = (Vec::new(), Vec::new());
+    let (mut rows, mut row_steps) = read_metrics(&opts.out, first)?;
     let mut evals = EvalLog::open(&opts.out)?;
+    evals.keep_until(first as u64)?;
     let mut last = Metrics::new();
     let start = std::time::Instant::now();
-    let mut update_seconds = 0.0;
+    let mut update_seconds = resumed.as_ref().map_or(0.0, |s| s.update_seconds);
     let mut final_eval = None;
-    for step in 1..=opts.steps {
+    bar.set_position(first as u64);
+    for step in first + 1..=opts.steps {
         let batch = sampler.sample(opts.batch_size, &mut rng);
         let t0 = std::time::Instant::now();
         last = crate::nn::on_compute_pool(|| algo.update(&batch, &mut rng))?;
@@ -123,6 +254,11 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
             bar.set_message(format!("return {:.2} ± {:.2}", r.mean_return, r.std_return));
             evals.push(EvalRow::new(EvalPhase::Offline, step as u64, 0, &r))?;
             algo.save(&opts.out.join("checkpoint.safetensors"))?;
+            if step < opts.steps {
+                let state = TrainState { options: opts.identity(), step, update_seconds };
+                save_resume_point(&opts.out, algo.as_ref(), &state)?;
+                rng = crate::seeds::rng(opts.seed, crate::seeds::Stream::Learner, step as u64);
+            }
             crate::plot::learning_curve(
                 &opts.out.join("learning_curve.png"),
                 &format!("{} on {}", opts.algo, opts.env),
@@ -150,6 +286,9 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         ms_per_update: update_seconds * 1e3 / opts.steps as f64,
     };
     atomic_write(&opts.out.join("report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    // Finished: the resume point is no longer needed.
+    let _ = std::fs::remove_dir_all(opts.out.join("resume"));
+    let _ = std::fs::remove_file(&state_path);
     Ok(report)
 }
 
@@ -219,7 +358,11 @@ impl crate::env::BehaviourPolicy for CheckpointPolicy {
     fn describe(&self) -> String {
         self.source.clone()
     }
-    fn act(&mut self, env: &dyn crate::env::MultiAgentEnv, rng: &mut ChaCha8Rng) -> Vec<crate::env::Action> {
+    fn act(
+        &mut self,
+        env: &dyn crate::env::MultiAgentEnv,
+        rng: &mut rand_chacha::ChaCha8Rng,
+    ) -> Vec<crate::env::Action> {
         let n = env.spec().n_agents();
         let legal: Vec<Option<Vec<bool>>> = (0..n).map(|i| env.legal_actions(i)).collect();
         // The checkpoint was checked against this env's spec when loaded, so acting on its
