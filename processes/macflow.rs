@@ -88,6 +88,19 @@ enum Command {
         #[arg(long)]
         resume: bool,
     },
+    /// Train a grid of algorithms × datasets × seeds at one budget (`configs/sweeps/`),
+    /// resumably, then write its report; or `sweep report <out>` to aggregate a sweep.
+    #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+    Sweep {
+        #[command(subcommand)]
+        command: Option<SweepCommand>,
+        /// The sweep file.
+        #[arg(required = true)]
+        file: Option<PathBuf>,
+        /// Cells trained at once (each is a `macflow train` process).
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
+    },
     /// Evaluate a checkpoint in its environment.
     Eval {
         #[arg(long)]
@@ -197,6 +210,13 @@ enum EnvCommand {
         #[arg(long, default_value_t = 1)]
         agent_obsk: usize,
     },
+}
+
+#[derive(Subcommand)]
+enum SweepCommand {
+    /// Aggregate a sweep's cells (done, running or failed) into results.md, results.csv,
+    /// results.json and a learning-curve figure per dataset.
+    Report { out: PathBuf },
 }
 
 #[derive(Subcommand)]
@@ -501,6 +521,24 @@ fn main() -> Result<()> {
                 r.dataset_mean_return,
                 out.display()
             );
+            Ok(())
+        }
+        Some(Command::Sweep { command: Some(SweepCommand::Report { out }), .. }) => {
+            macflow::sweep::report(&out)?;
+            println!("{}", std::fs::read_to_string(out.join("results.md"))?);
+            Ok(())
+        }
+        Some(Command::Sweep { command: None, file, jobs }) => {
+            let file = file.context("a sweep file")?;
+            let grid = macflow::sweep::Grid::load(&file)?;
+            let out = grid.out.clone();
+            let exe = std::env::current_exe().context("the macflow executable")?;
+            let failed = macflow::sweep::run(&grid, &out, &exe, jobs)?;
+            macflow::sweep::report(&out)?;
+            println!("{}", std::fs::read_to_string(out.join("results.md"))?);
+            if failed > 0 {
+                bail!("{failed} cell(s) failed; see failed.json in their folders (a rerun retries them)");
+            }
             Ok(())
         }
         Some(Command::Eval { checkpoint, env, episodes, seed, device, agent_obsk }) => {

@@ -17,4 +17,5 @@ pub mod nn;
 pub mod plot;
 pub mod runtime;
 pub mod seeds;
+pub mod sweep;
 pub mod train;

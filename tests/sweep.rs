@@ -84,3 +84,137 @@ fn a_killed_training_run_resumes_to_the_uninterrupted_result() {
     let (ok, _, err) = macflow(&cut.iter().map(String::as_str).collect::<Vec<_>>(), dir.path());
     assert!(!ok && err.contains("finished"), "{err}");
 }
+
+const SWEEP: &str = r#"
+out = "OUT"
+seeds = [0, 1]
+datasets = ["d.safetensors"]
+
+[budget]
+steps = 60
+eval_every = 20
+eval_episodes = 1
+batch_size = 8
+hidden = [16, 16]
+log_every = 10
+
+[[algos]]
+algo = "bc"
+
+[[algos]]
+algo = "flow-bc"
+
+[[algos]]
+algo = "bc"
+name = "bc-diverging"
+config = { adam = { lr = 1e30 } }
+"#;
+
+fn write_sweep(dir: &Path, name: &str, out: &str) {
+    std::fs::write(dir.join(name), SWEEP.replace("OUT", out)).unwrap();
+}
+
+fn results(path: &Path) -> serde_json::Value {
+    serde_json::from_slice(&read(path)).unwrap()
+}
+
+/// The last evaluation's mean return of each seed of a cell, from its evals.csv.
+fn final_returns(out: &Path, algo: &str) -> Vec<f64> {
+    (0..2)
+        .map(|seed| {
+            let text = std::fs::read_to_string(out.join(format!("d/{algo}/seed{seed}/evals.csv"))).unwrap();
+            let last = text.lines().last().unwrap();
+            // phase,updates,env_steps,episodes,mean,...
+            last.split(',').nth(4).unwrap().parse().unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, _, err) =
+        macflow(&["collect", "--env", "hopper-3x1", "--episodes", "3", "--out", "d.safetensors"], dir.path());
+    assert!(ok, "{err}");
+    write_sweep(dir.path(), "whole.toml", "whole");
+    let (ok, out, err) = macflow(&["sweep", "whole.toml"], dir.path());
+    // One column always diverges: the sweep says so, and finishes the other cells.
+    assert!(!ok && err.contains("2 cell(s) failed"), "{err}");
+    assert!(
+        out.contains("done   d.safetensors bc seed0")
+            && out.contains("failed d.safetensors bc-diverging seed1"),
+        "{out}"
+    );
+    let whole = dir.path().join("whole");
+    let r = results(&whole.join("results.json"));
+    for (i, algo) in ["bc", "flow-bc"].iter().enumerate() {
+        let xs = final_returns(&whole, algo);
+        let mean = (xs[0] + xs[1]) / 2.0;
+        let two_std = 2.0 * ((xs[0] - mean).powi(2) / 2.0 + (xs[1] - mean).powi(2) / 2.0).sqrt();
+        let e = &r["entries"][i];
+        assert_eq!(e["algo"], *algo);
+        assert!((e["mean"].as_f64().unwrap() - mean).abs() < 1e-9, "{e}");
+        assert!((e["two_std"].as_f64().unwrap() - two_std).abs() < 1e-9, "{e}");
+    }
+    let failed = &r["entries"][2];
+    assert!(failed["mean"].is_null() && failed["status"]["0"]["status"] == "failed", "{failed}");
+    assert!(failed["status"]["0"]["error"].as_str().unwrap().contains("diverged"), "{failed}");
+    let md = std::fs::read_to_string(whole.join("results.md")).unwrap();
+    assert!(md.contains("failed (2 of 2)") && md.contains("**") && md.contains("<u>"), "{md}");
+    assert!(whole.join("results.csv").is_file() && whole.join("curves-d.png").is_file());
+
+    // The same sweep, killed -9 once its first cell is done, then run again.
+    write_sweep(dir.path(), "cut.toml", "cut");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_macflow"))
+        .args(["sweep", "cut.toml"])
+        .current_dir(dir.path())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let first = dir.path().join("cut/d/bc/seed0/report.json");
+    let t0 = std::time::Instant::now();
+    while !first.exists() {
+        assert!(child.try_wait().unwrap().is_none(), "the sweep ended before its first cell was done");
+        assert!(t0.elapsed().as_secs() < 300, "no cell done after 300 s");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let done_then = std::fs::metadata(&first).unwrap().modified().unwrap();
+    assert!(!dir.path().join("cut/d/flow-bc/seed1/report.json").exists(), "killed mid-sweep");
+    let (ok, out, err) = macflow(&["sweep", "cut.toml"], dir.path());
+    assert!(!ok && err.contains("2 cell(s) failed"), "{err}");
+    assert!(!out.contains("done   d.safetensors bc seed0"), "the finished cell ran again: {out}");
+    assert_eq!(std::fs::metadata(&first).unwrap().modified().unwrap(), done_then);
+    let cut = results(&dir.path().join("cut/results.json"));
+    assert_eq!(cut["entries"], r["entries"], "the resumed sweep's results differ");
+}
+
+#[test]
+fn bad_sweep_files_are_refused_before_anything_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, _, err) =
+        macflow(&["collect", "--env", "hopper-3x1", "--episodes", "1", "--out", "d.safetensors"], dir.path());
+    assert!(ok, "{err}");
+    let good = SWEEP.replace("OUT", "out");
+    for (what, text, needle) in [
+        ("an unknown key", good.replace("seeds = [0, 1]", "seeds = [0, 1]\nsed = 3"), "sed"),
+        ("an unknown algorithm", good.replace("algo = \"flow-bc\"", "algo = \"flow-bcx\""), "flow-bcx"),
+        (
+            "an unknown dataset",
+            good.replace("\"d.safetensors\"", "\"hopper-3x1/expert\""),
+            "hopper-3x1/expert",
+        ),
+        ("an unknown override key", good.replace("lr = 1e30", "learning_rate = 1e30"), "learning_rate"),
+        ("an empty seed list", good.replace("seeds = [0, 1]", "seeds = []"), "seeds"),
+    ] {
+        std::fs::write(dir.path().join("bad.toml"), text).unwrap();
+        let (ok, _, err) = macflow(&["sweep", "bad.toml"], dir.path());
+        assert!(!ok, "{what}: accepted");
+        assert!(err.contains("bad.toml") && err.contains(needle), "{what}: {err}");
+        assert!(!dir.path().join("out").exists(), "{what}: wrote out/");
+    }
+    let (ok, _, err) = macflow(&["sweep", "report", "nowhere"], dir.path());
+    assert!(!ok && err.contains("no sweep.json"), "{err}");
+}

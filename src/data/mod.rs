@@ -177,6 +177,25 @@ impl Dataset {
         Ok(ds)
     }
 
+    /// A dataset file's metadata alone, read from its header (the tensors stay on disk).
+    pub fn read_meta(path: &Path) -> Result<DatasetMeta> {
+        use std::io::Read;
+        let at = || format!("invalid dataset {}", path.display());
+        let mut f =
+            std::fs::File::open(path).with_context(|| format!("cannot read dataset {}", path.display()))?;
+        let mut len = [0u8; 8];
+        f.read_exact(&mut len).with_context(at)?;
+        let len = u64::from_le_bytes(len);
+        anyhow::ensure!(len < 100 << 20, "{}: header of {len} bytes", at());
+        let mut header = vec![0u8; len as usize];
+        f.read_exact(&mut header).with_context(at)?;
+        let header: serde_json::Value = serde_json::from_slice(&header).with_context(at)?;
+        let raw = header["__metadata__"][META_KEY].as_str().with_context(|| {
+            format!("{}: header has no \"{META_KEY}\" metadata (not a macflow dataset)", at())
+        })?;
+        serde_json::from_str(raw).with_context(|| format!("{}: metadata", at()))
+    }
+
     pub fn from_bytes(bytes: &[u8]) -> Result<Dataset> {
         let st = SafeTensors::deserialize(bytes)
             .map_err(|e| anyhow::anyhow!("not a valid safetensors file: {e}"))?;

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 /// learning rate 3e-4, epsilon 1e-5, no weight decay; betas are Adam's usual 0.9/0.999.
 /// burn's Adam computes `m_hat / (sqrt(v_hat) + eps)`, the same update as optax's `adam`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct AdamSettings {
     /// Learning rate.
     pub lr: f64,

@@ -1,0 +1,601 @@
+//! Benchmark sweeps: `macflow sweep <sweep.toml>` trains a grid of algorithms × datasets ×
+//! seeds at one shared budget, and `macflow sweep report <out>` aggregates it into the
+//! paper's kind of table (seeds' mean ± two standard deviations per dataset and
+//! algorithm).
+//!
+//! Each cell is an ordinary `macflow train` run (a child process) in
+//! `<out>/<dataset>/<algo>/seed<k>/`, started with `--resume`: a finished cell (it has
+//! `report.json`) is skipped, a cell killed halfway continues from its last evaluation
+//! and ends as an uninterrupted run ([`crate::train`]). A cell that fails writes
+//! `failed.json` with its error and the sweep goes on; a later call retries it. The grid
+//! as resolved (dataset files, envs, overrides) is `<out>/sweep.json`, which the report
+//! reads.
+use crate::eval::{EvalLog, EvalRow};
+use crate::fsutil::atomic_write;
+use anyhow::{Context, Result, bail, ensure};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// A sweep file (`configs/sweeps/*.toml`); every key is documented in docs/results.md.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepFile {
+    /// Where the cells go.
+    pub out: PathBuf,
+    /// Seeds of every cell.
+    pub seeds: Vec<u64>,
+    /// `scenario/kind` (resolved through `<data_dir>/<scenario>/datasets.json`) or a path
+    /// to a dataset file.
+    pub datasets: Vec<String>,
+    /// Folder of the `scenario/kind` datasets.
+    #[serde(default = "default_data_dir")]
+    pub data_dir: PathBuf,
+    pub budget: Budget,
+    pub algos: Vec<AlgoEntry>,
+}
+
+fn default_data_dir() -> PathBuf {
+    PathBuf::from("data")
+}
+
+/// The budget every cell shares.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Budget {
+    /// Gradient updates per cell.
+    pub steps: usize,
+    /// Updates between evaluations (each is also a resume point).
+    pub eval_every: usize,
+    pub eval_episodes: usize,
+    pub batch_size: usize,
+    /// Hidden sizes of every network (else each algorithm's default).
+    #[serde(default)]
+    pub hidden: Option<Vec<usize>>,
+    #[serde(default = "default_log_every")]
+    pub log_every: usize,
+}
+
+fn default_log_every() -> usize {
+    1000
+}
+
+/// One column of the table: an algorithm with optional config overrides.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlgoEntry {
+    /// `macflow algo` name (see `macflow train --help`).
+    pub algo: String,
+    /// The column's name and folder (default: `algo`).
+    #[serde(default)]
+    pub name: Option<String>,
+    /// Fields of the algorithm's config to override.
+    #[serde(default)]
+    pub config: toml::Table,
+}
+
+/// The grid as resolved: `<out>/sweep.json`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Grid {
+    pub source: PathBuf,
+    /// The sweep file's `out`.
+    pub out: PathBuf,
+    pub budget: Budget,
+    pub datasets: Vec<DatasetCell>,
+    pub algos: Vec<AlgoCell>,
+    pub seeds: Vec<u64>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct DatasetCell {
+    /// As written in the sweep file.
+    pub name: String,
+    pub file: PathBuf,
+    pub env: String,
+    pub agent_obsk: usize,
+    /// The dataset's own mean episode return.
+    pub mean_return: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct AlgoCell {
+    pub name: String,
+    pub algo: String,
+    /// The overrides passed to `macflow train --config` (with the budget's hidden sizes).
+    pub overrides: serde_json::Value,
+}
+
+impl Grid {
+    /// Reads and checks a sweep file: unknown keys, algorithms, datasets and override keys,
+    /// and an empty seed list are errors naming the file and key, before anything runs.
+    pub fn load(path: &Path) -> Result<Grid> {
+        let at = path.display();
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read sweep file {at}"))?;
+        let file: SweepFile = toml::from_str(&text).with_context(|| format!("sweep file {at}"))?;
+        ensure!(!file.seeds.is_empty(), "{at}: `seeds` is empty");
+        ensure!(!file.datasets.is_empty(), "{at}: `datasets` is empty");
+        ensure!(!file.algos.is_empty(), "{at}: no [[algos]]");
+        let b = &file.budget;
+        ensure!(
+            b.steps > 0 && b.eval_every > 0 && b.eval_episodes > 0 && b.batch_size > 0,
+            "{at}: [budget] values must be positive"
+        );
+        let datasets = file
+            .datasets
+            .iter()
+            .map(|name| {
+                resolve_dataset(name, &file.data_dir).with_context(|| format!("{at}: datasets: {name:?}"))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mut algos = Vec::new();
+        for (i, a) in file.algos.iter().enumerate() {
+            let name = a.name.clone().unwrap_or_else(|| a.algo.clone());
+            ensure!(
+                !name.is_empty() && !name.contains('/') && algos.iter().all(|c: &AlgoCell| c.name != name),
+                "{at}: algos[{i}].name {name:?} is empty, has a '/' or is used twice"
+            );
+            let mut overrides = serde_json::to_value(&a.config)?;
+            if let Some(h) = &b.hidden {
+                overrides["hidden"] = serde_json::json!(h);
+            }
+            // Building the algorithm for the first dataset's env checks its name and
+            // every override key.
+            let env = crate::env::make_env(
+                &datasets[0].env,
+                &crate::env::EnvOptions { agent_obsk: datasets[0].agent_obsk },
+            )?;
+            crate::algo::make(&a.algo, env.spec(), crate::nn::DeviceKind::Flex, 0, Some(&overrides))
+                .with_context(|| format!("{at}: algos[{i}] ({})", a.algo))?;
+            algos.push(AlgoCell { name, algo: a.algo.clone(), overrides });
+        }
+        Ok(Grid {
+            source: path.to_path_buf(),
+            out: file.out.clone(),
+            budget: file.budget.clone(),
+            datasets,
+            algos,
+            seeds: file.seeds,
+        })
+    }
+
+    /// Every cell, dataset-major, then algorithm, then seed.
+    pub fn cells(&self, out: &Path) -> Vec<Cell> {
+        let mut cells = Vec::new();
+        for (d, ds) in self.datasets.iter().enumerate() {
+            for (a, algo) in self.algos.iter().enumerate() {
+                for &seed in &self.seeds {
+                    let dir = out.join(folder(&ds.name)).join(&algo.name).join(format!("seed{seed}"));
+                    cells.push(Cell { dataset: d, algo: a, seed, dir });
+                }
+            }
+        }
+        cells
+    }
+}
+
+/// A dataset's folder in the sweep: `scenario/kind` as it is, a file by its stem.
+fn folder(name: &str) -> PathBuf {
+    let p = Path::new(name);
+    if p.extension().is_some() { PathBuf::from(p.file_stem().unwrap_or_default()) } else { p.to_path_buf() }
+}
+
+fn resolve_dataset(name: &str, data_dir: &Path) -> Result<DatasetCell> {
+    let file = if name.ends_with(".safetensors") {
+        PathBuf::from(name)
+    } else {
+        let Some((scenario, kind)) = name.split_once('/') else {
+            bail!("expected `scenario/kind` or a .safetensors file");
+        };
+        let dir = data_dir.join(scenario);
+        let index = crate::datasets::Index::load(&dir)?.with_context(|| {
+            format!("no {} (make it with `macflow dataset make`)", dir.join("datasets.json").display())
+        })?;
+        let entry = index.kinds.get(kind).with_context(|| {
+            format!(
+                "{} has no kind {kind:?} (it has {:?})",
+                dir.display(),
+                index.kinds.keys().collect::<Vec<_>>()
+            )
+        })?;
+        if entry.file.is_absolute() || entry.file.exists() {
+            entry.file.clone()
+        } else {
+            dir.join(&entry.file)
+        }
+    };
+    ensure!(file.is_file(), "no dataset file {}", file.display());
+    let meta = crate::data::Dataset::read_meta(&file)?;
+    Ok(DatasetCell {
+        name: name.to_string(),
+        file,
+        env: meta.env_id.clone(),
+        agent_obsk: meta.agent_obsk,
+        mean_return: meta.mean_return,
+    })
+}
+
+/// One run of the grid.
+#[derive(Clone, Debug)]
+pub struct Cell {
+    pub dataset: usize,
+    pub algo: usize,
+    pub seed: u64,
+    pub dir: PathBuf,
+}
+
+/// Where a cell stands.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case", tag = "status")]
+pub enum CellStatus {
+    Done,
+    Failed {
+        error: String,
+    },
+    /// Started (it has evaluations) but not finished.
+    Running,
+    Pending,
+}
+
+impl Cell {
+    pub fn status(&self) -> CellStatus {
+        if self.dir.join("report.json").exists() {
+            return CellStatus::Done;
+        }
+        if let Ok(text) = std::fs::read_to_string(self.dir.join(FAILED)) {
+            let error = serde_json::from_str::<serde_json::Value>(&text)
+                .ok()
+                .and_then(|v| v["error"].as_str().map(String::from))
+                .unwrap_or(text);
+            return CellStatus::Failed { error };
+        }
+        if self.dir.join("evals.csv").exists() { CellStatus::Running } else { CellStatus::Pending }
+    }
+
+    /// The `macflow train` arguments of this cell.
+    fn train_args(&self, grid: &Grid) -> Vec<String> {
+        let (ds, algo, b) = (&grid.datasets[self.dataset], &grid.algos[self.algo], &grid.budget);
+        let mut args: Vec<String> = vec!["train".into(), "--resume".into()];
+        for (k, v) in [
+            ("--algo", algo.algo.clone()),
+            ("--env", ds.env.clone()),
+            ("--dataset", ds.file.display().to_string()),
+            ("--agent-obsk", ds.agent_obsk.to_string()),
+            ("--steps", b.steps.to_string()),
+            ("--seed", self.seed.to_string()),
+            ("--batch-size", b.batch_size.to_string()),
+            ("--eval-every", b.eval_every.to_string()),
+            ("--eval-episodes", b.eval_episodes.to_string()),
+            ("--log-every", b.log_every.to_string()),
+            ("--config", algo.overrides.to_string()),
+            ("--out", self.dir.display().to_string()),
+        ] {
+            args.push(k.into());
+            args.push(v);
+        }
+        args
+    }
+}
+
+const FAILED: &str = "failed.json";
+
+/// Runs the grid's unfinished cells, `jobs` at a time, as child processes of `exe`
+/// (`macflow`). Returns the number of cells that failed.
+pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
+    ensure!(jobs >= 1, "--jobs must be at least 1");
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let grid_path = out.join("sweep.json");
+    if let Ok(text) = std::fs::read_to_string(&grid_path) {
+        let before: Grid = serde_json::from_str(&text).with_context(|| format!("{}", grid_path.display()))?;
+        ensure!(
+            before.budget == grid.budget,
+            "{} was swept with another [budget]; choose another `out`",
+            out.display()
+        );
+    }
+    atomic_write(&grid_path, serde_json::to_string_pretty(grid)?.as_bytes())?;
+    let cells = grid.cells(out);
+    let todo: Vec<&Cell> = cells.iter().filter(|c| c.status() != CellStatus::Done).collect();
+    let bar = indicatif::ProgressBar::new(cells.len() as u64).with_style(
+        indicatif::ProgressStyle::with_template("sweep {bar:30} {pos}/{len} cells, eta {eta} {msg}")
+            .expect("template"),
+    );
+    bar.set_position((cells.len() - todo.len()) as u64);
+    let started = std::time::Instant::now();
+    let mut running: Vec<(&Cell, std::process::Child, std::time::Instant)> = Vec::new();
+    let (mut queue, mut failed) = (todo.into_iter(), 0usize);
+    loop {
+        while running.len() < jobs {
+            let Some(cell) = queue.next() else { break };
+            std::fs::create_dir_all(&cell.dir)?;
+            let _ = std::fs::remove_file(cell.dir.join(FAILED));
+            let log = std::fs::File::create(cell.dir.join("train.log"))?;
+            let mut cmd = std::process::Command::new(exe);
+            // The error line, not a backtrace, is what failed.json keeps.
+            cmd.args(cell.train_args(grid))
+                .env("RUST_LIB_BACKTRACE", "0")
+                .stdout(log.try_clone()?)
+                .stderr(log);
+            die_with_parent(&mut cmd);
+            running.push((
+                cell,
+                cmd.spawn().with_context(|| format!("cannot start {}", exe.display()))?,
+                std::time::Instant::now(),
+            ));
+        }
+        if running.is_empty() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        let mut i = 0;
+        while i < running.len() {
+            let Some(status) = running[i].1.try_wait()? else {
+                i += 1;
+                continue;
+            };
+            let (cell, _, t0) = running.swap_remove(i);
+            let label = format!(
+                "{} {} seed{}",
+                grid.datasets[cell.dataset].name, grid.algos[cell.algo].name, cell.seed
+            );
+            let minutes = t0.elapsed().as_secs_f64() / 60.0;
+            if status.success() {
+                let score = final_score(&cell.dir).map(|s| format!("{s:.2}")).unwrap_or_else(|_| "?".into());
+                say(&bar, format!("done   {label}: final return {score} ({minutes:.1} min)"));
+            } else {
+                failed += 1;
+                let log = std::fs::read_to_string(cell.dir.join("train.log")).unwrap_or_default();
+                let error = log
+                    .lines()
+                    .find_map(|l| l.strip_prefix("Error: "))
+                    .or_else(|| log.lines().rev().find(|l| !l.trim().is_empty()))
+                    .unwrap_or("exited without a message")
+                    .to_string();
+                atomic_write(
+                    &cell.dir.join(FAILED),
+                    serde_json::to_string_pretty(
+                        &serde_json::json!({ "error": error, "exit": status.to_string() }),
+                    )?
+                    .as_bytes(),
+                )?;
+                say(&bar, format!("failed {label}: {error}"));
+            }
+            bar.inc(1);
+            bar.set_message(format!("{:.0} min so far", started.elapsed().as_secs_f64() / 60.0));
+        }
+    }
+    bar.finish_and_clear();
+    Ok(failed)
+}
+
+/// A line above the bar, or on stdout when there is no terminal (and so no bar).
+fn say(bar: &indicatif::ProgressBar, line: String) {
+    if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
+}
+
+/// The child dies with the sweep (kill -9 included), so a rerun never finds a cell still
+/// being trained by an orphan.
+fn die_with_parent(cmd: &mut std::process::Command) {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::process::CommandExt;
+        // SAFETY: prctl is async-signal-safe and touches only the child's own state.
+        unsafe {
+            cmd.pre_exec(|| {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+    }
+}
+
+fn final_score(dir: &Path) -> Result<f64> {
+    let rows = EvalLog::open(dir)?.rows().to_vec();
+    rows.last().map(|r| r.mean_return).context("no evaluation")
+}
+
+/// One table entry: an algorithm on a dataset over its seeds.
+#[derive(Clone, Debug, Serialize)]
+pub struct Entry {
+    pub dataset: String,
+    pub algo: String,
+    /// Per seed: the final evaluation's mean return (None while not done).
+    pub scores: BTreeMap<u64, Option<f64>>,
+    /// Per seed: the mean of the last three evaluations.
+    pub scores_last3: BTreeMap<u64, Option<f64>>,
+    pub status: BTreeMap<u64, CellStatus>,
+    /// Over the finished seeds (all of them, or None): mean and two standard deviations
+    /// (the population standard deviation, numpy's default).
+    pub mean: Option<f64>,
+    pub two_std: Option<f64>,
+    pub mean_last3: Option<f64>,
+    pub two_std_last3: Option<f64>,
+}
+
+/// `mean` and `2·std` (population) of `xs`.
+pub fn mean_two_std(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+    (mean, 2.0 * var.sqrt())
+}
+
+/// The aggregated sweep: `results.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct Results {
+    pub budget: Budget,
+    pub seeds: Vec<u64>,
+    pub datasets: Vec<DatasetCell>,
+    pub algos: Vec<String>,
+    pub entries: Vec<Entry>,
+}
+
+/// `macflow sweep report <out>`: writes `results.md`, `results.csv`, `results.json` and
+/// `curves-<dataset>.png` into `out`, from whatever the cells hold now.
+pub fn report(out: &Path) -> Result<Results> {
+    let grid_path = out.join("sweep.json");
+    let text = std::fs::read_to_string(&grid_path)
+        .with_context(|| format!("{} is not a sweep (no sweep.json)", out.display()))?;
+    let grid: Grid = serde_json::from_str(&text).with_context(|| format!("{}", grid_path.display()))?;
+    let cells = grid.cells(out);
+    let mut entries = Vec::new();
+    let mut curves: BTreeMap<usize, Vec<crate::plot::Curve>> = BTreeMap::new();
+    for (d, ds) in grid.datasets.iter().enumerate() {
+        for (a, algo) in grid.algos.iter().enumerate() {
+            let mine: Vec<&Cell> = cells.iter().filter(|c| c.dataset == d && c.algo == a).collect();
+            let (mut scores, mut last3, mut status) = (BTreeMap::new(), BTreeMap::new(), BTreeMap::new());
+            let mut runs: Vec<Vec<EvalRow>> = Vec::new();
+            for c in &mine {
+                let st = c.status();
+                let rows = if c.dir.join("evals.csv").exists() {
+                    EvalLog::open(&c.dir)?.rows().to_vec()
+                } else {
+                    vec![]
+                };
+                let done = st == CellStatus::Done;
+                scores.insert(c.seed, done.then(|| rows.last().map(|r| r.mean_return)).flatten());
+                let tail: Vec<f64> = rows.iter().rev().take(3).map(|r| r.mean_return).collect();
+                last3.insert(
+                    c.seed,
+                    (done && !tail.is_empty()).then(|| tail.iter().sum::<f64>() / tail.len() as f64),
+                );
+                status.insert(c.seed, st);
+                if done {
+                    runs.push(rows);
+                }
+            }
+            let all = |m: &BTreeMap<u64, Option<f64>>| -> Option<Vec<f64>> { m.values().cloned().collect() };
+            let (mean, two_std) = all(&scores).map(|v| mean_two_std(&v)).unzip();
+            let (mean_last3, two_std_last3) = all(&last3).map(|v| mean_two_std(&v)).unzip();
+            // Curve: mean and std over the finished seeds at each evaluation they share.
+            if !runs.is_empty() {
+                let len = runs.iter().map(Vec::len).min().unwrap_or(0);
+                let points = (0..len)
+                    .map(|i| {
+                        let v: Vec<f64> = runs.iter().map(|r| r[i].mean_return).collect();
+                        let (m, two) = mean_two_std(&v);
+                        (runs[0][i].updates as f64, m, two / 2.0)
+                    })
+                    .collect();
+                curves.entry(d).or_default().push((algo.name.clone(), points));
+            }
+            entries.push(Entry {
+                dataset: ds.name.clone(),
+                algo: algo.name.clone(),
+                scores,
+                scores_last3: last3,
+                status,
+                mean,
+                two_std,
+                mean_last3,
+                two_std_last3,
+            });
+        }
+    }
+    let results = Results {
+        budget: grid.budget.clone(),
+        seeds: grid.seeds.clone(),
+        datasets: grid.datasets.clone(),
+        algos: grid.algos.iter().map(|a| a.name.clone()).collect(),
+        entries,
+    };
+    atomic_write(&out.join("results.json"), serde_json::to_string_pretty(&results)?.as_bytes())?;
+    atomic_write(&out.join("results.csv"), results_csv(&results)?.as_bytes())?;
+    atomic_write(&out.join("results.md"), results_md(&results).as_bytes())?;
+    for (d, series) in curves {
+        let name = folder(&grid.datasets[d].name).display().to_string().replace('/', "-");
+        crate::plot::curves(
+            &out.join(format!("curves-{name}.png")),
+            &format!("{} (mean ± std over seeds)", grid.datasets[d].name),
+            "gradient step",
+            &series,
+        )?;
+    }
+    Ok(results)
+}
+
+fn results_csv(r: &Results) -> Result<String> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record([
+        "dataset",
+        "algo",
+        "seeds_done",
+        "seeds",
+        "mean",
+        "two_std",
+        "mean_last3",
+        "two_std_last3",
+        "dataset_return",
+    ])?;
+    let f = |x: Option<f64>| x.map(|v| format!("{v}")).unwrap_or_default();
+    for e in &r.entries {
+        let done = e.status.values().filter(|s| **s == CellStatus::Done).count();
+        let ds = r.datasets.iter().find(|d| d.name == e.dataset).map(|d| d.mean_return);
+        w.write_record([
+            e.dataset.clone(),
+            e.algo.clone(),
+            done.to_string(),
+            e.status.len().to_string(),
+            f(e.mean),
+            f(e.two_std),
+            f(e.mean_last3),
+            f(e.two_std_last3),
+            f(ds),
+        ])?;
+    }
+    Ok(String::from_utf8(w.into_inner()?)?)
+}
+
+/// The table: a row per dataset, a column per algorithm, `mean ± 2std` of the final
+/// evaluations, best in bold and second underlined; unfinished entries say so.
+fn results_md(r: &Results) -> String {
+    let mut s = String::new();
+    let b = &r.budget;
+    s.push_str(&format!(
+        "Final evaluation return, mean ± two standard deviations over seeds {:?}; {} updates, batch {}, hidden {}, {} episodes every {} updates.\n\n",
+        r.seeds,
+        b.steps,
+        b.batch_size,
+        b.hidden.as_ref().map(|h| format!("{h:?}")).unwrap_or_else(|| "each algorithm's default".into()),
+        b.eval_episodes,
+        b.eval_every
+    ));
+    s.push_str(&format!("| dataset | dataset return | {} |\n", r.algos.join(" | ")));
+    s.push_str(&format!("| --- | --- |{}\n", " --- |".repeat(r.algos.len())));
+    for ds in &r.datasets {
+        let row: Vec<&Entry> = r
+            .algos
+            .iter()
+            .map(|a| r.entries.iter().find(|e| e.dataset == ds.name && &e.algo == a).expect("entry"))
+            .collect();
+        let mut ranked: Vec<f64> = row.iter().filter_map(|e| e.mean).collect();
+        ranked.sort_by(|x, y| y.total_cmp(x));
+        let cells: Vec<String> = row
+            .iter()
+            .map(|e| match (e.mean, e.two_std) {
+                (Some(m), Some(t)) => {
+                    let text = format!("{m:.1} ± {t:.1}");
+                    if ranked.first() == Some(&m) {
+                        format!("**{text}**")
+                    } else if ranked.get(1) == Some(&m) {
+                        format!("<u>{text}</u>")
+                    } else {
+                        text
+                    }
+                }
+                _ => {
+                    let failed = e.status.values().filter(|s| matches!(s, CellStatus::Failed { .. })).count();
+                    let done = e.status.values().filter(|s| **s == CellStatus::Done).count();
+                    if failed > 0 {
+                        format!("failed ({failed} of {})", e.status.len())
+                    } else {
+                        format!("running ({done} of {} done)", e.status.len())
+                    }
+                }
+            })
+            .collect();
+        s.push_str(&format!("| {} | {:.1} | {} |\n", ds.name, ds.mean_return, cells.join(" | ")));
+    }
+    s
+}
