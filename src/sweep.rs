@@ -17,8 +17,8 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-/// A sweep file (`configs/sweeps/*.toml`); every key is documented in docs/results.md.
-#[derive(Clone, Debug, Deserialize)]
+/// A sweep file (`configs/sweeps/*.toml`); every key is documented in docs/sweeps.md.
+#[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SweepFile {
     /// Where the cells go.
@@ -61,7 +61,7 @@ fn default_log_every() -> usize {
 }
 
 /// One column of the table: an algorithm with optional config overrides.
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AlgoEntry {
     /// `macflow algo` name (see `macflow train --help`).

@@ -189,3 +189,74 @@ fn configuration_doc_defaults_are_the_serde_defaults() {
         }
     }
 }
+
+/// docs/sweeps.md's three key tables (the sweep file, `[budget]`, `[[algos]]`) name exactly
+/// the keys the sweep file's serde structs have, and `required` exactly the keys without
+/// a default.
+#[test]
+fn sweeps_doc_matches_the_sweep_file() {
+    const SWEEPS: &str = "docs/sweeps.md";
+    let text = std::fs::read_to_string(SWEEPS).unwrap();
+    // The tables in order of appearance: rows `| `key` | default | meaning |`.
+    let mut tables: Vec<Vec<(String, String)>> = Vec::new();
+    let mut in_table = false;
+    for line in text.lines() {
+        let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+        let is_row = line.starts_with('|') && cells.len() >= 4;
+        if is_row && cells[1] == "key" {
+            tables.push(Vec::new());
+            in_table = true;
+        } else if is_row && in_table && cells[1].starts_with('`') {
+            let key = cells[1].trim_matches('`').trim_start_matches("[[").trim_start_matches('[');
+            let key = key.trim_end_matches("]]").trim_end_matches(']');
+            tables.last_mut().unwrap().push((key.to_string(), cells[2].to_string()));
+        } else if !line.starts_with('|') {
+            in_table = false;
+        }
+    }
+    assert_eq!(tables.len(), 3, "{SWEEPS}: expected the sweep file's, [budget]'s and [[algos]]'s tables");
+    let minimal = r#"
+        out = "o"
+        seeds = [0]
+        datasets = ["d.safetensors"]
+        [budget]
+        steps = 1
+        eval_every = 1
+        eval_episodes = 1
+        batch_size = 1
+        [[algos]]
+        algo = "bc"
+    "#;
+    let file: macflow::sweep::SweepFile = toml::from_str(minimal).unwrap();
+    let value = serde_json::to_value(&file).unwrap();
+    let keys = |v: &Value| -> BTreeSet<String> { v.as_object().unwrap().keys().cloned().collect() };
+    for (table, fields) in
+        [(&tables[0], &value), (&tables[1], &value["budget"]), (&tables[2], &value["algos"][0])]
+    {
+        let documented: BTreeSet<String> = table.iter().map(|(k, _)| k.clone()).collect();
+        assert_eq!(documented, keys(fields), "{SWEEPS}: keys of a table");
+    }
+    // A key documented as required fails to parse when it is left out, and only those.
+    let sections = ["", "[budget]", "[[algos]]"];
+    for (table, section) in tables.iter().zip(sections) {
+        for (key, default) in table {
+            if key == "budget" || key == "algos" {
+                continue; // tables of their own, required
+            }
+            let mut current = "";
+            let without: String = minimal
+                .lines()
+                .filter(|l| {
+                    let t = l.trim();
+                    if t.starts_with('[') {
+                        current = if t == "[budget]" { "[budget]" } else { "[[algos]]" };
+                    }
+                    !(current == section && t.starts_with(&format!("{key} =")))
+                })
+                .collect::<Vec<_>>()
+                .join("\n");
+            let parses = toml::from_str::<macflow::sweep::SweepFile>(&without).is_ok();
+            assert_eq!(!parses, default == "required", "{SWEEPS}: `{key}` documented default {default}");
+        }
+    }
+}
