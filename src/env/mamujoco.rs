@@ -604,9 +604,13 @@ impl MultiAgentEnv for MaMuJoCo {
     }
 }
 
-/// MuJoCo prints every warning, and Gymnasium's models trigger a deprecation warning each
-/// time one is compiled (`settotalmass`, harmless): print each distinct warning once per
-/// process instead of once per env.
+/// MuJoCo prints every warning itself. Gymnasium's half_cheetah.xml sets
+/// `settotalmass`, which MuJoCo 3.17 compiles as before but warns about as deprecated each
+/// time. Stripping the attribute and calling `mj_setTotalmass` + `mj_setConst` instead gives
+/// bit-identical masses, inertias and trajectories, but other `mjModel.stat` values
+/// (`meaninertia` scales the constraint solver's tolerance), so the model is compiled as
+/// Gymnasium compiles it and that one message is dropped. Every other warning is printed
+/// once per process.
 fn install_warning_handler() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
@@ -614,7 +618,7 @@ fn install_warning_handler() {
             static SEEN: std::sync::Mutex<BTreeSet<String>> = std::sync::Mutex::new(BTreeSet::new());
             // SAFETY: MuJoCo passes a NUL-terminated message.
             let text = unsafe { std::ffi::CStr::from_ptr(msg) }.to_string_lossy().into_owned();
-            if SEEN.lock().map(|mut s| s.insert(text.clone())).unwrap_or(true) {
+            if prints(&text) && SEEN.lock().map(|mut s| s.insert(text.clone())).unwrap_or(true) {
                 eprintln!("MuJoCo warning: {text}");
             }
         }
@@ -624,9 +628,25 @@ fn install_warning_handler() {
     });
 }
 
+/// Whether a MuJoCo warning is shown (see [`install_warning_handler`]).
+fn prints(warning: &str) -> bool {
+    !warning.starts_with("compiler attribute 'settotalmass' is deprecated")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_the_known_settotalmass_deprecation_is_silenced() {
+        assert!(!prints(
+            "compiler attribute 'settotalmass' is deprecated and will be removed in a future release: scale \
+             the masses and densities in the model, or call mj_setTotalmass and mj_setConst on the compiled model"
+        ));
+        assert!(prints(
+            "Nan, Inf or huge value in QACC at DOF 0. The simulation is unstable. Time = 0.1000."
+        ));
+    }
 
     #[test]
     fn observation_sizes_match_mamujoco_v1() {
