@@ -300,6 +300,8 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
             .expect("template"),
     );
     bar.set_position((cells.len() - todo.len()) as u64);
+    // The ETA counts only the cells this call trains, not the ones found done.
+    bar.reset_eta();
     let started = std::time::Instant::now();
     let mut running: Vec<(&Cell, std::process::Child, std::time::Instant)> = Vec::new();
     let (mut queue, mut failed) = (todo.into_iter(), 0usize);
