@@ -1,10 +1,10 @@
 //! macflow: MAC-Flow (multi-agent coordination via flow matching) for offline-to-online
 //! multi-agent RL, and the environments, datasets and runtime it trains on.
 //!
-//! * [`env`]: one multi-agent environment trait (PettingZoo-parallel style) and its
+//! * [`env`](mod@env): one multi-agent environment trait (PettingZoo-parallel style) and its
 //!   implementations: MA-MuJoCo, MPE Spread, the paper's didactic games.
 //! * [`data`]: the one dataset format (safetensors + JSON metadata) and collection.
-//! * [`bench`]: measured benchmarks behind `macflow bench ...`.
+//! * [`bench`](mod@bench): measured benchmarks behind `macflow bench ...`.
 pub mod algo;
 pub mod bench;
 pub mod data;

@@ -2,7 +2,7 @@
 //! Gymnasium 1.4.0 `HalfCheetah-v5`, `Hopper-v5`, `Ant-v5` (MuJoCo 3.17.0, the
 //! standard MJCF models from the Gymnasium wheel).
 //!
-//! The robot is a graph of joints ([`Node`]s joined by hyper-edges); each agent owns
+//! The robot is a graph of joints (`Node`s joined by hyper-edges); each agent owns
 //! a partition of the joints and acts on their actuators. Agent observations follow
 //! `obsk.build_obs`: for depth `d = 0..=k` the joints at graph distance `d` (sorted by
 //! label) contribute the categories of `local_categories[d]`, then the global

@@ -3,16 +3,17 @@
 //!
 //! Why: a MAC-Flow or MATD3 update is mostly matrix products, and on AVX-512 f32 FMAs one
 //! core peaks near 160-190 GFLOP/s, while `TDPBF16PS` on four accumulator tiles reaches
-//! about ten times that (`macflow bench amx` measures both on the machine at hand). Only
+//! about ten times that (`macflow bench matmul` measures both on the machine at hand). Only
 //! the products' inputs are rounded; master weights, gradients, optimizer state and
-//! activations stay f32 (see [`crate::nn::fused::linear`], which runs the Dense layers on
+//! activations stay f32 (see [`crate::nn::bf16_dense`], which runs the Dense layers on
 //! these kernels).
 //!
 //! Layout. A product `C[M×N] = A[M×K] · B[K×N]` is computed on packed operands:
-//! * [`PackedA`]: A as bf16, row-major `[Mp × Kp]`, zero-padded to multiples of 32 rows and
-//!   32 columns (a tile row is 32 bf16 = 64 bytes);
+//! * [`PackedA`]: A as bf16, row-major, zero-padded to multiples of 32 rows and 32 columns
+//!   (a tile row is 32 bf16 = 64 bytes), rows [`PackedA::stride`] apart;
 //! * [`PackedB`]: B in the pair-interleaved ("VNNI") layout the instruction wants: row `r`
-//!   holds `(B[2r][n], B[2r+1][n])` for every column `n`, `[Kp/2 × Np × 2]`, zero-padded.
+//!   holds the pairs `(B[2r][n], B[2r+1][n])` for every column `n`, zero-padded to 32
+//!   columns, rows [`PackedB::stride`] pairs apart.
 //!
 //! Both packers read a row-major f32 source either as it is or transposed, which covers
 //! the three products of a Dense layer: forward `X·W`, and backward `dY·Wᵀ` and `Xᵀ·dY`.

@@ -18,7 +18,7 @@
 //!   the column sums `Σ_r q_rc` are computed once. The integer dot products are exact, so
 //!   the VNNI and the portable kernel give the same result bit for bit.
 //!
-//! Only hidden-to-hidden layers are quantized (see [`quantizes`]): the input layer sees raw
+//! Only hidden-to-hidden layers are quantized (see `quantizes`): the input layer sees raw
 //! observations, whose features differ in scale by orders of magnitude (one range for all
 //! of them would erase the small ones), and the output layer produces the action. Together
 //! they hold about 2% of a 512x4 policy's weights.

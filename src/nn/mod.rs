@@ -10,7 +10,7 @@
 //!   on them (an [`Mlp`] whose config says [`Matmul::Bf16`]).
 //! * [`infer`]: the lean batch-1 deployment path ([`InferenceMlp`]); [`int8`]: its int8
 //!   hidden layers.
-//! * [`bench`]: [`bench_forward`], latency of all of the above.
+//! * [`bench`](mod@bench): [`bench_forward`], latency of all of the above.
 pub mod amx;
 pub mod bench;
 pub mod bf16_dense;
