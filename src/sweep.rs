@@ -127,6 +127,12 @@ impl Grid {
                 resolve_dataset(name, &file.data_dir).with_context(|| format!("{at}: datasets: {name:?}"))
             })
             .collect::<Result<Vec<_>>>()?;
+        // Building each algorithm for the first dataset's env checks its name and every
+        // override key.
+        let env = crate::env::make_env(
+            &datasets[0].env,
+            &crate::env::EnvOptions { agent_obsk: datasets[0].agent_obsk },
+        )?;
         let mut algos = Vec::new();
         for (i, a) in file.algos.iter().enumerate() {
             let name = a.name.clone().unwrap_or_else(|| a.algo.clone());
@@ -138,12 +144,6 @@ impl Grid {
             if let Some(h) = &b.hidden {
                 overrides["hidden"] = serde_json::json!(h);
             }
-            // Building the algorithm for the first dataset's env checks its name and
-            // every override key.
-            let env = crate::env::make_env(
-                &datasets[0].env,
-                &crate::env::EnvOptions { agent_obsk: datasets[0].agent_obsk },
-            )?;
             crate::algo::make(&a.algo, env.spec(), crate::nn::DeviceKind::Flex, 0, Some(&overrides))
                 .with_context(|| format!("{at}: algos[{i}] ({})", a.algo))?;
             algos.push(AlgoCell { name, algo: a.algo.clone(), overrides });

@@ -17,6 +17,26 @@ fn read(path: &Path) -> Vec<u8> {
     std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
+/// Starts `macflow args` in `cwd` and kills it (SIGKILL) as soon as `file` exists; panics if
+/// the process ends first.
+fn kill_when_written(args: &[&str], cwd: &Path, file: &Path) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_macflow"))
+        .args(args)
+        .current_dir(cwd)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while !file.exists() {
+        assert!(child.try_wait().unwrap().is_none(), "{args:?} ended before writing {}", file.display());
+        assert!(t0.elapsed().as_secs() < 300, "no {} after 300 s", file.display());
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
+
 /// The tensors of two safetensors files (names, shapes and values; not the metadata, which
 /// holds per-process parameter ids).
 fn tensors(path: &Path) -> Vec<(String, Vec<usize>, Vec<u8>)> {
@@ -48,22 +68,8 @@ fn a_killed_training_run_resumes_to_the_uninterrupted_result() {
 
     // Kill -9 once the first resume point is committed, then resume with the same command.
     let cut = train_args("cut");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_macflow"))
-        .args(&cut)
-        .current_dir(dir.path())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
     let state = dir.path().join("cut/train_state.json");
-    let t0 = std::time::Instant::now();
-    while !state.exists() {
-        assert!(child.try_wait().unwrap().is_none(), "the run ended before its first resume point");
-        assert!(t0.elapsed().as_secs() < 300, "no resume point after 300 s");
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    }
-    child.kill().unwrap();
-    child.wait().unwrap();
+    kill_when_written(&cut.iter().map(String::as_str).collect::<Vec<_>>(), dir.path(), &state);
     assert!(!dir.path().join("cut/report.json").exists(), "killed before the end");
     // Other options on the killed run's directory are refused, and change nothing.
     let mut other = cut.clone();
@@ -165,22 +171,8 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
 
     // The same sweep, killed -9 once its first cell is done, then run again.
     write_sweep(dir.path(), "cut.toml", "cut");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_macflow"))
-        .args(["sweep", "cut.toml"])
-        .current_dir(dir.path())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
     let first = dir.path().join("cut/d/bc/seed0/report.json");
-    let t0 = std::time::Instant::now();
-    while !first.exists() {
-        assert!(child.try_wait().unwrap().is_none(), "the sweep ended before its first cell was done");
-        assert!(t0.elapsed().as_secs() < 300, "no cell done after 300 s");
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    }
-    child.kill().unwrap();
-    child.wait().unwrap();
+    kill_when_written(&["sweep", "cut.toml"], dir.path(), &first);
     let done_then = std::fs::metadata(&first).unwrap().modified().unwrap();
     assert!(!dir.path().join("cut/d/flow-bc/seed1/report.json").exists(), "killed mid-sweep");
     let (ok, out, err) = macflow(&["sweep", "cut.toml"], dir.path());
