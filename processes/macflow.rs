@@ -13,12 +13,48 @@ struct Cli {
     command: Option<Command>,
 }
 
+/// The environment a command runs on.
+#[derive(clap::Args)]
+struct EnvArgs {
+    /// An environment id (`macflow env list`).
+    #[arg(long)]
+    env: String,
+    /// MA-MuJoCo observation depth k.
+    #[arg(long, default_value_t = 1)]
+    agent_obsk: usize,
+}
+
+impl EnvArgs {
+    fn options(&self) -> EnvOptions {
+        EnvOptions { agent_obsk: self.agent_obsk }
+    }
+}
+
+/// The seed and tensor backend of a command that trains or evaluates.
+#[derive(clap::Args)]
+struct RunArgs {
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Tensor backend.
+    #[arg(long, value_enum, default_value = "flex")]
+    device: macflow::nn::DeviceKind,
+}
+
+/// Every algorithm name of `macflow train --algo`, with its description as the help.
+fn algorithm_names() -> clap::builder::PossibleValuesParser {
+    clap::builder::PossibleValuesParser::new(
+        macflow::algo::ALGORITHMS
+            .iter()
+            .map(|(name, about)| clap::builder::PossibleValue::new(*name).help(*about)),
+    )
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Roll a behaviour policy out and write a dataset.
     Collect {
-        #[arg(long)]
-        env: String,
+        #[command(flatten)]
+        env: EnvArgs,
         /// `random`, a scripted generator of the env (`expert`, `biased`, `zeta=<z>`, `modes`),
         /// or the path of a checkpoint written by `macflow train`.
         #[arg(long, default_value = "random")]
@@ -29,9 +65,6 @@ enum Command {
         seed: u64,
         #[arg(long)]
         out: PathBuf,
-        /// MA-MuJoCo observation depth k.
-        #[arg(long, default_value_t = 1)]
-        agent_obsk: usize,
         /// Replace an existing file at --out.
         #[arg(long)]
         force: bool,
@@ -48,16 +81,16 @@ enum Command {
     },
     /// Train an algorithm offline on a dataset.
     Train {
-        #[arg(long, default_value = "macflow")]
+        #[arg(long, default_value = "macflow", value_parser = algorithm_names())]
         algo: String,
-        #[arg(long)]
-        env: String,
+        #[command(flatten)]
+        env: EnvArgs,
         #[arg(long)]
         dataset: PathBuf,
         #[arg(long, default_value_t = 10000)]
         steps: usize,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
+        #[command(flatten)]
+        run: RunArgs,
         #[arg(long, default_value_t = 64)]
         batch_size: usize,
         #[arg(long, default_value_t = 1000)]
@@ -68,9 +101,6 @@ enum Command {
         log_every: usize,
         #[arg(long)]
         out: PathBuf,
-        /// Tensor backend: flex (default) or ndarray.
-        #[arg(long, default_value = "flex")]
-        device: macflow::nn::DeviceKind,
         /// Hidden sizes of every network, e.g. 512,512,512,512 (the paper's default).
         #[arg(long, value_delimiter = ',')]
         hidden: Option<Vec<usize>>,
@@ -81,8 +111,6 @@ enum Command {
         /// Further config overrides as a JSON object, e.g. '{"alpha": 1.0, "td_actions": "one_step"}'.
         #[arg(long)]
         config: Option<String>,
-        #[arg(long, default_value_t = 1)]
-        agent_obsk: usize,
         /// Continue the run in --out from its last evaluation (start it if there is none),
         /// with the same options it was started with.
         #[arg(long)]
@@ -105,32 +133,26 @@ enum Command {
     Eval {
         #[arg(long)]
         checkpoint: PathBuf,
-        #[arg(long)]
-        env: String,
+        #[command(flatten)]
+        env: EnvArgs,
         #[arg(long, default_value_t = 10)]
         episodes: usize,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long, default_value = "flex")]
-        device: macflow::nn::DeviceKind,
-        #[arg(long, default_value_t = 1)]
-        agent_obsk: usize,
+        #[command(flatten)]
+        run: RunArgs,
     },
     /// Run one of the paper's didactic experiments and write its report.
     Experiment {
-        /// pure-coordination, xor, payoff or landmark
+        #[arg(value_parser = clap::builder::PossibleValuesParser::new(macflow::experiment::EXPERIMENTS))]
         name: String,
         #[arg(long)]
         report: PathBuf,
         /// Updates per trained model [default: 3000; landmark 1000, as in appendix H.4].
         #[arg(long)]
         steps: Option<usize>,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
+        #[command(flatten)]
+        run: RunArgs,
         #[arg(long, value_delimiter = ',', default_value = "256,256")]
         hidden: Vec<usize>,
-        #[arg(long, default_value = "flex")]
-        device: macflow::nn::DeviceKind,
         /// Matrix products in training: f32, or bf16 on the CPU's AMX tiles.
         #[arg(long, value_enum, default_value = "f32")]
         matmul: macflow::nn::Matmul,
@@ -203,12 +225,10 @@ enum EnvCommand {
     List,
     /// Set a state, step through actions, print what the env returns (JSON).
     Replay {
-        #[arg(long)]
-        env: String,
+        #[command(flatten)]
+        env: EnvArgs,
         #[arg(long)]
         input: PathBuf,
-        #[arg(long, default_value_t = 1)]
-        agent_obsk: usize,
     },
 }
 
@@ -237,7 +257,7 @@ enum BenchCommand {
     /// Milliseconds per update: MAC-Flow's (paper configuration by default, with its
     /// variants and phases), or any other algorithm's (`--algo`, e.g. matd3).
     Train {
-        #[arg(long, default_value = "macflow")]
+        #[arg(long, default_value = "macflow", value_parser = algorithm_names())]
         algo: String,
         #[arg(long, default_value = "halfcheetah-6x1")]
         env: String,
@@ -268,8 +288,8 @@ enum BenchCommand {
         #[arg(long, default_value_t = 50)]
         spin_us: u64,
         /// The strategy whose figures go under the top-level keys.
-        #[arg(long, default_value = "futex")]
-        strategy: String,
+        #[arg(long, value_enum, default_value = "futex")]
+        strategy: macflow::runtime::wait::WaitStrategy,
         #[arg(long)]
         report: Option<PathBuf>,
     },
@@ -281,10 +301,10 @@ enum BenchCommand {
         /// The load process's nice value.
         #[arg(long, default_value_t = 0)]
         nice: i32,
-        #[arg(long, default_value = "iceoryx2")]
-        transport: String,
-        #[arg(long, default_value = "hybrid")]
-        strategy: String,
+        #[arg(long, value_enum, default_value = "iceoryx2")]
+        transport: macflow::runtime::bench_ipc::Transport,
+        #[arg(long, value_enum, default_value = "hybrid")]
+        strategy: macflow::runtime::wait::WaitStrategy,
         #[arg(long, default_value_t = 0)]
         agent: usize,
         #[arg(long, default_value_t = 0)]
@@ -345,11 +365,6 @@ enum BenchCommand {
     },
 }
 
-fn parse_strategy(s: &str) -> Result<macflow::runtime::wait::WaitStrategy> {
-    serde_json::from_value(serde_json::Value::String(s.to_string()))
-        .map_err(|_| anyhow::anyhow!("--strategy '{s}': expected spin, yield, event, hybrid or futex"))
-}
-
 fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
     let text = serde_json::to_string_pretty(value)?;
     macflow::fsutil::atomic_write(path, text.as_bytes())
@@ -365,18 +380,18 @@ fn report(value: &impl serde::Serialize, path: Option<PathBuf>) -> Result<()> {
 }
 
 fn run_collect(
-    env_id: &str,
+    env_args: &EnvArgs,
     policy: &str,
     episodes: usize,
     seed: u64,
     out: &Path,
-    k: usize,
     force: bool,
 ) -> Result<()> {
     if out.exists() && !force {
         bail!("{} already exists; pass --force to replace it", out.display());
     }
-    let mut env = make_env(env_id, &EnvOptions { agent_obsk: k })?;
+    let (env_id, k) = (env_args.env.as_str(), env_args.agent_obsk);
+    let mut env = make_env(env_id, &env_args.options())?;
     // An existing file is a checkpoint; anything else names a behaviour policy.
     let mut behaviour: Box<dyn macflow::env::BehaviourPolicy> = if Path::new(policy).is_file() {
         Box::new(macflow::train::CheckpointPolicy::load(
@@ -412,8 +427,8 @@ fn main() -> Result<()> {
             println!();
             Ok(())
         }
-        Some(Command::Collect { env, policy, episodes, seed, out, agent_obsk, force }) => {
-            run_collect(&env, &policy, episodes, seed, &out, agent_obsk, force)
+        Some(Command::Collect { env, policy, episodes, seed, out, force }) => {
+            run_collect(&env, &policy, episodes, seed, &out, force)
         }
         Some(Command::Dataset { command: DatasetCommand::Info { file } }) => {
             let ds = Dataset::load(&file)?;
@@ -451,12 +466,12 @@ fn main() -> Result<()> {
             print!("{}", registry::describe_all());
             Ok(())
         }
-        Some(Command::Env { command: EnvCommand::Replay { env, input, agent_obsk } }) => {
+        Some(Command::Env { command: EnvCommand::Replay { env, input } }) => {
             let text = std::fs::read_to_string(&input)
                 .with_context(|| format!("cannot read {}", input.display()))?;
             let value: serde_json::Value = serde_json::from_str(&text)
                 .with_context(|| format!("{} is not valid JSON", input.display()))?;
-            let out = macflow::env::replay::replay(&env, &EnvOptions { agent_obsk }, &value)
+            let out = macflow::env::replay::replay(&env.env, &env.options(), &value)
                 .with_context(|| format!("replaying {}", input.display()))?;
             println!("{}", serde_json::to_string(&out)?);
             Ok(())
@@ -466,17 +481,15 @@ fn main() -> Result<()> {
             env,
             dataset,
             steps,
-            seed,
+            run,
             batch_size,
             eval_every,
             eval_episodes,
             log_every,
             out,
-            device,
             hidden,
             matmul,
             config,
-            agent_obsk,
             resume,
         }) => {
             let mut overrides = match &config {
@@ -493,18 +506,18 @@ fn main() -> Result<()> {
             }
             let opts = macflow::train::TrainOptions {
                 algo,
-                env,
+                env: env.env,
                 dataset,
                 steps,
-                seed,
+                seed: run.seed,
                 batch_size,
                 eval_every,
                 eval_episodes,
                 log_every,
                 out: out.clone(),
-                device,
+                device: run.device,
                 overrides: Some(overrides),
-                agent_obsk,
+                agent_obsk: env.agent_obsk,
                 progress: true,
                 resume,
             };
@@ -541,28 +554,25 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
-        Some(Command::Eval { checkpoint, env, episodes, seed, device, agent_obsk }) => {
-            let r = macflow::train::eval_checkpoint(&checkpoint, &env, episodes, seed, device, agent_obsk)?;
+        Some(Command::Eval { checkpoint, env, episodes, run }) => {
+            let r = macflow::train::eval_checkpoint(
+                &checkpoint,
+                &env.env,
+                episodes,
+                run.seed,
+                run.device,
+                env.agent_obsk,
+            )?;
             println!("{}", serde_json::to_string_pretty(&r)?);
             Ok(())
         }
-        Some(Command::Experiment {
-            name,
-            report,
-            steps,
-            seed,
-            hidden,
-            device,
-            matmul,
-            agents,
-            checkpoint_every,
-        }) => {
+        Some(Command::Experiment { name, report, steps, run, hidden, matmul, agents, checkpoint_every }) => {
             let defaults = macflow::experiment::ExperimentOptions::for_experiment(&name);
             let opts = macflow::experiment::ExperimentOptions {
                 steps: steps.unwrap_or(defaults.steps),
-                seed,
+                seed: run.seed,
                 hidden,
-                device,
+                device: run.device,
                 matmul,
                 ..defaults
             };
@@ -613,14 +623,13 @@ fn main() -> Result<()> {
         Some(Command::Bench {
             command: BenchCommand::Ipc { agents, rounds, load, load_nice, spin_us, strategy, report: path },
         }) => {
-            let default_strategy = parse_strategy(&strategy)?;
             let opts = macflow::runtime::bench_ipc::IpcBenchOptions {
                 agents,
                 rounds,
                 load,
                 load_nice,
                 spin_us,
-                default_strategy,
+                default_strategy: strategy,
             };
             report(&macflow::runtime::bench_ipc::run(&opts)?, path)
         }
@@ -630,14 +639,7 @@ fn main() -> Result<()> {
             if burn {
                 match macflow::runtime::bench_ipc::burn(nice)? {}
             }
-            macflow::runtime::bench_ipc::echo(
-                transport.parse()?,
-                parse_strategy(&strategy)?,
-                agent,
-                run_id,
-                &dir,
-                spin_us,
-            )
+            macflow::runtime::bench_ipc::echo(transport, strategy, agent, run_id, &dir, spin_us)
         }
         Some(Command::Run { graph: Some(graph), prepare: true, .. }) => {
             let p = macflow::runtime::supervisor::prepare(&graph, true)?;
@@ -655,6 +657,7 @@ fn main() -> Result<()> {
             let prof = macflow::runtime::latency::Profile {
                 latency: r.latency.clone(),
                 learner: r.learner_latency.clone(),
+                ..Default::default()
             };
             println!("{}", macflow::runtime::latency::table(&prof));
             let fmt = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{v:.2}"));

@@ -2,6 +2,7 @@
 use crate::algo::{Algorithm, EvalNoise};
 use crate::data::mean_std;
 use crate::env::MultiAgentEnv;
+use crate::seeds::{Fixed, fixed};
 use anyhow::{Context, Result, ensure};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -62,7 +63,7 @@ fn episodes_of(
 ) -> Result<EvalResult> {
     ensure!(episodes > 0, "evaluation needs at least one episode");
     let mut seeds = ChaCha8Rng::seed_from_u64(seed);
-    let mut noise = ChaCha8Rng::seed_from_u64(seed ^ 0xA5A5_5A5A_F00D_BEEF);
+    let mut noise = ChaCha8Rng::seed_from_u64(fixed(seed, Fixed::EvalPolicyNoise));
     let n = env.spec().n_agents();
     let mut returns = Vec::with_capacity(episodes);
     for e in 0..episodes {

@@ -49,6 +49,68 @@ pub fn actor_noise(seed: u64, agent: usize, seq: u64) -> ChaCha8Rng {
     rng(mix(seed ^ mix(agent as u64 + 1)), Stream::ActorNoise, seq)
 }
 
+/// The networks of a learner, each initialized from its own seed (see [`net_init`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Net {
+    /// The first network: the flow, the actor, the denoiser (and a target copy of it).
+    Policy,
+    /// MAC-Flow's and FQL's one-step policies.
+    OneStepPolicy,
+    /// The critics (and their targets, which start as copies).
+    Critic,
+    /// OMIGA's state values (and their targets).
+    Value,
+}
+
+/// The initialization seed of network `net` of a learner seeded `seed`: `seed` plus 0, 100,
+/// 200 or 300. These offsets fixed every trained result so far; they are kept as they are.
+pub fn net_init(seed: u64, net: Net) -> u64 {
+    seed.wrapping_add(match net {
+        Net::Policy => 0,
+        Net::OneStepPolicy => 100,
+        Net::Critic => 200,
+        Net::Value => 300,
+    })
+}
+
+/// Streams derived from a seed by a fixed mask or offset rather than by [`seed_of`]. These
+/// derivations fixed the datasets, evaluations and experiments made so far and are kept
+/// bit for bit: changing one changes every result made with it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Fixed {
+    /// The policy noise of an evaluation, beside its reset seeds ([`crate::eval`]).
+    EvalPolicyNoise,
+    /// The policy noise of a dataset collection, beside its reset seeds
+    /// ([`crate::data::collect`]).
+    CollectionPolicyNoise,
+    /// A didactic experiment's minibatches and update noise.
+    ExperimentTraining,
+    /// A didactic experiment's draws from the trained policies.
+    ExperimentSampling,
+    /// The landmark experiment's evaluation states.
+    LandmarkStates,
+    /// The landmark experiment's measurement noise.
+    LandmarkMeasure,
+    /// The reset seeds of the landmark experiment's rollouts.
+    LandmarkRollouts,
+    /// The policy noise of the landmark experiment's rollouts, beside their reset seeds.
+    LandmarkRolloutNoise,
+}
+
+/// The seed of the fixed stream `stream` for `seed`.
+pub fn fixed(seed: u64, stream: Fixed) -> u64 {
+    match stream {
+        Fixed::EvalPolicyNoise => seed ^ 0xA5A5_5A5A_F00D_BEEF,
+        Fixed::CollectionPolicyNoise => seed ^ 0x9E37_79B9_7F4A_7C15,
+        Fixed::ExperimentTraining => seed.wrapping_add(1),
+        Fixed::ExperimentSampling => seed.wrapping_add(2),
+        Fixed::LandmarkStates => seed.wrapping_add(3),
+        Fixed::LandmarkMeasure => seed.wrapping_add(4),
+        Fixed::LandmarkRollouts => seed.wrapping_add(5),
+        Fixed::LandmarkRolloutNoise => seed ^ 0x5EED,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

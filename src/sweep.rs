@@ -398,6 +398,18 @@ fn final_score(dir: &Path) -> Result<f64> {
     rows.last().map(|r| r.mean_return).context("no evaluation")
 }
 
+/// The machine a finished cell trained on, as its `report.json` records it ("unrecorded" for
+/// reports written before the field existed).
+fn cell_machine(dir: &Path) -> Result<String> {
+    let path = dir.join("report.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+    Ok(match (v["machine"].as_str(), v["amx"].as_bool()) {
+        (Some(m), Some(amx)) => format!("{m}, AMX {}", if amx { "yes" } else { "no" }),
+        _ => "unrecorded".into(),
+    })
+}
+
 /// One table entry: an algorithm on a dataset over its seeds.
 #[derive(Clone, Debug, Serialize)]
 pub struct Entry {
@@ -432,6 +444,10 @@ pub struct Results {
     pub datasets: Vec<DatasetCell>,
     pub algos: Vec<String>,
     pub entries: Vec<Entry>,
+    /// The machines the finished cells trained on (from their `report.json`), each with
+    /// whether it has AMX: a sweep resumed on another machine mixes them, and a
+    /// `matmul = "bf16"` column trained on a CPU without AMX ran f32 products.
+    pub machines: Vec<String>,
 }
 
 /// `macflow sweep report <out>`: writes `results.md`, `results.csv`, `results.json` and
@@ -443,6 +459,7 @@ pub fn report(out: &Path) -> Result<Results> {
     let grid: Grid = serde_json::from_str(&text).with_context(|| format!("{}", grid_path.display()))?;
     let cells = grid.cells(out);
     let mut entries = Vec::new();
+    let mut machines = std::collections::BTreeSet::new();
     let mut curves: BTreeMap<usize, Vec<crate::plot::Curve>> = BTreeMap::new();
     for (d, ds) in grid.datasets.iter().enumerate() {
         for (a, algo) in grid.algos.iter().enumerate() {
@@ -466,6 +483,7 @@ pub fn report(out: &Path) -> Result<Results> {
                 status.insert(c.seed, st);
                 if done {
                     runs.push(rows);
+                    machines.insert(cell_machine(&c.dir)?);
                 }
             }
             let all = |m: &BTreeMap<u64, Option<f64>>| -> Option<Vec<f64>> { m.values().cloned().collect() };
@@ -502,6 +520,7 @@ pub fn report(out: &Path) -> Result<Results> {
         datasets: grid.datasets.clone(),
         algos: grid.algos.iter().map(|a| a.name.clone()).collect(),
         entries,
+        machines: machines.into_iter().collect(),
     };
     atomic_write(&out.join("results.json"), serde_json::to_string_pretty(&results)?.as_bytes())?;
     atomic_write(&out.join("results.csv"), results_csv(&results)?.as_bytes())?;
@@ -599,6 +618,9 @@ fn results_md(r: &Results) -> String {
             })
             .collect();
         s.push_str(&format!("| {} | {:.1} | {} |\n", ds.name, ds.mean_return, cells.join(" | ")));
+    }
+    if !r.machines.is_empty() {
+        s.push_str(&format!("\nTrained on: {}.\n", r.machines.join("; ")));
     }
     s
 }

@@ -138,6 +138,11 @@ pub struct TrainReport {
     pub final_metrics: Metrics,
     pub seconds: f64,
     pub ms_per_update: f64,
+    /// The CPU the run trained on ([`crate::bench::machine`]).
+    pub machine: String,
+    /// Whether this CPU runs bf16 products on AMX tiles; where it does not, a
+    /// `matmul = "bf16"` config trained with f32 products.
+    pub amx: bool,
 }
 
 /// Refuses to reuse a run directory that already holds a run.
@@ -284,6 +289,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         final_metrics: last,
         seconds: start.elapsed().as_secs_f64(),
         ms_per_update: update_seconds * 1e3 / opts.steps as f64,
+        machine: crate::bench::machine(),
+        amx: crate::nn::amx::available(),
     };
     atomic_write(&opts.out.join("report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     // Finished: the resume point is no longer needed.

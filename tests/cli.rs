@@ -91,8 +91,22 @@ fn bench_env_writes_its_report() {
     assert!(ok, "{err}");
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("b.json")).unwrap()).unwrap();
-    assert!(r["env_steps_per_s"].as_f64().unwrap() > 0.0);
-    assert!(r["raw_limit_steps_per_s"].as_f64().unwrap() > 0.0);
+    let f = |k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k}: {}", r[k]));
+    // The report's arguments and the env's own frame skip (Gymnasium's HalfCheetah: 5).
+    assert_eq!(
+        (r["env"].as_str(), r["steps_per_round"].as_u64(), r["rounds"].as_u64()),
+        (Some("halfcheetah-6x1"), Some(200), Some(1))
+    );
+    assert_eq!(r["frame_skip"].as_u64(), Some(5));
+    // Its derived figures follow from its measured ones.
+    let raw = 1e6 / (f("mj_step_us") * 5.0);
+    assert!(
+        (f("raw_limit_steps_per_s") - raw).abs() <= 1e-6 * raw,
+        "raw limit {} vs {raw}",
+        f("raw_limit_steps_per_s")
+    );
+    let fraction = f("env_steps_per_s") / f("raw_limit_steps_per_s");
+    assert!((f("fraction_of_raw") - fraction).abs() <= 1e-9 * fraction.max(1.0));
 }
 
 #[test]
@@ -104,12 +118,12 @@ fn bench_inference_reports_one_step_flow_bc_and_diffusion_bc() {
     assert!(ok, "{err}");
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("i.json")).unwrap()).unwrap();
-    for key in
-        ["one_step_us_p50", "one_step_us_p99", "flow10_us_p50", "ddpm200_us_p50", "ddpm200_over_one_step"]
-    {
-        assert!(r[key].as_f64().is_some_and(|x| x > 0.0), "{key}: {}", r[key]);
-    }
+    let f = |k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k}: {}", r[k]));
     assert_eq!((r["flow_steps"].as_u64(), r["diffusion_steps"].as_u64()), (Some(10), Some(200)));
+    assert_eq!(r["hidden"], serde_json::json!([16]));
+    let ratio = f("ddpm200_us_p50") / f("one_step_us_p50");
+    assert!((f("ddpm200_over_one_step") - ratio).abs() <= 1e-9 * ratio, "the ratio is of the two p50s");
+    assert!(f("one_step_us_p50") <= f("one_step_us_p99"), "p50 above p99");
 }
 
 #[test]
@@ -261,7 +275,7 @@ fn experiments_payoff_and_landmark_write_their_reports_and_unknown_names_are_ref
     let (ok, _, err) = macflow(&["experiment", "xor", "--agents", "3", "--report", "x.json"], dir.path());
     assert!(!ok && err.contains("options of the landmark experiment"), "{err}");
     let (ok, _, err) = macflow(&["experiment", "nope", "--report", "n.json"], dir.path());
-    assert!(!ok && err.contains("known: pure-coordination, xor, payoff, landmark"), "{err}");
+    assert!(!ok && err.contains("possible values: pure-coordination, xor, payoff, landmark"), "{err}");
     assert!(!dir.path().join("n.json").exists());
 }
 

@@ -1,6 +1,8 @@
 //! MAC-Flow: update mechanics on small networks, what each loss may touch, checkpoints,
 //! and the pure-coordination outcome of appendix H.2 at small size.
-use macflow::algo::macflow::{ActorQ, DistillReduction, FlowKind, MacFlow, MacFlowConfig, TdActions};
+use macflow::algo::macflow::{
+    ActorQ, CriticKind, DistillReduction, FlowKind, MacFlow, MacFlowConfig, TdActions,
+};
 use macflow::algo::nets::{normal, uniform};
 use macflow::algo::{Algorithm, EvalNoise, make};
 use macflow::data::batch::DatasetSampler;
@@ -65,11 +67,9 @@ fn each_loss_updates_only_its_own_network() {
     let run = |cfg: MacFlowConfig| {
         let mut algo = MacFlow::new(env.spec(), cfg, DeviceKind::Flex, 3).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let before =
-            (weights(&algo, "joint_flow"), weights(&algo, "igm_critic"), weights(&algo, "one_step_policy"));
+        let before = (weights(&algo, "flow."), weights(&algo, "critic."), weights(&algo, "one_step_policy"));
         algo.update(&sampler.sample(16, &mut rng), &mut rng).unwrap();
-        let after =
-            (weights(&algo, "joint_flow"), weights(&algo, "igm_critic"), weights(&algo, "one_step_policy"));
+        let after = (weights(&algo, "flow."), weights(&algo, "critic."), weights(&algo, "one_step_policy"));
         (before, after)
     };
     let (b, with_q) = run(small());
@@ -127,14 +127,14 @@ fn the_snapshot_order_scores_the_actor_with_the_critic_before_its_step() {
     );
     // Flow BC and the critic step read nothing the actor step writes: both orders give
     // them bit for bit; only the one-step policies differ.
-    for net in ["joint_flow", "igm_critic", "target_igm_critic"] {
+    for net in ["flow.", "critic.", "target_critic."] {
         assert_eq!(weights(&in_order, net), weights(&snapshot, net), "{net}");
     }
     assert_ne!(weights(&in_order, "one_step_policy"), weights(&snapshot, "one_step_policy"));
     // The concurrent branches are reproducible: the same seed gives the same networks.
     let mut again = make(ActorQ::Snapshot);
     again.update(&batch, &mut rng.clone()).unwrap();
-    for net in ["joint_flow", "igm_critic", "one_step_policy"] {
+    for net in ["flow.", "critic.", "one_step_policy"] {
         assert_eq!(weights(&again, net), weights(&snapshot, net), "{net}");
     }
 }
@@ -156,7 +156,7 @@ fn the_concurrent_schedule_is_the_update_of_the_steps_one_after_the_other() {
             let batch = sampler.sample(16, &mut rng);
             pool.install(|| algo.update(&batch, &mut rng)).unwrap();
         }
-        ["joint_flow", "igm_critic", "target_igm_critic", "one_step_policy"].map(|net| weights(&algo, net))
+        ["flow.", "critic.", "target_critic.", "one_step_policy"].map(|net| weights(&algo, net))
     };
     for actor_q in [ActorQ::Updated, ActorQ::Snapshot] {
         assert!(run(1, actor_q) == run(2, actor_q), "{actor_q:?}");
@@ -378,22 +378,110 @@ fn both_devices_train_and_agree_at_initialization() {
     }
 }
 
+/// Each ablation switch changes what it names and nothing else, read off the networks'
+/// outputs and one update's metrics: an IGM critic's ∂Q_tot/∂a_i ignores the other agents'
+/// actions and a centralized one's does not; per-agent flows ignore the other agents'
+/// observations and the joint flow does not; without distillation the joint flow acts, so
+/// an agent's action depends on the others' observations; without the Q term the one-step
+/// policies' step does not depend on which critic the actor sees; the TD actions' source
+/// changes the critic's loss alone.
 #[test]
-fn td_actions_from_the_one_step_policy_and_ablations_run() {
+fn each_ablation_switch_changes_what_it_names_and_nothing_else() {
     let ds = hopper_data(1);
     let sampler = DatasetSampler::new(&ds).unwrap();
     let env = make_env("hopper-3x1", &EnvOptions::default()).unwrap();
-    for name in
-        ["macflow-central-critic", "macflow-individual-flow", "macflow-no-distill", "macflow-released"]
-    {
-        let mut algo =
-            make(name, env.spec(), DeviceKind::Flex, 0, Some(&serde_json::json!({"hidden": [16]}))).unwrap();
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let m = algo.update(&sampler.sample(8, &mut rng), &mut rng).unwrap();
-        assert!(m["flow_loss"].is_finite(), "{name}");
-        let obs = vec![vec![0.0; 8], vec![0.0; 9], vec![0.0; 8]];
-        assert_eq!(algo.act_all(&obs, &[None, None, None], &mut rng).unwrap().len(), 3);
+    let spec = env.spec();
+    let build = |cfg: MacFlowConfig| MacFlow::new(spec, cfg, DeviceKind::Flex, 0).unwrap();
+    let (b, n, o, a) = (4, spec.n_agents(), spec.max_obs_dim(), spec.max_action_width());
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let obs: Vec<f32> = normal(&mut rng, b * n * o);
+    let z: Vec<f32> = normal(&mut rng, b * n * a);
+    let actions: Vec<f32> = normal(&mut rng, b * n * a).iter().map(|x| x.clamp(-1.0, 1.0)).collect();
+    // Agent 1's action and observation, changed in every row.
+    let mut other_actions = actions.clone();
+    let mut other_obs = obs.clone();
+    for r in 0..b {
+        other_actions[(r * n + 1) * a] = -other_actions[(r * n + 1) * a];
+        for j in 0..o {
+            other_obs[(r * n + 1) * o + j] += 1.0;
+        }
     }
+    let agent0 = |v: &[f32], w: usize| -> Vec<f32> {
+        (0..b).flat_map(|r| v[r * n * w..r * n * w + w].to_vec()).collect()
+    };
+    let max_diff = |x: &[f32], y: &[f32]| x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+
+    // The critic: ∂Q_tot/∂a_0 with agent 1's action changed.
+    for (critic, coupled) in [(CriticKind::Igm, false), (CriticKind::Centralized, true)] {
+        let algo = build(MacFlowConfig { critic, ..small() });
+        let (_, g) = algo.q_tot_action_grad(&obs, &actions, b).unwrap();
+        let (_, g_other) = algo.q_tot_action_grad(&obs, &other_actions, b).unwrap();
+        let d = max_diff(&agent0(&g, a), &agent0(&g_other, a));
+        assert_eq!(d > 1e-6, coupled, "{critic:?}: ∂Q_tot/∂a_0 moved by {d} when a_1 changed");
+    }
+    // The flow: agent 0's flow sample (same z) with agent 1's observation changed.
+    for (flow, coupled) in [(FlowKind::Joint, true), (FlowKind::Individual, false)] {
+        let algo = build(MacFlowConfig { flow, ..small() });
+        let (x, _) = algo.joint_and_factorized(&obs, &z, b).unwrap();
+        let (x_other, _) = algo.joint_and_factorized(&other_obs, &z, b).unwrap();
+        let d = max_diff(&agent0(&x, a), &agent0(&x_other, a));
+        assert_eq!(d > 1e-6, coupled, "{flow:?} flow: agent 0's sample moved by {d} when o_1 changed");
+    }
+    // Distillation: who acts. Agent 0's action from the same random stream, with agent 1's
+    // observation changed.
+    let row = |v: &[f32], r: usize| -> Vec<Vec<f64>> {
+        (0..n).map(|i| v[(r * n + i) * o..(r * n + i + 1) * o].iter().map(|&x| x as f64).collect()).collect()
+    };
+    for (distill, coupled) in [(true, false), (false, true)] {
+        let algo = build(MacFlowConfig { distill, ..small() });
+        let act = |v: &[f32]| {
+            let acts =
+                algo.act_all(&row(v, 0), &[None, None, None], &mut ChaCha8Rng::seed_from_u64(9)).unwrap();
+            match &acts[0] {
+                macflow::env::Action::Continuous(x) => x[0],
+                _ => panic!("continuous actions expected"),
+            }
+        };
+        // The joint flow's actions can sit on the box's edge at initialization, so only the
+        // one-step policies' independence is read off the actions; the joint flow's coupling
+        // is the flow check above.
+        let d = (act(&obs) - act(&other_obs)).abs();
+        if !coupled {
+            assert_eq!(d, 0.0, "distill = {distill}: agent 0's action moved by {d} when o_1 changed");
+        }
+        assert_eq!(algo.deployed_weights().is_ok(), distill, "distill = {distill}: per-agent deployment");
+        let own: Vec<f32> = obs[..o].to_vec();
+        assert_eq!(algo.act(0, &own, &z[..a], None).is_ok(), distill, "distill = {distill}: acting alone");
+    }
+    // One update of each pair of configs on the same batch and random stream.
+    let batch = sampler.sample(8, &mut rng);
+    let update = |cfg: MacFlowConfig| {
+        let mut algo = build(cfg);
+        let m = algo.update(&batch, &mut rng.clone()).unwrap();
+        (m, algo.deployed_weights().unwrap().flat)
+    };
+    // The Q term is the actor's only channel to the critic: without it, the one-step
+    // policies' step is the same whichever critic (before or after its step) they see.
+    for (q_max, coupled) in [(true, true), (false, false)] {
+        let (_, in_order) = update(MacFlowConfig { q_max, ..small() });
+        let (_, snapshot) = update(MacFlowConfig { q_max, actor_q: ActorQ::Snapshot, ..small() });
+        assert_eq!(in_order != snapshot, coupled, "q_max = {q_max}: the actor's step and the critic");
+    }
+    // The TD actions' source changes the critic's loss; in the snapshot order flow BC, the
+    // distillation and the actor's Q term do not see it.
+    let snap = || MacFlowConfig { actor_q: ActorQ::Snapshot, ..small() };
+    let (flow_td, _) = update(snap());
+    let (one_step_td, _) = update(MacFlowConfig { td_actions: TdActions::OneStep, ..snap() });
+    assert_ne!(flow_td["critic_loss"], one_step_td["critic_loss"]);
+    for k in ["flow_loss", "distill_loss", "q_policy"] {
+        assert_eq!(flow_td[k], one_step_td[k], "{k} changed with the TD actions");
+    }
+    // The critic's form never reaches flow BC or the distillation target.
+    let (central, _) = update(MacFlowConfig { critic: CriticKind::Centralized, ..snap() });
+    assert_ne!(flow_td["critic_loss"], central["critic_loss"]);
+    assert_eq!(flow_td["flow_loss"], central["flow_loss"]);
+    assert_eq!(flow_td["distill_loss"], central["distill_loss"]);
+
     let mut algo = MacFlow::new(
         env.spec(),
         MacFlowConfig { td_actions: TdActions::OneStep, ..small() },
@@ -417,17 +505,51 @@ fn td_actions_from_the_one_step_policy_and_ablations_run() {
     assert!(e.contains("unknown field `alpah`"), "{e}");
 }
 
+/// Discrete MAC-Flow deploys only legal actions, by argmax and by sampling, whatever the
+/// mask and the noise. (That it learns the rewarded joint action of a discrete game is
+/// `pure_coordination_outcome_at_small_size`: the matrix games are discrete.)
 #[test]
-fn discrete_macflow_trains_on_mpe_spread_discrete() {
+fn discrete_macflow_deploys_only_legal_actions() {
     let mut env = make_env("mpe-spread-discrete", &EnvOptions::default()).unwrap();
     let ds = collect(env.as_mut(), &mut RandomPolicy, 2, 0, 1, |_, _| {}).unwrap();
     let sampler = DatasetSampler::new(&ds).unwrap();
-    let mut algo = MacFlow::new(env.spec(), small(), DeviceKind::Flex, 0).unwrap();
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let m = algo.update(&sampler.sample(16, &mut rng), &mut rng).unwrap();
-    assert!(m["distill_loss"].is_finite() && m["distill_loss"] > 0.0);
-    let r = macflow::eval::evaluate(&algo, env.as_mut(), 1, 0).unwrap();
-    assert!(r.mean_return.is_finite());
+    let spec = env.spec().clone();
+    let (n, k) = (spec.n_agents(), spec.max_action_width());
+    for temperature in [0.0, 1.0] {
+        let mut algo =
+            MacFlow::new(&spec, MacFlowConfig { temperature, ..small() }, DeviceKind::Flex, 0).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        for _ in 0..3 {
+            let m = algo.update(&sampler.sample(16, &mut rng), &mut rng).unwrap();
+            assert!(m["distill_loss"].is_finite() && m["distill_loss"] > 0.0);
+        }
+        let obs = env.observations();
+        for trial in 0..40 {
+            // A random non-empty legal set per agent.
+            let masks: Vec<Vec<bool>> = (0..n)
+                .map(|i| {
+                    let mut m: Vec<bool> = (0..k).map(|j| (trial * 7 + i * 3 + j * 5) % 3 != 0).collect();
+                    m[(trial + i) % k] = true;
+                    m
+                })
+                .collect();
+            let legal: Vec<Option<Vec<bool>>> = masks.iter().cloned().map(Some).collect();
+            let acts = algo.act_all(&obs, &legal, &mut rng).unwrap();
+            for (i, act) in acts.iter().enumerate() {
+                let macflow::env::Action::Discrete(x) = act else { panic!("discrete actions expected") };
+                assert!(
+                    masks[i][*x],
+                    "T = {temperature}: agent {i} took illegal action {x} of {:?}",
+                    masks[i]
+                );
+                let noise = normal(&mut rng, k);
+                let obs_i: Vec<f32> = obs[i].iter().map(|&v| v as f32).collect();
+                let one = algo.act(i, &obs_i, &noise, Some(&masks[i])).unwrap();
+                let macflow::env::Action::Discrete(y) = one else { panic!("discrete actions expected") };
+                assert!(masks[i][y], "agent {i}: act took illegal action {y} of {:?}", masks[i]);
+            }
+        }
+    }
 }
 
 #[test]
@@ -504,12 +626,15 @@ fn lean_deployment_path_matches_act() {
 }
 
 #[test]
-fn benchmarks_run_at_tiny_size() {
+fn benchmarks_report_every_phase_and_deployed_actor() {
     let b = macflow::bench::bench_train("hopper-3x1", &[16], 8, 2, 1).unwrap();
-    assert!(b.ms_per_update_f32 > 0.0 && b.ms_per_update_td_one_step > 0.0 && b.ms_per_flow_rollout > 0.0);
-    assert!(b.ms_per_update_snapshot > 0.0 && b.ms_per_update_released > 0.0);
-    assert!(b.ms_per_update_burn_ops > 0.0 && b.fused_speedup > 0.0);
     assert!(macflow::nn::fused::enabled(), "the benchmark leaves the fused ops on");
+    // bf16 figures exactly where the CPU runs bf16 products on AMX, and the speed-up is
+    // their ratio.
+    assert_eq!(b.ms_per_update_bf16.is_some(), macflow::nn::amx::available());
+    if let Some(bf16) = b.ms_per_update_bf16 {
+        assert!((b.bf16_speedup.unwrap() - b.ms_per_update_f32 / bf16).abs() < 1e-9);
+    }
     // Every phase of Algorithm 1's update is accounted for.
     let phases: Vec<&str> = b.phases_ms_f32.keys().map(String::as_str).collect();
     assert_eq!(
@@ -529,9 +654,8 @@ fn benchmarks_run_at_tiny_size() {
     assert_eq!(b.phases_cores_busy.keys().collect::<Vec<_>>(), b.phases_ms_f32.keys().collect::<Vec<_>>());
     assert!(b.phases_cores_busy.values().all(|&c| c.is_finite() && c >= 0.0), "{:?}", b.phases_cores_busy);
     let i = macflow::bench::bench_inference("hopper-3x1", &[16], 5).unwrap();
-    assert!(i.one_step_us_p50 > 0.0 && i.flow10_us_p50 > 0.0 && i.ddpm200_us_p50 > 0.0);
     assert_eq!(i.baselines.keys().collect::<Vec<_>>(), ["icq", "macql", "matd3bc", "omar", "omiga"]);
-    assert!(i.baselines.values().all(|p| p.p50_us > 0.0), "{:?}", i.baselines);
+    assert!(i.baselines.values().all(|p| p.p50_us <= p.p99_us), "{:?}", i.baselines);
     // No speed comparison here: tests do not depend on timing (the figures are the
     // benchmark's, in the README).
 }

@@ -158,6 +158,18 @@ fn offline_then_online_through_real_processes() {
     }
     assert!(report["eval_return_before"].is_f64() && report["eval_return_after"].is_f64());
     assert!(run.join("profile.json").exists() && run.join("latency.png").exists());
+    // The timeline holds every round trip, each publish, update and online checkpoint.
+    let timeline = &json(&run.join("profile.json"))["timeline"];
+    let sum = |key: &str, field: &str| -> u64 {
+        timeline[key].as_array().unwrap().iter().map(|x| x[field].as_u64().unwrap()).sum()
+    };
+    assert_eq!(sum("round_trip", "count"), 6 * 150, "{timeline}");
+    assert_eq!(sum("updates_per_second", "updates"), 150, "{timeline}");
+    assert_eq!(timeline["weights_publishes_s"].as_array().unwrap().len(), 1 + 150 / 25, "{timeline}");
+    // Online checkpoints at 50 and 100 updates, at 150 unless the run ended first, and the last.
+    let checkpoints = timeline["checkpoints_s"].as_array().unwrap().len();
+    assert!((3..=4).contains(&checkpoints), "{timeline}");
+    assert!(report["latency"]["agent_0"]["breakdown"]["round_trip_us"].as_f64().unwrap() > 0.0);
     assert!(text.contains("agent_5") && text.contains("eval return before fine-tuning"));
     // `macflow profile` rebuilds the same table from the histograms.
     let out = Command::new(env!("CARGO_BIN_EXE_macflow")).arg("profile").arg(&run).output().unwrap();

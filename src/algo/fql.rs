@@ -28,6 +28,7 @@ use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
 use crate::nn::{Adam, AdamSettings, DeviceKind, Matmul, MlpConfig, polyak_update};
+use crate::seeds::{Net, net_init};
 use anyhow::{Result, ensure};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -157,12 +158,12 @@ fn build_nets(
             s,
             n,
             &MlpConfig::new(o + a, h, a, cfg.actor_layer_norm).with_matmul(cfg.matmul),
-            seed + 100,
+            net_init(seed, Net::OneStepPolicy),
             device,
         )?,
         // The target is its own module, equal to the critic at the start (same seed).
-        critic: critic(seed + 200)?,
-        target_critic: critic(seed + 200)?,
+        critic: critic(net_init(seed, Net::Critic))?,
+        target_critic: critic(net_init(seed, Net::Critic))?,
     })
 }
 

@@ -29,6 +29,7 @@ use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
 use crate::nn::{Adam, AdamSettings, DeviceKind, Matmul, MlpConfig, polyak_update};
+use crate::seeds::{Net, net_init};
 use anyhow::{Context, Result, ensure};
 use burn::module::Module;
 use burn::tensor::activation::softmax;
@@ -155,8 +156,8 @@ fn build_nets(cfg: &IcqConfig, n: usize, o: usize, a: usize, seed: u64, device: 
     };
     Ok(IcqNets {
         actor: AgentMlp::new(cfg.sharing, n, &actor, seed, device)?,
-        critic: critic(seed + 200)?,
-        target_critic: critic(seed + 200)?,
+        critic: critic(net_init(seed, Net::Critic))?,
+        target_critic: critic(net_init(seed, Net::Critic))?,
     })
 }
 

@@ -29,6 +29,7 @@ use super::{Algorithm, Metrics, checkpoint, matd3bc::td3_targets};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
 use crate::nn::{Adam, AdamSettings, DeviceKind, Matmul, MlpConfig, polyak_update};
+use crate::seeds::{Net, net_init};
 use anyhow::{Result, ensure};
 use burn::module::{Module, Param};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -161,8 +162,8 @@ fn build_nets(
     let critic = |s: u64| TwinCritic::new(cfg.sharing, n, &critic_net, s, device);
     Ok(MaCqlNets {
         actor: AgentMlp::new(cfg.sharing, n, &actor_net, seed, device)?,
-        critic: critic(seed + 200)?,
-        target_critic: critic(seed + 200)?,
+        critic: critic(net_init(seed, Net::Critic))?,
+        target_critic: critic(net_init(seed, Net::Critic))?,
         temperature: Temperature::new(cfg.init_temperature, device),
     })
 }

@@ -31,6 +31,7 @@ use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
 use crate::nn::{Adam, AdamSettings, DeviceKind, Matmul, MlpConfig, polyak_update};
+use crate::seeds::{Net, net_init};
 use anyhow::{Result, ensure};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -187,9 +188,9 @@ fn build_nets(
     // equal to the online networks at the start, as TD3's `copy.deepcopy`.
     Ok(Matd3BcNets {
         actor: actor(seed)?,
-        critic: critic(seed + 200)?,
+        critic: critic(net_init(seed, Net::Critic))?,
         target_actor: actor(seed)?,
-        target_critic: critic(seed + 200)?,
+        target_critic: critic(net_init(seed, Net::Critic))?,
     })
 }
 

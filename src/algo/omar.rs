@@ -32,6 +32,7 @@ use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
 use crate::nn::{Adam, AdamSettings, DeviceKind, Matmul, MlpConfig, polyak_update};
+use crate::seeds::{Net, net_init};
 use anyhow::{Result, ensure};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -209,9 +210,9 @@ fn build_nets(
     let q = MlpConfig::new(o + a, &cfg.hidden, 1, cfg.critic_layer_norm).with_matmul(cfg.critic_matmul());
     Ok(OmarNets {
         actor: AgentMlp::new(cfg.sharing, n, &actor, seed, device)?,
-        critic: TwinCritic::new(cfg.sharing, n, &q, seed + 200, device)?,
+        critic: TwinCritic::new(cfg.sharing, n, &q, net_init(seed, Net::Critic), device)?,
         target_actor: AgentMlp::new(cfg.sharing, n, &actor, seed, device)?,
-        target_critic: TwinCritic::new(cfg.sharing, n, &q, seed + 200, device)?,
+        target_critic: TwinCritic::new(cfg.sharing, n, &q, net_init(seed, Net::Critic), device)?,
     })
 }
 

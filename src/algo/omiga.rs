@@ -29,6 +29,7 @@ use super::{Algorithm, Metrics, checkpoint};
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
 use crate::nn::{Adam, AdamSettings, DeviceKind, Matmul, MlpConfig, polyak_update};
+use crate::seeds::{Net, net_init};
 use anyhow::{Result, ensure};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -150,10 +151,10 @@ fn build_nets(
     };
     Ok(OmigaNets {
         actor: AgentMlp::new(cfg.sharing, n, &actor, seed, device)?,
-        critic: critic(seed + 200)?,
-        value: AgentMlp::new(cfg.sharing, n, &v, seed + 300, device)?,
-        target_critic: critic(seed + 200)?,
-        target_value: AgentMlp::new(cfg.sharing, n, &v, seed + 300, device)?,
+        critic: critic(net_init(seed, Net::Critic))?,
+        value: AgentMlp::new(cfg.sharing, n, &v, net_init(seed, Net::Value), device)?,
+        target_critic: critic(net_init(seed, Net::Critic))?,
+        target_value: AgentMlp::new(cfg.sharing, n, &v, net_init(seed, Net::Value), device)?,
     })
 }
 

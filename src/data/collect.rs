@@ -3,6 +3,7 @@
 //! a journal on disk so that a killed env process loses none of them.
 use super::{Dataset, DatasetMeta, FORMAT_VERSION, mean_std};
 use crate::env::{Action, ActionSpace, BehaviourPolicy, EnvSpec, MultiAgentEnv, Step};
+use crate::seeds::{Fixed, fixed};
 use anyhow::{Context, Result, bail, ensure};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -46,7 +47,7 @@ pub fn collect_until(
 ) -> Result<Dataset> {
     let mut rec = Recorder::new(env.spec());
     let mut seeds = ChaCha8Rng::seed_from_u64(seed);
-    let mut policy_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9E37_79B9_7F4A_7C15);
+    let mut policy_rng = ChaCha8Rng::seed_from_u64(fixed(seed, Fixed::CollectionPolicyNoise));
     for e in 0.. {
         match until {
             Until::Episodes(n) if e >= n => break,

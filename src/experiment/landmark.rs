@@ -45,6 +45,7 @@ use crate::data::batch::DatasetSampler;
 use crate::data::collect::collect;
 use crate::env::didactic::landmark::{LandmarkCovering, LandmarkExpert};
 use crate::env::{Action, MultiAgentEnv};
+use crate::seeds::{Fixed, fixed};
 use anyhow::{Result, ensure};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -271,7 +272,7 @@ fn rollout_return(
     seed: u64,
 ) -> Result<f64> {
     let mut seeds = ChaCha8Rng::seed_from_u64(seed);
-    let mut noise = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED);
+    let mut noise = ChaCha8Rng::seed_from_u64(fixed(seed, Fixed::LandmarkRolloutNoise));
     let n = env.n_agents();
     let mut total = 0.0;
     for _ in 0..episodes {
@@ -302,12 +303,12 @@ fn one_run(n: usize, opts: &ExperimentOptions, settings: &LandmarkSettings) -> R
     let sampler = DatasetSampler::new(&ds)?;
     let spec = env.spec().clone();
     let o = spec.max_obs_dim();
-    let mut pick = ChaCha8Rng::seed_from_u64(opts.seed + 3);
+    let mut pick = ChaCha8Rng::seed_from_u64(fixed(opts.seed, Fixed::LandmarkStates));
     let rows: Vec<usize> =
         (0..settings.eval_states).map(|_| sampler.rows()[pick.random_range(0..sampler.len())]).collect();
     let eval_obs = sampler.gather(&rows).obs;
     let cfg = MacFlowConfig { hidden: opts.hidden.clone(), matmul: opts.matmul, ..MacFlowConfig::default() };
-    let mut measure_rng = ChaCha8Rng::seed_from_u64(opts.seed + 4);
+    let mut measure_rng = ChaCha8Rng::seed_from_u64(fixed(opts.seed, Fixed::LandmarkMeasure));
     let mut checkpoints = Vec::new();
     let mut window = Vec::new();
     train_macflow(cfg, opts, &spec, &sampler, |step, algo, m| {
@@ -316,7 +317,7 @@ fn one_run(n: usize, opts: &ExperimentOptions, settings: &LandmarkSettings) -> R
             return Ok(());
         }
         let q = measure(algo, &eval_obs, settings.eval_states, n, o, settings.noise_draws, &mut measure_rng)?;
-        let seed = opts.seed + 5;
+        let seed = fixed(opts.seed, Fixed::LandmarkRollouts);
         checkpoints.push(Checkpoint {
             step,
             gap: q.gap,

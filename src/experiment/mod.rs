@@ -10,6 +10,7 @@ use crate::algo::{Algorithm, Metrics};
 use crate::data::batch::DatasetSampler;
 use crate::env::EnvSpec;
 use crate::nn::DeviceKind;
+use crate::seeds::{Fixed, fixed};
 use anyhow::Result;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -88,7 +89,7 @@ pub fn train_macflow(
     mut on_update: impl FnMut(usize, &MacFlow, &Metrics) -> Result<()>,
 ) -> Result<(MacFlow, ChaCha8Rng)> {
     let mut algo = MacFlow::new(spec, cfg, opts.device, opts.seed)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed + 1);
+    let mut rng = ChaCha8Rng::seed_from_u64(fixed(opts.seed, Fixed::ExperimentTraining));
     for step in 1..=opts.steps {
         let batch = sampler.sample_for(opts.batch_size, algo.batch_window(), &mut rng);
         let m = crate::nn::on_compute_pool(|| algo.update(&batch, &mut rng))?;

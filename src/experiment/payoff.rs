@@ -35,6 +35,7 @@ use crate::data::batch::DatasetSampler;
 use crate::data::collect::collect;
 use crate::env::MultiAgentEnv;
 use crate::env::didactic::matrix::{MatrixGame, ZetaMixture, expected_payoff};
+use crate::seeds::{Fixed, fixed};
 use anyhow::Result;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -243,7 +244,7 @@ fn same_noise_draws(
 ) -> Result<(Pairs, Pairs, f64)> {
     let s = opts.samples;
     let obs = pad_observations(&env.observations(), 1).repeat(s);
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed + 2);
+    let mut rng = ChaCha8Rng::seed_from_u64(fixed(opts.seed, Fixed::ExperimentSampling));
     let z = normal(&mut rng, s * 2 * 2);
     let (flow, logits) = algo.joint_and_factorized(&obs, &z, s)?;
     let pairs = |v: &[f32]| -> Pairs { v.chunks(4).map(action_pair).collect() };

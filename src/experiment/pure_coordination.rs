@@ -17,6 +17,7 @@ use crate::data::batch::DatasetSampler;
 use crate::data::collect::collect;
 use crate::env::MultiAgentEnv;
 use crate::env::didactic::matrix::{BIASED_DEFAULT, BiasedCoordination, MatrixGame};
+use crate::seeds::{Fixed, fixed};
 use anyhow::Result;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -69,7 +70,7 @@ pub fn run(opts: &ExperimentOptions) -> Result<PureCoordinationReport> {
     let (macflow, _) = train_macflow(base.clone(), opts, &spec, &sampler, |_, _, _| Ok(()))?;
     let no_igm_cfg = MacFlowConfig { q_max: false, ..base };
     let (no_igm, _) = train_macflow(no_igm_cfg, opts, &spec, &sampler, |_, _, _| Ok(()))?;
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed + 2);
+    let mut rng = ChaCha8Rng::seed_from_u64(fixed(opts.seed, Fixed::ExperimentSampling));
     let flow = macflow.sample_joint_flow(&obs, opts.samples, &mut rng);
     let joint_flow = table(flow.chunks(4).map(action_pair));
     let macflow_t = factorized_table(&macflow, &obs, opts.samples, &mut rng);

@@ -12,7 +12,7 @@ use std::str::FromStr;
 /// (`/work/shared/REFERENCE.md`). ndarray stays selectable for comparison. Everything in
 /// [`crate::nn`] takes a [`Device`], so a GPU device can be added here behind a cargo feature
 /// without touching the model code.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum DeviceKind {
     /// burn-flex, the pure-Rust CPU backend (gemm-based matmul).
     #[default]

@@ -20,8 +20,8 @@
 //! burn's own composition of primitive operations.
 #![allow(deprecated)] // burn-ndarray, kept selectable (see `nn::device`)
 
-use crate::nn::GeluKind;
 use crate::nn::elementwise::{dot_lanes, gelu_erf_and_grad, gelu_tanh_and_grad, sum_lanes};
+use crate::nn::gelu::GeluKind;
 use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
@@ -461,7 +461,7 @@ mod tests {
         eps: f64,
         kind: GeluKind,
     ) -> Tensor<D> {
-        let g = crate::nn::mlp::gelu(h, kind);
+        let g = crate::nn::gelu::gelu(h, kind);
         match norm {
             None => g,
             Some((gamma, beta)) => {

@@ -17,6 +17,7 @@ pub mod bf16_dense;
 pub mod device;
 pub mod elementwise;
 pub mod fused;
+pub mod gelu;
 pub mod infer;
 pub mod int8;
 pub mod mlp;
@@ -28,10 +29,9 @@ pub use device::{
     DeviceKind, UnknownDevice, flush_subnormals, flushes_subnormals, join_on_own_cores, keep_subnormals,
     on_compute_pool,
 };
+pub use gelu::GeluKind;
 pub use infer::{InferenceMlp, LayerShape, MatVec, MlpLayout, Precision, to_f16_bits};
-pub use mlp::{
-    FLAX_LAYER_NORM_EPS, GeluKind, LayerWeights, Matmul, Mlp, MlpConfig, variance_scaling_fan_avg_uniform,
-};
+pub use mlp::{FLAX_LAYER_NORM_EPS, LayerWeights, Matmul, Mlp, MlpConfig, variance_scaling_fan_avg_uniform};
 pub use store::{
     MLP_CONFIG_KEY, load_mlp, load_module, module_from_bytes, module_to_bytes, save_mlp, save_module,
 };

@@ -67,7 +67,7 @@ pub struct IpcReport {
 }
 
 /// Which transport an echo process serves.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Transport {
     Iceoryx2,
     Uds,

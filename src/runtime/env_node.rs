@@ -9,7 +9,7 @@
 //! (`phases.lockstep`) it also waits, at a step whose weights are due, until the learner
 //! has published them.
 use super::graph::{Fallback, RunInfo};
-use super::latency::Recorder as Latency;
+use super::latency::{Recorder as Latency, Timeline};
 use super::messages::{
     ActionMsg, EnvStatus, MAX_ACTION, Observation, Stamp, Topics, TransitionHeader, TransitionLayout, now_ns,
     phase,
@@ -77,6 +77,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
         ix(ports::learner_status(&node, &topics)?.subscriber_builder().create(), "learner status")?;
     let status_pub = ix(ports::env_status(&node, &topics)?.publisher_builder().create(), "env status")?;
     let mut lat = Latency::open(run_dir, "env")?;
+    let mut timeline = Timeline::open(run_dir)?;
     let names: Vec<[String; 3]> = (0..n)
         .map(|i| [format!("agent_{i}_round_trip"), format!("agent_{i}_ipc"), format!("agent_{i}_action_hop")])
         .collect();
@@ -192,6 +193,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
                     lat.record_ns(&names[i][0], rt);
                     lat.record_ns(&names[i][1], rt.saturating_sub(m.inference_ns));
                     lat.record_ns(&names[i][2], now.saturating_sub(m.stamp.sent_ns));
+                    timeline.record_ns(now, rt);
                 }
             }
             Ok((missing == 0).then_some(()))
@@ -246,8 +248,10 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
         }
         if seq.is_multiple_of(2000) {
             lat.save()?;
+            timeline.save()?;
         }
     }
+    timeline.save()?;
     ix(status_pub.send_copy(tally.status(info.run_id, seq, episode, !interrupted)), "env status")?;
     finish(run_dir, &mut lat, record, tally, interrupted, &info)
 }

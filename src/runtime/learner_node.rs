@@ -17,8 +17,10 @@
 //! transition seen: a run resumed there (`macflow run --resume`) repeats the
 //! uninterrupted run exactly.
 use super::graph::{Phases, RunInfo};
-use super::latency::Recorder as Latency;
-use super::messages::{LearnerStatus, PROTOCOL_VERSION, Topics, TransitionHeader, TransitionLayout, phase};
+use super::latency::{LearnerEvents, Recorder as Latency};
+use super::messages::{
+    LearnerStatus, PROTOCOL_VERSION, Topics, TransitionHeader, TransitionLayout, now_ns, phase,
+};
 use super::ports::{self, CONNECT_EVERY, ix};
 use super::replay::ReplayBuffer;
 use super::weights::{Published, WeightsPublisher};
@@ -111,6 +113,9 @@ struct Learner<'a> {
     /// The last weights published (saved with every checkpoint).
     published: Option<Published>,
     lat: Latency,
+    /// Online weights publishes, updates per second, checkpoints and evaluations, on the
+    /// clock messages carry.
+    events: LearnerEvents,
     /// The latest evaluation's mean return (for the status line).
     last_eval: Option<f64>,
     /// The learning curve's title: the graph's algorithm and env.
@@ -140,6 +145,9 @@ impl Learner<'_> {
     /// (the networks, for users) and the older files. The random stream restarts from the
     /// update count, as a learner resumed here starts it.
     fn checkpoint(&mut self) -> Result<()> {
+        if self.state.online_updates > 0 {
+            self.events.checkpoint(now_ns());
+        }
         let updates = self.updates();
         let files = CheckpointFiles::of(self.run_dir, updates);
         checkpoint::save_optimizers(&self.algo.optimizers(), updates, &files.optimizers)?;
@@ -151,6 +159,7 @@ impl Learner<'_> {
             &LearnerState::path(self.run_dir),
             serde_json::to_string_pretty(&self.state)?.as_bytes(),
         )?;
+        self.events.save()?;
         let copy = self.run_dir.join(".checkpoint.safetensors.link");
         let _ = std::fs::remove_file(&copy);
         std::fs::hard_link(&files.networks, &copy).context("link checkpoint.safetensors")?;
@@ -172,7 +181,11 @@ impl Learner<'_> {
     /// An evaluation logged to `evals.csv` and drawn in `learning_curve.png`, with the
     /// networks kept in the policy pool.
     fn evaluate_and_log(&mut self, phase: EvalPhase) -> Result<EvalResult> {
+        let t0 = now_ns();
         let r = self.evaluate()?;
+        if phase == EvalPhase::Online {
+            self.events.evaluation(t0, now_ns());
+        }
         let updates = self.updates();
         if self.evals.rows().last().is_none_or(|row| row.updates != updates) {
             self.algo.save(&pool_checkpoint(self.run_dir, updates))?;
@@ -244,6 +257,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
         evals: EvalLog::open(run_dir)?,
         published: None,
         lat: Latency::open(run_dir, "learner")?,
+        events: LearnerEvents::open(run_dir)?,
         last_eval: None,
         title: format!("{} on {}", g.algo, g.env),
     };
@@ -330,6 +344,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
         let v = weights.publish(&w, updates)?;
         l.lat.record_ns("weights_export", export.as_nanos() as u64);
         l.lat.record_ns("weights_publish", t1.elapsed().as_nanos() as u64);
+        l.events.publish(now_ns());
         l.published = Some(Published { version: v, updates, flat: std::mem::take(&mut w.flat) });
         Ok(v)
     };
@@ -342,6 +357,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
                 d.flat = w.flat;
                 weights.resume_from(w.version.saturating_sub(1));
                 l.state.weights_version = weights.publish(&d, w.updates)?;
+                l.events.publish(now_ns());
                 l.published =
                     Some(Published { version: l.state.weights_version, updates: w.updates, flat: d.flat });
             }
@@ -403,6 +419,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
                     &mut l.rng,
                 );
                 l.update(&batch, "online_update")?;
+                l.events.update(now_ns());
                 l.state.online_updates += 1;
                 l.state.transitions = received;
                 if l.state.online_updates.is_multiple_of(p.publish_every) {
@@ -435,6 +452,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
         l.checkpoint()?;
     }
     l.lat.save()?;
+    l.events.save()?;
     status.phase = phase::DONE;
     status.eval_done = eval_after.is_some() as u32;
     status.eval_return = eval_after.as_ref().map_or(f64::NAN, |e| e.mean_return);

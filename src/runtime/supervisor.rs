@@ -522,19 +522,51 @@ fn summarize(
 }
 
 /// `macflow profile <run dir>`: `profile.json` and `latency.png` from the run's
-/// histograms; returns the profile.
+/// histograms and timelines; returns the profile.
 pub fn write_profile(run_dir: &Path) -> Result<latency::Profile> {
     let prof = latency::profile(run_dir)?;
     crate::fsutil::atomic_write(
         &run_dir.join("profile.json"),
         serde_json::to_string_pretty(&prof)?.as_bytes(),
     )?;
-    let agents: Vec<(String, [f64; 3])> =
-        prof.latency.iter().map(|(k, a)| (k.clone(), [a.p50_us, a.p90_us, a.p99_us])).collect();
-    crate::plot::latency(
-        &run_dir.join("latency.png"),
-        "decision round trip per agent (p50, p90, p99)",
-        &agents,
-    )?;
+    let what = "Decision round trip (observation sent → action back)";
+    let title = match RunInfo::load(run_dir) {
+        Ok(info) => format!("{what} · {} on {} · {}", info.graph.algo, info.graph.env, info.graph.name),
+        Err(_) => what.to_string(),
+    };
+    crate::plot::latency(&run_dir.join("latency.png"), &latency_figure(&prof, title))?;
     Ok(prof)
+}
+
+/// What `latency.png` draws of a profile.
+fn latency_figure(prof: &latency::Profile, title: String) -> crate::plot::LatencyFigure {
+    let mut agents: Vec<_> = prof.latency.iter().collect();
+    agents.sort_by_key(|(name, _)| name.strip_prefix("agent_").and_then(|i| i.parse::<usize>().ok()));
+    let agents = agents
+        .into_iter()
+        .map(|(name, a)| {
+            let b = &a.breakdown;
+            crate::plot::AgentLatency {
+                label: name.strip_prefix("agent_").unwrap_or(name).to_string(),
+                p50_us: a.p50_us,
+                p90_us: a.p90_us,
+                p99_us: a.p99_us,
+                mean_parts_us: [b.observation_hop_us, b.inference_us, b.action_hop_us, b.waiting_us],
+            }
+        })
+        .collect();
+    let t = &prof.timeline;
+    crate::plot::LatencyFigure {
+        title,
+        agents,
+        seconds: t
+            .round_trip
+            .iter()
+            .map(|s| crate::plot::SecondLatency { t_s: s.t_s, p50_us: s.p50_us, p99_us: s.p99_us })
+            .collect(),
+        publishes_s: t.weights_publishes_s.clone(),
+        updates_per_second: t.updates_per_second.iter().map(|u| (u.t_s, u.updates as f64)).collect(),
+        checkpoints_s: t.checkpoints_s.clone(),
+        evaluations_s: t.evaluations_s.clone(),
+    }
 }
