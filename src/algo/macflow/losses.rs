@@ -1,5 +1,5 @@
 //! The losses of Algorithm 1's three steps on one batch, as the paper writes them; the
-//! order they run in, the cores they run on and the Adam steps are [`super::schedule`]'s.
+//! order they run in, the cores they run on and the Adam steps are `schedule`'s.
 //!
 //! 1. Flow BC (eq. 6): `‖v_φ(t, o, x_t) − (a − x_0)‖²` with `x_t = (1 − t) x_0 + t a`.
 //! 2. Critic (eq. 2 on Q_tot): `(Q_tot(o, a) − y)²` with
