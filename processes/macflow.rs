@@ -178,6 +178,10 @@ enum Command {
         /// supervisor, a restarted machine), from its last checkpoint and its journal.
         #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["graph", "prepare"])]
         resume: Option<PathBuf>,
+        /// Run in this directory (it must not hold a run yet) instead of a new
+        /// `<out>/<name>-<run id>/`.
+        #[arg(long, value_name = "DIR", requires = "graph")]
+        run_dir: Option<PathBuf>,
         /// No status line.
         #[arg(long)]
         quiet: bool,
@@ -641,17 +645,20 @@ fn main() -> Result<()> {
             }
             macflow::runtime::bench_ipc::echo(transport, strategy, agent, run_id, &dir, spin_us)
         }
-        Some(Command::Run { graph: Some(graph), prepare: true, .. }) => {
-            let p = macflow::runtime::supervisor::prepare(&graph, true)?;
+        Some(Command::Run { graph: Some(graph), prepare: true, run_dir, .. }) => {
+            let p = macflow::runtime::supervisor::prepare_in(&graph, run_dir.as_deref(), true)?;
             for c in p.commands() {
                 println!("{c}");
             }
             Ok(())
         }
-        Some(Command::Run { graph, resume, quiet, .. }) => {
+        Some(Command::Run { graph, resume, quiet, run_dir, .. }) => {
             let r = match (graph, resume) {
                 (_, Some(run_dir)) => macflow::runtime::supervisor::resume(&run_dir, !quiet)?,
-                (Some(graph), None) => macflow::runtime::supervisor::run(&graph, !quiet)?,
+                (Some(graph), None) => match run_dir {
+                    Some(dir) => macflow::runtime::supervisor::run_in(&graph, &dir, !quiet)?,
+                    None => macflow::runtime::supervisor::run(&graph, !quiet)?,
+                },
                 (None, None) => bail!("macflow run needs a graph file or --resume <run dir>"),
             };
             let prof = macflow::runtime::latency::Profile {
@@ -660,11 +667,9 @@ fn main() -> Result<()> {
                 ..Default::default()
             };
             println!("{}", macflow::runtime::latency::table(&prof));
-            let fmt = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{v:.2}"));
             println!(
-                "eval return before fine-tuning {}, after {}; restarts {}; {:.0} s; report {}",
-                fmt(r.eval_return_before),
-                fmt(r.eval_return_after),
+                "{}; restarts {}; {:.0} s; report {}",
+                phase_ends(&r.evals),
                 r.restarts.len(),
                 r.seconds,
                 r.run_dir.join("report.json").display()
@@ -674,6 +679,8 @@ fn main() -> Result<()> {
         Some(Command::Profile { run_dir }) => {
             let prof = macflow::runtime::supervisor::write_profile(&run_dir)?;
             println!("{}", macflow::runtime::latency::table(&prof));
+            let evals = macflow::eval::EvalLog::open(&run_dir)?;
+            println!("{}", phase_ends(&macflow::eval::PhaseEnds::of(evals.rows())));
             println!(
                 "wrote {} and {}",
                 run_dir.join("profile.json").display(),
@@ -682,4 +689,15 @@ fn main() -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// The evaluation returns either side of the offline/online switch, in one line.
+fn phase_ends(e: &macflow::eval::PhaseEnds) -> String {
+    let fmt = |x: Option<f64>| x.map_or("n/a".to_string(), |v| format!("{v:.2}"));
+    format!(
+        "eval return at the end of offline {}, best online {}, final online {}",
+        fmt(e.offline_end),
+        fmt(e.online_best),
+        fmt(e.online_end)
+    )
 }

@@ -134,6 +134,29 @@ impl EvalRow {
     }
 }
 
+/// A run's evaluations on either side of the offline/online switch: what the paper's RQ3
+/// compares (the return when fine-tuning starts and where it ends).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PhaseEnds {
+    /// The last evaluation of the offline phase (the policy online fine-tuning starts from).
+    pub offline_end: Option<f64>,
+    /// The best evaluation of the online phase.
+    pub online_best: Option<f64>,
+    /// The last evaluation of the online phase.
+    pub online_end: Option<f64>,
+}
+
+impl PhaseEnds {
+    pub fn of(rows: &[EvalRow]) -> Self {
+        let phase = |p: EvalPhase| rows.iter().filter(move |r| r.phase == p).map(|r| r.mean_return);
+        PhaseEnds {
+            offline_end: phase(EvalPhase::Offline).last(),
+            online_best: phase(EvalPhase::Online).reduce(f64::max),
+            online_end: phase(EvalPhase::Online).last(),
+        }
+    }
+}
+
 /// A run's `evals.csv`, the one place that reads and writes it. Every append rewrites the
 /// (small) file atomically, so a kill leaves the rows before it.
 pub struct EvalLog {
@@ -247,5 +270,25 @@ mod tests {
         let kept: Vec<u64> =
             EvalLog::read(&EvalLog::path(dir.path())).unwrap().iter().map(|r| r.updates).collect();
         assert_eq!(kept, [0, 10]);
+    }
+
+    #[test]
+    fn phase_ends_are_the_last_offline_and_the_best_and_last_online_evaluations() {
+        let row = |phase, updates, mean_return| EvalRow {
+            phase,
+            updates,
+            env_steps: 0,
+            episodes: 1,
+            mean_return,
+            std_return: 0.0,
+            min_return: mean_return,
+            max_return: mean_return,
+        };
+        use EvalPhase::{Offline, Online};
+        let rows = [row(Offline, 0, 1.0), row(Offline, 10, 5.0), row(Online, 20, 9.0), row(Online, 30, 7.0)];
+        let e = PhaseEnds::of(&rows);
+        assert_eq!((e.offline_end, e.online_best, e.online_end), (Some(5.0), Some(9.0), Some(7.0)));
+        let offline_only = PhaseEnds::of(&rows[..2]);
+        assert_eq!((offline_only.offline_end, offline_only.online_end), (Some(5.0), None));
     }
 }

@@ -39,9 +39,16 @@ pub fn learning_curve(
 pub type Curve = (String, Vec<(f64, f64, f64)>);
 
 /// Several learning curves on one chart, each with a band of ± std, in the palette's
-/// colours, with a legend; written atomically.
-pub fn curves(path: &Path, title: &str, x_label: &str, series: &[Curve]) -> Result<()> {
-    draw_curves(path, (900, 560), title, x_label, series, None, false)
+/// colours, with a legend and an optional labelled vertical line (the offline/online
+/// switch); written atomically.
+pub fn curves(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    series: &[Curve],
+    switch: Option<(f64, &str)>,
+) -> Result<()> {
+    draw_curves(path, (900, 560), title, x_label, series, switch, false)
 }
 
 /// The chart both of the above draw: series (a blue one alone, else the palette's) with

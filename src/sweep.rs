@@ -6,11 +6,15 @@
 //! Each cell is an ordinary `macflow train` run (a child process) in
 //! `<out>/<dataset>/<algo>/seed<k>/`, started with `--resume`: a finished cell (it has
 //! `report.json`) is skipped, a cell killed halfway continues from its last evaluation
-//! and ends as an uninterrupted run ([`crate::train`]). A cell that fails writes
+//! and ends as an uninterrupted run ([`crate::train`]). In an offline-to-online sweep
+//! (`[budget.online]`) each cell is instead a `macflow run` process graph (env, one actor
+//! per agent, learner) written to the cell's `graph.toml`, continued with
+//! `macflow run --resume` when it was cut short ([`crate::runtime::supervisor::resume`]),
+//! and the report compares the returns at the end of each phase. A cell that fails writes
 //! `failed.json` with its error and the sweep goes on; a later call retries it. The grid
 //! as resolved (dataset files, envs, overrides) is `<out>/sweep.json`, which the report
 //! reads.
-use crate::eval::{EvalLog, EvalRow};
+use crate::eval::{EvalLog, EvalRow, PhaseEnds};
 use crate::fsutil::atomic_write;
 use anyhow::{Context, Result, bail, ensure};
 use serde::{Deserialize, Serialize};
@@ -54,7 +58,29 @@ pub struct Budget {
     pub hidden: Option<Vec<usize>>,
     #[serde(default = "default_log_every")]
     pub log_every: usize,
+    /// Present: an offline-to-online sweep, `steps` offline updates then this online phase.
+    #[serde(default)]
+    pub online: Option<Online>,
 }
+
+/// The online phase every cell of an offline-to-online sweep shares (`[budget.online]`).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Online {
+    /// Env steps of online fine-tuning.
+    pub steps: usize,
+    /// Further keys of the graph's `[phases]` (`lockstep`, `learning_starts`,
+    /// `updates_per_step`, `offline_fraction`, ...); the ones `[budget]` sets are refused.
+    #[serde(default)]
+    pub phases: toml::Table,
+    /// The graph's `[runtime]`.
+    #[serde(default)]
+    pub runtime: toml::Table,
+}
+
+/// The graph's `[phases]` keys an offline-to-online sweep sets from `[budget]`.
+const BUDGET_PHASES: [&str; 5] =
+    ["offline_steps", "online_steps", "batch_size", "eval_every", "eval_episodes"];
 
 fn default_log_every() -> usize {
     1000
@@ -148,14 +174,62 @@ impl Grid {
                 .with_context(|| format!("{at}: algos[{i}] ({})", a.algo))?;
             algos.push(AlgoCell { name, algo: a.algo.clone(), overrides });
         }
-        Ok(Grid {
+        if let Some(online) = &b.online {
+            ensure!(online.steps > 0, "{at}: budget.online.steps must be positive");
+            if let Some(k) = BUDGET_PHASES.iter().find(|k| online.phases.contains_key(**k)) {
+                bail!("{at}: budget.online.phases.{k} is set by [budget]; remove it");
+            }
+        }
+        let grid = Grid {
             source: path.to_path_buf(),
             out: file.out.clone(),
             budget: file.budget.clone(),
             datasets,
             algos,
             seeds: file.seeds,
-        })
+        };
+        if grid.budget.online.is_some() {
+            // Every column's graph is checked as `macflow run` would check it (an unknown
+            // phases key, an algorithm that cannot fine-tune online, ...).
+            for cell in grid.cells(&grid.out).iter().filter(|c| c.dataset == 0 && c.seed == grid.seeds[0]) {
+                let what =
+                    format!("{at}: algos[{}] ({}) as a process graph", cell.algo, grid.algos[cell.algo].name);
+                let graph: crate::runtime::graph::Graph =
+                    toml::Value::Table(grid.cell_graph(cell)?).try_into().with_context(|| what.clone())?;
+                graph.validate(path).with_context(|| what.clone())?;
+            }
+        }
+        Ok(grid)
+    }
+
+    /// The process graph of an offline-to-online cell (its `graph.toml`): the cell's env,
+    /// dataset, algorithm and seed, `[budget]`'s phases and `[budget.online]`'s.
+    pub fn cell_graph(&self, cell: &Cell) -> Result<toml::Table> {
+        let (ds, algo, b) = (&self.datasets[cell.dataset], &self.algos[cell.algo], &self.budget);
+        let online = b.online.as_ref().context("not an offline-to-online sweep")?;
+        let int = |v: usize| toml::Value::Integer(v as i64);
+        let mut phases = online.phases.clone();
+        for (k, v) in
+            BUDGET_PHASES.iter().zip([b.steps, online.steps, b.batch_size, b.eval_every, b.eval_episodes])
+        {
+            phases.insert(k.to_string(), int(v));
+        }
+        // Each evaluation is also a resume point, as in a training cell.
+        phases.entry("checkpoint_every").or_insert(int(b.eval_every));
+        let mut dataset = toml::Table::new();
+        dataset.insert("path".into(), ds.file.display().to_string().into());
+        let mut g = toml::Table::new();
+        g.insert("name".into(), format!("{}-seed{}", algo.name, cell.seed).into());
+        g.insert("env".into(), ds.env.clone().into());
+        g.insert("agent_obsk".into(), int(ds.agent_obsk));
+        g.insert("algo".into(), algo.algo.clone().into());
+        g.insert("algo_config".into(), toml::Value::try_from(&algo.overrides).context("algo config")?);
+        g.insert("seed".into(), toml::Value::Integer(cell.seed as i64));
+        g.insert("out".into(), cell.dir.display().to_string().into());
+        g.insert("dataset".into(), dataset.into());
+        g.insert("phases".into(), phases.into());
+        g.insert("runtime".into(), online.runtime.clone().into());
+        Ok(g)
     }
 
     /// Every cell, seed-major, then dataset, then algorithm: a grid cut short holds whole
@@ -166,7 +240,8 @@ impl Grid {
             for (d, ds) in self.datasets.iter().enumerate() {
                 for (a, algo) in self.algos.iter().enumerate() {
                     let dir = out.join(folder(&ds.name)).join(&algo.name).join(format!("seed{seed}"));
-                    cells.push(Cell { dataset: d, algo: a, seed, dir });
+                    let graph = self.budget.online.is_some();
+                    cells.push(Cell { dataset: d, algo: a, seed, dir, graph });
                 }
             }
         }
@@ -222,6 +297,8 @@ pub struct Cell {
     pub algo: usize,
     pub seed: u64,
     pub dir: PathBuf,
+    /// A `macflow run` process graph (offline-to-online), not a `macflow train` run.
+    pub graph: bool,
 }
 
 /// Where a cell stands.
@@ -239,7 +316,13 @@ pub enum CellStatus {
 
 impl Cell {
     pub fn status(&self) -> CellStatus {
-        if self.dir.join("report.json").exists() {
+        // A graph writes report.json at every launch; it is done once its learner finished.
+        let done = if self.graph {
+            crate::runtime::supervisor::is_complete(&self.dir)
+        } else {
+            self.dir.join("report.json").exists()
+        };
+        if done {
             return CellStatus::Done;
         }
         if let Ok(text) = std::fs::read_to_string(self.dir.join(FAILED)) {
@@ -250,6 +333,26 @@ impl Cell {
             return CellStatus::Failed { error };
         }
         if self.dir.join("evals.csv").exists() { CellStatus::Running } else { CellStatus::Pending }
+    }
+
+    /// The `macflow` arguments that run (or continue) this cell; a graph cell's
+    /// `graph.toml` is written here.
+    fn args(&self, grid: &Grid) -> Result<Vec<String>> {
+        if !self.graph {
+            return Ok(self.train_args(grid));
+        }
+        let dir = self.dir.display().to_string();
+        if crate::runtime::graph::RunInfo::path(&self.dir).exists() {
+            return Ok(vec!["run".into(), "--quiet".into(), "--resume".into(), dir]);
+        }
+        let graph_file = self.dir.join("graph.toml");
+        atomic_write(&graph_file, toml::to_string(&grid.cell_graph(self)?)?.as_bytes())?;
+        Ok(vec!["run".into(), "--quiet".into(), graph_file.display().to_string(), "--run-dir".into(), dir])
+    }
+
+    /// The file the cell's process writes its output to.
+    fn log(&self) -> PathBuf {
+        self.dir.join(if self.graph { "run.log" } else { "train.log" })
     }
 
     /// The `macflow train` arguments of this cell.
@@ -311,13 +414,10 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
             let Some(cell) = queue.next() else { break };
             std::fs::create_dir_all(&cell.dir)?;
             let _ = std::fs::remove_file(cell.dir.join(FAILED));
-            let log = std::fs::File::create(cell.dir.join("train.log"))?;
+            let log = std::fs::File::create(cell.log())?;
             let mut cmd = std::process::Command::new(exe);
             // The error line, not a backtrace, is what failed.json keeps.
-            cmd.args(cell.train_args(grid))
-                .env("RUST_LIB_BACKTRACE", "0")
-                .stdout(log.try_clone()?)
-                .stderr(log);
+            cmd.args(cell.args(grid)?).env("RUST_LIB_BACKTRACE", "0").stdout(log.try_clone()?).stderr(log);
             die_with_parent(&mut cmd);
             running.push((
                 cell,
@@ -342,11 +442,22 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
             );
             let minutes = t0.elapsed().as_secs_f64() / 60.0;
             if status.success() {
-                let score = final_score(&cell.dir).map(|s| format!("{s:.2}")).unwrap_or_else(|_| "?".into());
-                say(&bar, format!("done   {label}: final return {score} ({minutes:.1} min)"));
+                let rows = EvalLog::open(&cell.dir).map(|l| l.rows().to_vec()).unwrap_or_default();
+                let f = |x: Option<f64>| x.map(|s| format!("{s:.2}")).unwrap_or_else(|| "?".into());
+                let score = if cell.graph {
+                    let e = PhaseEnds::of(&rows);
+                    format!(
+                        "return {} at the end of offline, {} at the end of online",
+                        f(e.offline_end),
+                        f(e.online_end)
+                    )
+                } else {
+                    format!("final return {}", f(rows.last().map(|r| r.mean_return)))
+                };
+                say(&bar, format!("done   {label}: {score} ({minutes:.1} min)"));
             } else {
                 failed += 1;
-                let log = std::fs::read_to_string(cell.dir.join("train.log")).unwrap_or_default();
+                let log = std::fs::read_to_string(cell.log()).unwrap_or_default();
                 let error = log
                     .lines()
                     .find_map(|l| l.strip_prefix("Error: "))
@@ -393,11 +504,6 @@ fn die_with_parent(cmd: &mut std::process::Command) {
     }
 }
 
-fn final_score(dir: &Path) -> Result<f64> {
-    let rows = EvalLog::open(dir)?.rows().to_vec();
-    rows.last().map(|r| r.mean_return).context("no evaluation")
-}
-
 /// The machine a finished cell trained on, as its `report.json` records it ("unrecorded" for
 /// reports written before the field existed).
 fn cell_machine(dir: &Path) -> Result<String> {
@@ -426,6 +532,34 @@ pub struct Entry {
     pub two_std: Option<f64>,
     pub mean_last3: Option<f64>,
     pub two_std_last3: Option<f64>,
+    /// Offline-to-online sweeps only: each seed's return at the end of the offline phase,
+    /// at the end of the online phase, and the online one minus the offline one.
+    pub o2o: Option<O2oEntry>,
+}
+
+/// An entry's returns either side of the offline/online switch (the paper's RQ3).
+#[derive(Clone, Debug, Serialize)]
+pub struct O2oEntry {
+    pub offline_end: Scores,
+    pub online_end: Scores,
+    pub improvement: Scores,
+}
+
+/// One figure of each seed (None while the seed is not done), with the mean and two
+/// standard deviations once every seed is done.
+#[derive(Clone, Debug, Serialize)]
+pub struct Scores {
+    pub seeds: BTreeMap<u64, Option<f64>>,
+    pub mean: Option<f64>,
+    pub two_std: Option<f64>,
+}
+
+impl Scores {
+    fn of(seeds: BTreeMap<u64, Option<f64>>) -> Scores {
+        let all: Option<Vec<f64>> = seeds.values().cloned().collect();
+        let (mean, two_std) = all.map(|v| mean_two_std(&v)).unzip();
+        Scores { seeds, mean, two_std }
+    }
 }
 
 /// `mean` and `2·std` (population) of `xs`.
@@ -465,6 +599,7 @@ pub fn report(out: &Path) -> Result<Results> {
         for (a, algo) in grid.algos.iter().enumerate() {
             let mine: Vec<&Cell> = cells.iter().filter(|c| c.dataset == d && c.algo == a).collect();
             let (mut scores, mut last3, mut status) = (BTreeMap::new(), BTreeMap::new(), BTreeMap::new());
+            let mut ends: BTreeMap<u64, Option<PhaseEnds>> = BTreeMap::new();
             let mut runs: Vec<Vec<EvalRow>> = Vec::new();
             for c in &mine {
                 let st = c.status();
@@ -480,15 +615,25 @@ pub fn report(out: &Path) -> Result<Results> {
                     c.seed,
                     (done && !tail.is_empty()).then(|| tail.iter().sum::<f64>() / tail.len() as f64),
                 );
+                ends.insert(c.seed, done.then(|| PhaseEnds::of(&rows)));
                 status.insert(c.seed, st);
                 if done {
                     runs.push(rows);
                     machines.insert(cell_machine(&c.dir)?);
                 }
             }
-            let all = |m: &BTreeMap<u64, Option<f64>>| -> Option<Vec<f64>> { m.values().cloned().collect() };
-            let (mean, two_std) = all(&scores).map(|v| mean_two_std(&v)).unzip();
-            let (mean_last3, two_std_last3) = all(&last3).map(|v| mean_two_std(&v)).unzip();
+            let final_scores = Scores::of(scores.clone());
+            let last3_scores = Scores::of(last3.clone());
+            let o2o = grid.budget.online.is_some().then(|| {
+                let per_seed = |f: fn(&PhaseEnds) -> Option<f64>| -> Scores {
+                    Scores::of(ends.iter().map(|(&k, e)| (k, e.as_ref().and_then(f))).collect())
+                };
+                O2oEntry {
+                    offline_end: per_seed(|e| e.offline_end),
+                    online_end: per_seed(|e| e.online_end),
+                    improvement: per_seed(|e| Some(e.online_end? - e.offline_end?)),
+                }
+            });
             // Curve: mean and std over the finished seeds at each evaluation they share.
             if !runs.is_empty() {
                 let len = runs.iter().map(Vec::len).min().unwrap_or(0);
@@ -507,10 +652,11 @@ pub fn report(out: &Path) -> Result<Results> {
                 scores,
                 scores_last3: last3,
                 status,
-                mean,
-                two_std,
-                mean_last3,
-                two_std_last3,
+                mean: final_scores.mean,
+                two_std: final_scores.two_std,
+                mean_last3: last3_scores.mean,
+                two_std_last3: last3_scores.two_std,
+                o2o,
             });
         }
     }
@@ -524,14 +670,18 @@ pub fn report(out: &Path) -> Result<Results> {
     };
     atomic_write(&out.join("results.json"), serde_json::to_string_pretty(&results)?.as_bytes())?;
     atomic_write(&out.join("results.csv"), results_csv(&results)?.as_bytes())?;
-    atomic_write(&out.join("results.md"), results_md(&results).as_bytes())?;
+    let md = if results.budget.online.is_some() { o2o_md(&results) } else { results_md(&results) };
+    atomic_write(&out.join("results.md"), md.as_bytes())?;
+    let switch =
+        grid.budget.online.is_some().then_some((grid.budget.steps as f64, "online fine-tuning starts"));
     for (d, series) in curves {
         let name = folder(&grid.datasets[d].name).display().to_string().replace('/', "-");
         crate::plot::curves(
             &out.join(format!("curves-{name}.png")),
             &format!("{} (mean ± std over seeds)", grid.datasets[d].name),
-            "gradient step",
+            if switch.is_some() { "gradient step (offline, then online)" } else { "gradient step" },
             &series,
+            switch,
         )?;
     }
     Ok(results)
@@ -549,11 +699,24 @@ fn results_csv(r: &Results) -> Result<String> {
         "mean_last3",
         "two_std_last3",
         "dataset_return",
+        "offline_end_mean",
+        "offline_end_two_std",
+        "online_end_mean",
+        "online_end_two_std",
+        "improvement_mean",
+        "improvement_two_std",
     ])?;
     let f = |x: Option<f64>| x.map(|v| format!("{v}")).unwrap_or_default();
     for e in &r.entries {
         let done = e.status.values().filter(|s| **s == CellStatus::Done).count();
         let ds = r.datasets.iter().find(|d| d.name == e.dataset).map(|d| d.mean_return);
+        let o2o = |pick: fn(&O2oEntry) -> &Scores| -> [String; 2] {
+            let s = e.o2o.as_ref().map(pick);
+            [f(s.and_then(|s| s.mean)), f(s.and_then(|s| s.two_std))]
+        };
+        let [off_m, off_s] = o2o(|o| &o.offline_end);
+        let [on_m, on_s] = o2o(|o| &o.online_end);
+        let [d_m, d_s] = o2o(|o| &o.improvement);
         w.write_record([
             e.dataset.clone(),
             e.algo.clone(),
@@ -564,63 +727,121 @@ fn results_csv(r: &Results) -> Result<String> {
             f(e.mean_last3),
             f(e.two_std_last3),
             f(ds),
+            off_m,
+            off_s,
+            on_m,
+            on_s,
+            d_m,
+            d_s,
         ])?;
     }
     Ok(String::from_utf8(w.into_inner()?)?)
 }
 
-/// The table: a row per dataset, a column per algorithm, `mean ± 2std` of the final
-/// evaluations, best in bold and second underlined; unfinished entries say so.
-fn results_md(r: &Results) -> String {
-    let mut s = String::new();
+/// The budget line above a table.
+fn budget_line(r: &Results) -> String {
     let b = &r.budget;
-    s.push_str(&format!(
-        "Final evaluation return, mean ± two standard deviations over seeds {:?}; {} updates, batch {}, hidden {}, {} episodes every {} updates.\n\n",
-        r.seeds,
-        b.steps,
+    format!(
+        "batch {}, hidden {}, {} episodes every {} updates",
         b.batch_size,
         b.hidden.as_ref().map(|h| format!("{h:?}")).unwrap_or_else(|| "each algorithm's default".into()),
         b.eval_episodes,
         b.eval_every
-    ));
+    )
+}
+
+/// The entries of dataset `ds`, in the columns' order.
+fn row<'a>(r: &'a Results, ds: &DatasetCell) -> Vec<&'a Entry> {
+    r.algos
+        .iter()
+        .map(|a| r.entries.iter().find(|e| e.dataset == ds.name && &e.algo == a).expect("entry"))
+        .collect()
+}
+
+/// `mean ± 2std` of `scores`, in bold if it is the best of `among` and underlined if the
+/// second; an unfinished entry says how far its seeds are.
+fn score_cell(e: &Entry, scores: (Option<f64>, Option<f64>), among: &[Option<f64>]) -> String {
+    let mut ranked: Vec<f64> = among.iter().flatten().copied().collect();
+    ranked.sort_by(|x, y| y.total_cmp(x));
+    match scores {
+        (Some(m), Some(t)) => {
+            let text = format!("{m:.1} ± {t:.1}");
+            if ranked.first() == Some(&m) {
+                format!("**{text}**")
+            } else if ranked.get(1) == Some(&m) {
+                format!("<u>{text}</u>")
+            } else {
+                text
+            }
+        }
+        _ => {
+            let failed = e.status.values().filter(|s| matches!(s, CellStatus::Failed { .. })).count();
+            let done = e.status.values().filter(|s| **s == CellStatus::Done).count();
+            if failed > 0 {
+                format!("failed ({failed} of {})", e.status.len())
+            } else {
+                format!("running ({done} of {} done)", e.status.len())
+            }
+        }
+    }
+}
+
+fn machines_line(r: &Results) -> String {
+    if r.machines.is_empty() { String::new() } else { format!("\nTrained on: {}.\n", r.machines.join("; ")) }
+}
+
+/// The table: a row per dataset, a column per algorithm, `mean ± 2std` of the final
+/// evaluations, best in bold and second underlined; unfinished entries say so.
+fn results_md(r: &Results) -> String {
+    let mut s = format!(
+        "Final evaluation return, mean ± two standard deviations over seeds {:?}; {} updates, {}.\n\n",
+        r.seeds,
+        r.budget.steps,
+        budget_line(r)
+    );
     s.push_str(&format!("| dataset | dataset return | {} |\n", r.algos.join(" | ")));
     s.push_str(&format!("| --- | --- |{}\n", " --- |".repeat(r.algos.len())));
     for ds in &r.datasets {
-        let row: Vec<&Entry> = r
-            .algos
-            .iter()
-            .map(|a| r.entries.iter().find(|e| e.dataset == ds.name && &e.algo == a).expect("entry"))
-            .collect();
-        let mut ranked: Vec<f64> = row.iter().filter_map(|e| e.mean).collect();
-        ranked.sort_by(|x, y| y.total_cmp(x));
-        let cells: Vec<String> = row
-            .iter()
-            .map(|e| match (e.mean, e.two_std) {
-                (Some(m), Some(t)) => {
-                    let text = format!("{m:.1} ± {t:.1}");
-                    if ranked.first() == Some(&m) {
-                        format!("**{text}**")
-                    } else if ranked.get(1) == Some(&m) {
-                        format!("<u>{text}</u>")
-                    } else {
-                        text
-                    }
-                }
-                _ => {
-                    let failed = e.status.values().filter(|s| matches!(s, CellStatus::Failed { .. })).count();
-                    let done = e.status.values().filter(|s| **s == CellStatus::Done).count();
-                    if failed > 0 {
-                        format!("failed ({failed} of {})", e.status.len())
-                    } else {
-                        format!("running ({done} of {} done)", e.status.len())
-                    }
-                }
-            })
-            .collect();
+        let row = row(r, ds);
+        let means: Vec<Option<f64>> = row.iter().map(|e| e.mean).collect();
+        let cells: Vec<String> = row.iter().map(|e| score_cell(e, (e.mean, e.two_std), &means)).collect();
         s.push_str(&format!("| {} | {:.1} | {} |\n", ds.name, ds.mean_return, cells.join(" | ")));
     }
-    if !r.machines.is_empty() {
-        s.push_str(&format!("\nTrained on: {}.\n", r.machines.join("; ")));
+    s + &machines_line(r)
+}
+
+/// The offline-to-online table: a row per dataset and algorithm, with the return at the
+/// end of the offline phase, at the end of the online phase and their difference; in
+/// each dataset the best online end and the best difference in bold, the second
+/// underlined.
+fn o2o_md(r: &Results) -> String {
+    let online = r.budget.online.as_ref().expect("an offline-to-online sweep");
+    let mut s = format!(
+        "Evaluation return at the end of the offline phase ({} updates) and of the online phase ({} env \
+         steps), mean ± two standard deviations over seeds {:?}; {}.\n\n",
+        r.budget.steps,
+        online.steps,
+        r.seeds,
+        budget_line(r)
+    );
+    s.push_str("| dataset | dataset return | algorithm | offline end | online end | online − offline |\n");
+    s.push_str("| --- | --- | --- | --- | --- | --- |\n");
+    for ds in &r.datasets {
+        let row = row(r, ds);
+        let scores = |e: &Entry, pick: fn(&O2oEntry) -> &Scores| {
+            e.o2o.as_ref().map(pick).map_or((None, None), |s| (s.mean, s.two_std))
+        };
+        let online_ends: Vec<Option<f64>> = row.iter().map(|e| scores(e, |o| &o.online_end).0).collect();
+        let gains: Vec<Option<f64>> = row.iter().map(|e| scores(e, |o| &o.improvement).0).collect();
+        for e in &row {
+            let offline = score_cell(e, scores(e, |o| &o.offline_end), &[]);
+            let online = score_cell(e, scores(e, |o| &o.online_end), &online_ends);
+            let gain = score_cell(e, scores(e, |o| &o.improvement), &gains);
+            s.push_str(&format!(
+                "| {} | {:.1} | {} | {offline} | {online} | {gain} |\n",
+                ds.name, ds.mean_return, e.algo
+            ));
+        }
     }
-    s
+    s + &machines_line(r)
 }

@@ -170,7 +170,7 @@ fn offline_then_online_through_real_processes() {
     let checkpoints = timeline["checkpoints_s"].as_array().unwrap().len();
     assert!((3..=4).contains(&checkpoints), "{timeline}");
     assert!(report["latency"]["agent_0"]["breakdown"]["round_trip_us"].as_f64().unwrap() > 0.0);
-    assert!(text.contains("agent_5") && text.contains("eval return before fine-tuning"));
+    assert!(text.contains("agent_5") && text.contains("eval return at the end of offline"));
     // `macflow profile` rebuilds the same table from the histograms.
     let out = Command::new(env!("CARGO_BIN_EXE_macflow")).arg("profile").arg(&run).output().unwrap();
     assert!(out.status.success() && String::from_utf8_lossy(&out.stdout).contains("agent_0"));

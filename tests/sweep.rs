@@ -183,6 +183,102 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
     assert_eq!(cut["entries"], r["entries"], "the resumed sweep's results differ");
 }
 
+/// `sweep` made offline-to-online: its budget followed by 60 online env steps with `phases`.
+fn online(sweep: &str, phases: &str) -> String {
+    sweep.replace(
+        "log_every = 10\n",
+        &format!("log_every = 10\n\n[budget.online]\nsteps = 60\nphases = {{ {phases} }}\n"),
+    )
+}
+
+const O2O_SWEEP: &str = r#"
+out = "OUT"
+seeds = [0]
+datasets = ["d.safetensors"]
+
+[budget]
+steps = 40
+eval_every = 20
+eval_episodes = 1
+batch_size = 8
+hidden = [16, 16]
+
+[budget.online]
+steps = 60
+phases = { lockstep = true, learning_starts = 10, publish_every = 5 }
+
+[[algos]]
+algo = "macflow"
+
+[[algos]]
+algo = "matd3bc"
+"#;
+
+/// An offline-to-online sweep runs its cells as process graphs; the report's returns at
+/// the end of each phase are the cells' evaluations, and a sweep killed -9 inside a cell
+/// resumes that run (in lockstep) to the same report.
+#[test]
+fn an_o2o_sweep_reports_each_phase_end_from_its_graphs_and_resumes_after_kill_9() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, _, err) =
+        macflow(&["collect", "--env", "hopper-3x1", "--episodes", "3", "--out", "d.safetensors"], dir.path());
+    assert!(ok, "{err}");
+    std::fs::write(dir.path().join("whole.toml"), O2O_SWEEP.replace("OUT", "whole")).unwrap();
+    let (ok, out, err) = macflow(&["sweep", "whole.toml"], dir.path());
+    assert!(ok, "{out}\n{err}");
+    assert!(out.contains("at the end of offline") && out.contains("online − offline"), "{out}");
+    let whole = dir.path().join("whole");
+    let r = results(&whole.join("results.json"));
+    for (i, algo) in ["macflow", "matd3bc"].iter().enumerate() {
+        let cell = whole.join(format!("d/{algo}/seed0"));
+        assert!(cell.join("graph.toml").is_file() && cell.join("rollouts.safetensors").is_file());
+        // phase, updates, mean return of each evaluation: offline every 20 updates, then
+        // online every 20 updates in all and after the last (50 online updates: 60 env
+        // steps, the first 10 before learning starts).
+        let rows: Vec<(String, u64, f64)> = std::fs::read_to_string(cell.join("evals.csv"))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| {
+                let f: Vec<&str> = l.split(',').collect();
+                (f[0].to_string(), f[1].parse().unwrap(), f[4].parse().unwrap())
+            })
+            .collect();
+        let phases: Vec<(&str, u64)> = rows.iter().map(|(p, u, _)| (p.as_str(), *u)).collect();
+        assert_eq!(
+            phases,
+            [
+                ("offline", 0),
+                ("offline", 20),
+                ("offline", 40),
+                ("online", 60),
+                ("online", 80),
+                ("online", 90)
+            ],
+            "{algo}"
+        );
+        let o2o = &r["entries"][i]["o2o"];
+        let (offline_end, online_end) = (rows[2].2, rows[5].2);
+        assert_eq!(o2o["offline_end"]["mean"].as_f64().unwrap(), offline_end, "{algo}: {o2o}");
+        assert_eq!(o2o["online_end"]["mean"].as_f64().unwrap(), online_end, "{algo}: {o2o}");
+        assert_eq!(o2o["improvement"]["seeds"]["0"].as_f64().unwrap(), online_end - offline_end);
+        assert_eq!(o2o["improvement"]["two_std"].as_f64().unwrap(), 0.0, "one seed");
+    }
+    assert!(whole.join("curves-d.png").is_file());
+
+    // Killed -9 once the first cell's learner has checkpointed, then run again.
+    std::fs::write(dir.path().join("cut.toml"), O2O_SWEEP.replace("OUT", "cut")).unwrap();
+    let first = dir.path().join("cut/d/macflow/seed0");
+    kill_when_written(&["sweep", "cut.toml"], dir.path(), &first.join("learner_state.json"));
+    assert!(!first.join("learner_report.json").exists(), "killed before the cell ended");
+    let (ok, out, err) = macflow(&["sweep", "cut.toml"], dir.path());
+    assert!(ok, "{out}\n{err}");
+    let cut = results(&dir.path().join("cut/results.json"));
+    assert_eq!(cut["entries"], r["entries"], "the resumed sweep's results differ");
+    let report = results(&first.join("report.json"));
+    assert_eq!(report["resumed"], true, "{report}");
+}
+
 #[test]
 fn bad_sweep_files_are_refused_before_anything_runs() {
     let dir = tempfile::tempdir().unwrap();
@@ -200,6 +296,17 @@ fn bad_sweep_files_are_refused_before_anything_runs() {
         ),
         ("an unknown override key", good.replace("lr = 1e30", "learning_rate = 1e30"), "learning_rate"),
         ("an empty seed list", good.replace("seeds = [0, 1]", "seeds = []"), "seeds"),
+        (
+            "an offline-only algorithm in an offline-to-online sweep",
+            online(&good, "lockstep = true").replace("algo = \"flow-bc\"", "algo = \"icq\""),
+            "trains offline only",
+        ),
+        (
+            "a phases key the budget sets",
+            online(&good, "batch_size = 4"),
+            "budget.online.phases.batch_size is set by [budget]",
+        ),
+        ("an unknown phases key", online(&good, "lockstp = true"), "lockstp"),
     ] {
         std::fs::write(dir.path().join("bad.toml"), text).unwrap();
         let (ok, _, err) = macflow(&["sweep", "bad.toml"], dir.path());

@@ -264,14 +264,15 @@ impl AgentPolicy {
                 .iter()
                 .map(|&x| {
                     let e = if std > 0.0 { std * rng.sample::<f32, _>(StandardNormal) } else { 0.0 };
-                    // A tanh policy acts in [-1, 1], mapped onto the box (the identity on
-                    // [-1, 1]); any other acts in the env's units, clipped to the box.
-                    if s.output_tanh {
-                        let u = (x.tanh() + e).clamp(-1.0, 1.0);
-                        ((hi + lo) / 2.0 + (hi - lo) / 2.0 * u) as f64
+                    // Every policy acts in [-1, 1] (a tanh policy through its tanh, any
+                    // other clipped there), mapped onto the box: the identity on [-1, 1]
+                    // (see `unit_box`).
+                    let u = if s.output_tanh {
+                        (x.tanh() + e).clamp(-1.0, 1.0)
                     } else {
-                        (x + e).clamp(lo, hi) as f64
-                    }
+                        (x + e).clamp(-1.0, 1.0)
+                    };
+                    ((hi + lo) / 2.0 + (hi - lo) / 2.0 * u) as f64
                 })
                 .collect();
             Action::Continuous(act)

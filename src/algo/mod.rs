@@ -19,6 +19,7 @@ pub mod omar;
 pub mod omiga;
 pub mod phases;
 pub mod tanh_policy;
+pub mod unit_box;
 
 use crate::data::batch::Batch;
 use crate::env::{Action, EnvSpec};
@@ -149,8 +150,28 @@ pub const ALGORITHMS: &[(&str, &str)] = &[
 ];
 
 /// Builds algorithm `name` for `spec`. `overrides` (JSON object) replaces fields of the
-/// algorithm's config, e.g. `{"hidden": [64, 64]}`; unknown fields are an error.
+/// algorithm's config, e.g. `{"hidden": [64, 64]}`; unknown fields are an error. The
+/// learners that model actions in `[-1, 1]` get an env with other boxes through
+/// [`unit_box::UnitBox`].
 pub fn make(
+    name: &str,
+    spec: &EnvSpec,
+    device: crate::nn::DeviceKind,
+    seed: u64,
+    overrides: Option<&serde_json::Value>,
+) -> Result<Box<dyn Algorithm>> {
+    let in_unit_box =
+        name.starts_with("macflow") || ["bc", "flow-bc", "diffusion-bc", "ma-fql"].contains(&name);
+    match unit_box::unit_spec(spec) {
+        Some(unit) if in_unit_box => {
+            Ok(Box::new(unit_box::UnitBox::new(build(name, &unit, device, seed, overrides)?, spec)?))
+        }
+        _ => build(name, spec, device, seed, overrides),
+    }
+}
+
+/// [`make`] without the unit-box map.
+fn build(
     name: &str,
     spec: &EnvSpec,
     device: crate::nn::DeviceKind,

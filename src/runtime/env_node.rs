@@ -11,8 +11,8 @@
 use super::graph::{Fallback, RunInfo};
 use super::latency::{Recorder as Latency, Timeline};
 use super::messages::{
-    ActionMsg, EnvStatus, MAX_ACTION, Observation, Stamp, Topics, TransitionHeader, TransitionLayout, now_ns,
-    phase,
+    ActionMsg, EnvStatus, LearnerStatus, MAX_ACTION, Observation, Stamp, Topics, TransitionHeader,
+    TransitionLayout, now_ns, phase,
 };
 use super::ports::{self, CONNECT_EVERY, Ipc, ix};
 use super::wait::{Waiter, Waker};
@@ -83,19 +83,16 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
         .collect();
 
     // Offline phase: nothing to step until the learner goes online.
-    let mut learner = Default::default();
+    let mut learner = LearnerStatus::default();
     loop {
         if ports::stop_requested(&node, Duration::from_millis(20)) {
             return finish(run_dir, &mut lat, Recorder::new(&spec), EnvTally::new(n), true, &info);
         }
-        while let Some(s) = ix(learner_sub.receive(), "learner status")? {
-            learner = *s;
-        }
-        let l: &super::messages::LearnerStatus = &learner;
-        if l.phase == phase::ONLINE {
+        learner = ports::newest(&learner_sub, "learner status")?.unwrap_or(learner);
+        if learner.phase == phase::ONLINE {
             break;
         }
-        if l.phase == phase::DONE {
+        if learner.phase == phase::DONE {
             return finish(run_dir, &mut lat, Recorder::new(&spec), EnvTally::new(n), false, &info);
         }
     }
@@ -130,11 +127,8 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
         }
         let mut last_connect = Instant::now();
         loop {
-            while let Some(s) = ix(learner_sub.receive(), "learner status")? {
-                learner = *s;
-            }
-            let l: &super::messages::LearnerStatus = &learner;
-            if l.updates >= owed || l.phase == phase::DONE {
+            learner = ports::newest(&learner_sub, "learner status")?.unwrap_or(learner);
+            if learner.updates >= owed || learner.phase == phase::DONE {
                 break;
             }
             // A restarted learner's subscriber is connected (and handed the history of

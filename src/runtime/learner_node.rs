@@ -18,9 +18,7 @@
 //! uninterrupted run exactly.
 use super::graph::{Phases, RunInfo};
 use super::latency::{LearnerEvents, Recorder as Latency};
-use super::messages::{
-    LearnerStatus, PROTOCOL_VERSION, Topics, TransitionHeader, TransitionLayout, now_ns, phase,
-};
+use super::messages::{LearnerStatus, Topics, TransitionHeader, TransitionLayout, now_ns, phase};
 use super::ports::{self, CONNECT_EVERY, ix};
 use super::replay::ReplayBuffer;
 use super::weights::{Published, WeightsPublisher};
@@ -409,9 +407,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
                     Err(RecvTimeoutError::Disconnected) => bail!("the transition receiver stopped"),
                 }
             }
-            while let Some(s) = ix(env_status.receive(), "env status")? {
-                env_finished |= s.finished != 0;
-            }
+            env_finished |= ports::newest(&env_status, "env status")?.is_some_and(|s| s.finished != 0);
             if update_due(&replay, received, l.state.online_updates) {
                 let batch = replay.sample(
                     p.batch_size,
@@ -582,10 +578,7 @@ fn spawn_receiver(
             let mut any = false;
             while let Some(s) = ix(sub.receive(), "receive transition")? {
                 let h = *s.user_header();
-                ensure!(
-                    h.stamp.protocol == PROTOCOL_VERSION && h.stamp.run_id == run_id,
-                    "foreign transition"
-                );
+                h.stamp.check(run_id).context("transition")?;
                 ensure!(
                     s.payload().len() == layout.len(),
                     "transition of {} values, expected {}",

@@ -189,6 +189,19 @@ fn latest<T: std::fmt::Debug + ZeroCopySend>(node: &Node<Ipc>, s: &str) -> Resul
     )
 }
 
+/// The newest value a status subscriber holds, if any arrived since the last call (older
+/// ones are dropped: a status topic's reader wants only the latest).
+pub fn newest<T: std::fmt::Debug + ZeroCopySend + Copy>(
+    sub: &iceoryx2::port::subscriber::Subscriber<Ipc, T, ()>,
+    what: &str,
+) -> Result<Option<T>> {
+    let mut last = None;
+    while let Some(s) = ix(sub.receive(), what)? {
+        last = Some(*s);
+    }
+    Ok(last)
+}
+
 pub fn learner_status(node: &Node<Ipc>, t: &Topics) -> Result<PortFactory<Ipc, LearnerStatus, ()>> {
     latest(node, &t.learner_status())
 }

@@ -56,6 +56,16 @@ pub struct RunReport {
     #[serde(default)]
     pub resumed: bool,
     pub seconds: f64,
+    /// The CPU the learner trained on ([`crate::bench::machine`]).
+    #[serde(default)]
+    pub machine: String,
+    /// Whether that CPU has AMX (a `matmul = "bf16"` learner ran f32 products without it).
+    #[serde(default)]
+    pub amx: bool,
+    /// From `evals.csv`: the return at the end of the offline phase, the best and the last
+    /// online one.
+    #[serde(default)]
+    pub evals: crate::eval::PhaseEnds,
 }
 
 struct Proc {
@@ -291,12 +301,8 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
             interrupted = true;
             break None;
         }
-        while let Some(s) = ix(env_status.receive(), "env status")? {
-            es = *s;
-        }
-        while let Some(s) = ix(learner_status.receive(), "learner status")? {
-            ls = *s;
-        }
+        es = ports::newest(&env_status, "env status")?.unwrap_or(es);
+        ls = ports::newest(&learner_status, "learner status")?.unwrap_or(ls);
         let mut fatal = None;
         for p in procs.iter_mut().filter(|p| !p.done) {
             let Some(status) = p.child.try_wait()? else { continue };
@@ -513,6 +519,9 @@ fn summarize(
         dead_nodes_cleaned,
         resumed,
         seconds: start.elapsed().as_secs_f64(),
+        machine: crate::bench::machine(),
+        amx: crate::nn::amx::available(),
+        evals: crate::eval::PhaseEnds::of(crate::eval::EvalLog::open(run_dir)?.rows()),
     };
     crate::fsutil::atomic_write(
         &run_dir.join("report.json"),
