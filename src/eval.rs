@@ -150,9 +150,9 @@ impl PhaseEnds {
     pub fn of(rows: &[EvalRow]) -> Self {
         let phase = |p: EvalPhase| rows.iter().filter(move |r| r.phase == p).map(|r| r.mean_return);
         PhaseEnds {
-            offline_end: phase(EvalPhase::Offline).last(),
+            offline_end: phase(EvalPhase::Offline).next_back(),
             online_best: phase(EvalPhase::Online).reduce(f64::max),
-            online_end: phase(EvalPhase::Online).last(),
+            online_end: phase(EvalPhase::Online).next_back(),
         }
     }
 }

@@ -241,9 +241,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         let t0 = std::time::Instant::now();
         last = crate::nn::on_compute_pool(|| algo.update(&batch, &mut rng))?;
         update_seconds += t0.elapsed().as_secs_f64();
-        if let Some((k, v)) = last.iter().find(|(_, v)| !v.is_finite()) {
-            bail!("training diverged at step {step}: {k} = {v}");
-        }
+        crate::algo::ensure_finite(&last, "training", step as u64)?;
         if step % log_every == 0 || step == opts.steps {
             rows.push(last.clone());
             row_steps.push(step);

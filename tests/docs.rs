@@ -190,7 +190,8 @@ fn configuration_doc_defaults_are_the_serde_defaults() {
     }
 }
 
-/// docs/sweeps.md's three key tables (the sweep file, `[budget]`, `[[algos]]`) name exactly
+/// docs/sweeps.md's four key tables (the sweep file, `[budget]`, `[budget.online]`,
+/// `[[algos]]`) name exactly
 /// the keys the sweep file's serde structs have, and `required` exactly the keys without
 /// a default.
 #[test]
@@ -214,7 +215,11 @@ fn sweeps_doc_matches_the_sweep_file() {
             in_table = false;
         }
     }
-    assert_eq!(tables.len(), 3, "{SWEEPS}: expected the sweep file's, [budget]'s and [[algos]]'s tables");
+    assert_eq!(
+        tables.len(),
+        4,
+        "{SWEEPS}: expected the sweep file's, [budget]'s, [budget.online]'s and [[algos]]'s tables"
+    );
     let minimal = r#"
         out = "o"
         seeds = [0]
@@ -224,20 +229,25 @@ fn sweeps_doc_matches_the_sweep_file() {
         eval_every = 1
         eval_episodes = 1
         batch_size = 1
+        [budget.online]
+        steps = 1
         [[algos]]
         algo = "bc"
     "#;
     let file: macflow::sweep::SweepFile = toml::from_str(minimal).unwrap();
     let value = serde_json::to_value(&file).unwrap();
     let keys = |v: &Value| -> BTreeSet<String> { v.as_object().unwrap().keys().cloned().collect() };
-    for (table, fields) in
-        [(&tables[0], &value), (&tables[1], &value["budget"]), (&tables[2], &value["algos"][0])]
-    {
+    for (table, fields) in [
+        (&tables[0], &value),
+        (&tables[1], &value["budget"]),
+        (&tables[2], &value["budget"]["online"]),
+        (&tables[3], &value["algos"][0]),
+    ] {
         let documented: BTreeSet<String> = table.iter().map(|(k, _)| k.clone()).collect();
         assert_eq!(documented, keys(fields), "{SWEEPS}: keys of a table");
     }
     // A key documented as required fails to parse when it is left out, and only those.
-    let sections = ["", "[budget]", "[[algos]]"];
+    let sections = ["", "[budget]", "[budget.online]", "[[algos]]"];
     for (table, section) in tables.iter().zip(sections) {
         for (key, default) in table {
             if key == "budget" || key == "algos" {
@@ -249,7 +259,10 @@ fn sweeps_doc_matches_the_sweep_file() {
                 .filter(|l| {
                     let t = l.trim();
                     if t.starts_with('[') {
-                        current = if t == "[budget]" { "[budget]" } else { "[[algos]]" };
+                        current = match t {
+                            "[budget]" | "[budget.online]" => t,
+                            _ => "[[algos]]",
+                        };
                     }
                     !(current == section && t.starts_with(&format!("{key} =")))
                 })

@@ -31,6 +31,15 @@ use std::path::Path;
 /// Scalar training statistics of one update, by name (losses, Q statistics, ...).
 pub type Metrics = BTreeMap<String, f64>;
 
+/// An error naming the first statistic of update `update` that is not finite: the loss
+/// diverged, and training on would only write NaN weights.
+pub fn ensure_finite(m: &Metrics, what: &str, update: u64) -> Result<()> {
+    match m.iter().find(|(_, v)| !v.is_finite()) {
+        Some((k, v)) => anyhow::bail!("{what} diverged at update {update}: {k} = {v}"),
+        None => Ok(()),
+    }
+}
+
 /// The noise inputs `z` of a policy at evaluation ([`crate::eval::evaluate`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]

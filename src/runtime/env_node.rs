@@ -20,6 +20,9 @@ use crate::data::collect::{Recorder, legal_masks};
 use crate::env::{Action, ActionSpace, EnvOptions, make_env};
 use crate::seeds::{self, Stream};
 use anyhow::{Context, Result, bail};
+use iceoryx2::node::Node;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use rand::Rng;
 use serde::Serialize;
@@ -40,67 +43,221 @@ pub struct EnvReport {
     pub interrupted: bool,
 }
 
+/// The env's services (names and payload types in `messages` and `ports`): per agent an
+/// observation publisher and an action subscriber, the wake-up pair that tells actors a
+/// round's observations are out and the env that actions are in, the transitions to the
+/// learner, and the two status topics.
+struct EnvPorts {
+    /// Every message carries it; an action of another run is dropped.
+    run_id: u64,
+    node: Node<Ipc>,
+    observations: Vec<Publisher<Ipc, Observation, ()>>,
+    actions: Vec<Subscriber<Ipc, ActionMsg, ()>>,
+    observations_ready: Waker,
+    action_ready: Waiter,
+    transitions: Publisher<Ipc, [f32], TransitionHeader>,
+    learner_status: Subscriber<Ipc, LearnerStatus, ()>,
+    env_status: Publisher<Ipc, EnvStatus, ()>,
+}
+
+impl EnvPorts {
+    fn open(info: &RunInfo, n: usize, layout: TransitionLayout) -> Result<Self> {
+        let (g, topics) = (&info.graph, Topics::new(info.run_id));
+        let node = ports::node(&format!("macflow-{:x}-env", info.run_id))?;
+        let mut observations = Vec::with_capacity(n);
+        let mut actions = Vec::with_capacity(n);
+        for i in 0..n {
+            let obs = ports::observation(&node, &topics, i)?.publisher_builder().create();
+            observations.push(ix(obs, "observation publisher")?);
+            actions.push(ix(
+                ports::action(&node, &topics, i)?.subscriber_builder().create(),
+                "action subscriber",
+            )?);
+        }
+        let strategy = g.runtime.wait;
+        let spin = Duration::from_micros(g.runtime.spin_us);
+        let transitions = ports::transitions(&node, &topics, g.phases.online_steps)?
+            .publisher_builder()
+            .initial_max_slice_len(layout.len())
+            .create();
+        Ok(EnvPorts {
+            observations_ready: Waker::new(&node, strategy, &topics.observations_ready())?,
+            action_ready: Waiter::new(&node, strategy, spin, &topics.action_ready())?,
+            transitions: ix(transitions, "transition publisher")?,
+            learner_status: ix(
+                ports::learner_status(&node, &topics)?.subscriber_builder().create(),
+                "learner status",
+            )?,
+            env_status: ix(ports::env_status(&node, &topics)?.publisher_builder().create(), "env status")?,
+            observations,
+            actions,
+            node,
+            run_id: info.run_id,
+        })
+    }
+
+    /// The learner's newest status (`last` if none arrived).
+    fn learner(&self, last: LearnerStatus) -> Result<LearnerStatus> {
+        Ok(ports::newest(&self.learner_status, "learner status")?.unwrap_or(last))
+    }
+
+    /// Offline phase: nothing to step until the learner goes online. Whether it did
+    /// (false: it finished without an online phase, or a stop was requested).
+    fn wait_for_online(&self, learner: &mut LearnerStatus) -> Result<bool> {
+        loop {
+            if ports::stop_requested(&self.node, Duration::from_millis(20)) {
+                return Ok(false);
+            }
+            *learner = self.learner(*learner)?;
+            match learner.phase {
+                phase::ONLINE => return Ok(true),
+                phase::DONE => return Ok(false),
+                _ => {}
+            }
+        }
+    }
+
+    /// Pacing: waits until the learner has made `owed` updates (or finished). False if a
+    /// stop was requested.
+    fn wait_for_learner(&self, owed: u64, learner: &mut LearnerStatus) -> Result<bool> {
+        let mut last_connect = Instant::now();
+        loop {
+            *learner = self.learner(*learner)?;
+            if learner.updates >= owed || learner.phase == phase::DONE {
+                return Ok(!ports::stop_requested(&self.node, Duration::ZERO));
+            }
+            // A restarted learner's subscriber is connected (and handed the history of
+            // transitions) only by a send or an explicit update.
+            if last_connect.elapsed() >= CONNECT_EVERY {
+                ix(self.transitions.update_connections(), "update transition connections")?;
+                last_connect = Instant::now();
+            }
+            if ports::stop_requested(&self.node, Duration::from_micros(200)) {
+                return Ok(false);
+            }
+        }
+    }
+
+    /// Publishes each agent's observation of round `[episode, step, seq]` and wakes the
+    /// actors; returns when each was sent.
+    fn send_observations(
+        &self,
+        [episode, step, seq]: [u64; 3],
+        obs: &[Vec<f64>],
+        legal: &[Option<Vec<bool>>],
+    ) -> Result<Vec<u64>> {
+        let mut sent_ns = Vec::with_capacity(obs.len());
+        for (i, publisher) in self.observations.iter().enumerate() {
+            let mut m = Observation::new(
+                Stamp::new(self.run_id, i, episode, step, seq),
+                &obs[i],
+                legal[i].as_deref(),
+            )?;
+            m.stamp.sent_ns = now_ns();
+            sent_ns.push(m.stamp.sent_ns);
+            ix(publisher.send_copy(m), "send observation")?;
+        }
+        self.observations_ready.wake()?;
+        Ok(sent_ns)
+    }
+
+    /// The actions of round `seq` that arrive before `deadline`, with each agent's latency
+    /// recorded; a late or duplicate action is counted stale and dropped.
+    fn receive_actions(
+        &self,
+        seq: u64,
+        deadline: Instant,
+        spec: &crate::env::EnvSpec,
+        sent_ns: &[u64],
+        rec: &mut RoundLatency,
+        tally: &mut EnvTally,
+    ) -> Result<Vec<Option<Action>>> {
+        let n = self.actions.len();
+        let mut joint: Vec<Option<Action>> = vec![None; n];
+        let mut missing = n;
+        let mut last_connect = Instant::now();
+        self.action_ready.wait_until(deadline, || {
+            // A restarted actor is connected, and handed this round's observation from
+            // the history, only by a send or an explicit update.
+            if last_connect.elapsed() >= CONNECT_EVERY {
+                for p in &self.observations {
+                    ix(p.update_connections(), "update observation connections")?;
+                }
+                last_connect = Instant::now();
+            }
+            for (i, sub) in self.actions.iter().enumerate() {
+                while let Some(s) = ix(sub.receive(), "receive action")? {
+                    let m: &ActionMsg = &s;
+                    let now = now_ns();
+                    if m.stamp.run_id != self.run_id || m.stamp.seq != seq || joint[i].is_some() {
+                        tally.stale += 1;
+                        continue;
+                    }
+                    joint[i] = Some(decode_action(m, &spec.agents[i].action)?);
+                    missing -= 1;
+                    rec.record(i, now, sent_ns[i], m);
+                }
+            }
+            Ok((missing == 0).then_some(()))
+        })?;
+        Ok(joint)
+    }
+}
+
+/// Per agent: the round trip, its IPC part and the action's hop, in the latency
+/// histograms, and every round trip on the timeline.
+struct RoundLatency {
+    lat: Latency,
+    timeline: Timeline,
+    names: Vec<[String; 3]>,
+}
+
+impl RoundLatency {
+    fn open(run_dir: &Path, n: usize) -> Result<Self> {
+        let names = (0..n)
+            .map(|i| {
+                [format!("agent_{i}_round_trip"), format!("agent_{i}_ipc"), format!("agent_{i}_action_hop")]
+            })
+            .collect();
+        Ok(RoundLatency { lat: Latency::open(run_dir, "env")?, timeline: Timeline::open(run_dir)?, names })
+    }
+
+    fn record(&mut self, agent: usize, now: u64, sent_ns: u64, m: &ActionMsg) {
+        let rt = now.saturating_sub(sent_ns);
+        let [round_trip, ipc, hop] = &self.names[agent];
+        self.lat.record_ns(round_trip, rt);
+        self.lat.record_ns(ipc, rt.saturating_sub(m.inference_ns));
+        self.lat.record_ns(hop, now.saturating_sub(m.stamp.sent_ns));
+        self.timeline.record_ns(now, rt);
+    }
+
+    fn save(&mut self) -> Result<()> {
+        self.lat.save()?;
+        self.timeline.save()
+    }
+}
+
 /// The env of the run in `run_dir`; `resume`: a restart after a crash, which continues
 /// the rollouts from the journal ([`Recorder::journaled`]) with the next step number.
 pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
     let info = RunInfo::load(run_dir)?;
     let g = &info.graph;
-    let topics = Topics::new(info.run_id);
-    let node = ports::node(&format!("macflow-{:x}-env", info.run_id))?;
     let mut env = make_env(&g.env, &EnvOptions { agent_obsk: g.agent_obsk })?;
     let spec = env.spec().clone();
     let n = spec.n_agents();
     let layout = TransitionLayout::of(&spec);
-    let strategy = g.runtime.wait;
+    let ports = EnvPorts::open(&info, n, layout)?;
+    let mut rec = RoundLatency::open(run_dir, n)?;
 
-    let mut obs_pub = Vec::with_capacity(n);
-    let mut act_sub = Vec::with_capacity(n);
-    for i in 0..n {
-        obs_pub.push(ix(
-            ports::observation(&node, &topics, i)?.publisher_builder().create(),
-            "observation publisher",
-        )?);
-        act_sub
-            .push(ix(ports::action(&node, &topics, i)?.subscriber_builder().create(), "action subscriber")?);
-    }
-    let obs_wake = Waker::new(&node, strategy, &topics.observations_ready())?;
-    let action_waiter =
-        Waiter::new(&node, strategy, Duration::from_micros(g.runtime.spin_us), &topics.action_ready())?;
-    let trans_pub = ix(
-        ports::transitions(&node, &topics, g.phases.online_steps)?
-            .publisher_builder()
-            .initial_max_slice_len(layout.len())
-            .create(),
-        "transition publisher",
-    )?;
-    let learner_sub =
-        ix(ports::learner_status(&node, &topics)?.subscriber_builder().create(), "learner status")?;
-    let status_pub = ix(ports::env_status(&node, &topics)?.publisher_builder().create(), "env status")?;
-    let mut lat = Latency::open(run_dir, "env")?;
-    let mut timeline = Timeline::open(run_dir)?;
-    let names: Vec<[String; 3]> = (0..n)
-        .map(|i| [format!("agent_{i}_round_trip"), format!("agent_{i}_ipc"), format!("agent_{i}_action_hop")])
-        .collect();
-
-    // Offline phase: nothing to step until the learner goes online.
     let mut learner = LearnerStatus::default();
-    loop {
-        if ports::stop_requested(&node, Duration::from_millis(20)) {
-            return finish(run_dir, &mut lat, Recorder::new(&spec), EnvTally::new(n), true, &info);
-        }
-        learner = ports::newest(&learner_sub, "learner status")?.unwrap_or(learner);
-        if learner.phase == phase::ONLINE {
-            break;
-        }
-        if learner.phase == phase::DONE {
-            return finish(run_dir, &mut lat, Recorder::new(&spec), EnvTally::new(n), false, &info);
-        }
+    if !ports.wait_for_online(&mut learner)? {
+        let stopped = learner.phase != phase::DONE;
+        return finish(run_dir, &mut rec, Recorder::new(&spec), EnvTally::new(n), stopped, &info);
     }
 
     // Every recorded step is journaled; a restarted env picks the rollouts up from the
     // journal (the episode in flight is cut there) and goes on with the next step number,
-    // so the learner sees each number once. Reset seeds are drawn from a fresh stream
-    // per restart, so the new episodes do not replay the first ones.
+    // so the learner sees each number once.
     let journal = run_dir.join(JOURNAL);
     if !resume && journal.exists() {
         bail!("{} exists: this run's env already ran (restart it with --resume)", journal.display());
@@ -110,7 +267,8 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
     let mut tally = EnvTally::new(n);
     let (mut episode, mut step, mut seq) = (record.returns().len() as u64, 0u64, record.len() as u64);
     tally.published = seq;
-    let mut last_actions: Vec<Action> = spec.agents.iter().map(|ag| zero_action(&ag.action)).collect();
+    let zeros = || -> Vec<Action> { spec.agents.iter().map(|ag| zero_action(&ag.action)).collect() };
+    let mut last_actions = zeros();
     // Episode e resets with the seed of its number, so a resumed env starts the episode
     // an uninterrupted one would, and a restarted one never replays an earlier episode.
     let reset_seed = |episode: u64| seeds::rng(g.seed, Stream::EnvReset, episode).random::<u64>();
@@ -119,81 +277,23 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
     let p = &g.phases;
     let mut interrupted = false;
     while (seq as usize) < p.online_steps {
-        // Pacing: wait for the learner to catch up with the updates this step is owed
-        // (`max_lead` steps ago); in lockstep, also for the weights this step acts with.
+        // Pacing: the learner catches up with the updates this step is owed (`max_lead`
+        // steps ago); in lockstep, also with the weights this step acts with.
         let mut owed = p.updates_owed(seq.saturating_sub(p.max_lead as u64));
         if p.lockstep {
             owed = owed.max(p.lockstep_weights(seq));
         }
-        let mut last_connect = Instant::now();
-        loop {
-            learner = ports::newest(&learner_sub, "learner status")?.unwrap_or(learner);
-            if learner.updates >= owed || learner.phase == phase::DONE {
-                break;
-            }
-            // A restarted learner's subscriber is connected (and handed the history of
-            // transitions) only by a send or an explicit update.
-            if last_connect.elapsed() >= CONNECT_EVERY {
-                ix(trans_pub.update_connections(), "update transition connections")?;
-                last_connect = Instant::now();
-            }
-            if ports::stop_requested(&node, Duration::from_micros(200)) {
-                interrupted = true;
-                break;
-            }
-        }
-        if interrupted || ports::stop_requested(&node, Duration::ZERO) {
+        if !ports.wait_for_learner(owed, &mut learner)? {
             interrupted = true;
             break;
         }
         let legal = legal_masks(env.as_ref());
         let state = env.state();
-        let mut sent_ns = vec![0u64; n];
-        for i in 0..n {
-            let mut m = Observation::new(
-                Stamp::new(info.run_id, i, episode, step, seq),
-                &obs[i],
-                legal[i].as_deref(),
-            )?;
-            m.stamp.sent_ns = now_ns();
-            sent_ns[i] = m.stamp.sent_ns;
-            ix(obs_pub[i].send_copy(m), "send observation")?;
-        }
-        obs_wake.wake()?;
-        let mut joint: Vec<Option<Action>> = vec![None; n];
-        let mut missing = n;
-        let until = Instant::now() + deadline;
-        let mut last_connect = Instant::now();
-        action_waiter.wait_until(until, || {
-            // A restarted actor is connected, and handed this round's observation from
-            // the history, only by a send or an explicit update.
-            if last_connect.elapsed() >= CONNECT_EVERY {
-                for p in &obs_pub {
-                    ix(p.update_connections(), "update observation connections")?;
-                }
-                last_connect = Instant::now();
-            }
-            for (i, sub) in act_sub.iter().enumerate() {
-                while let Some(s) = ix(sub.receive(), "receive action")? {
-                    let m: &ActionMsg = &s;
-                    let now = now_ns();
-                    if m.stamp.run_id != info.run_id || m.stamp.seq != seq || joint[i].is_some() {
-                        tally.stale += 1;
-                        continue;
-                    }
-                    joint[i] = Some(decode_action(m, &spec.agents[i].action)?);
-                    missing -= 1;
-                    let rt = now.saturating_sub(sent_ns[i]);
-                    lat.record_ns(&names[i][0], rt);
-                    lat.record_ns(&names[i][1], rt.saturating_sub(m.inference_ns));
-                    lat.record_ns(&names[i][2], now.saturating_sub(m.stamp.sent_ns));
-                    timeline.record_ns(now, rt);
-                }
-            }
-            Ok((missing == 0).then_some(()))
-        })?;
+        let sent_ns = ports.send_observations([episode, step, seq], &obs, &legal)?;
+        let received =
+            ports.receive_actions(seq, Instant::now() + deadline, &spec, &sent_ns, &mut rec, &mut tally)?;
         let mut fallback_agents = 0u32;
-        let joint: Vec<Action> = joint
+        let joint: Vec<Action> = received
             .into_iter()
             .enumerate()
             .map(|(i, act)| {
@@ -208,17 +308,17 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
             })
             .collect();
         let result = env.step(&joint).with_context(|| format!("env step {seq}"))?;
+        let round = Round { episode, step, seq, fallback_agents };
         publish_transition(
-            &trans_pub,
+            &ports.transitions,
             layout,
-            &info,
-            [episode, step, seq],
+            info.run_id,
+            &round,
             &obs,
             &joint,
             &result,
             &legal,
             env.as_ref(),
-            fallback_agents,
         )?;
         // Journaled after the send: a crash between the two makes the restarted env send
         // this step number again (the learner drops the repeat), never skip one.
@@ -232,22 +332,28 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
             episode += 1;
             step = 0;
             obs = env.reset(reset_seed(episode));
-            last_actions = spec.agents.iter().map(|ag| zero_action(&ag.action)).collect();
+            last_actions = zeros();
             tally.last_return = *record.returns().last().unwrap_or(&0.0);
         } else {
             obs = result.obs;
         }
         if seq.is_multiple_of(50) || step == 0 {
-            ix(status_pub.send_copy(tally.status(info.run_id, seq, episode, false)), "env status")?;
+            ix(ports.env_status.send_copy(tally.status(info.run_id, seq, episode, false)), "env status")?;
         }
         if seq.is_multiple_of(2000) {
-            lat.save()?;
-            timeline.save()?;
+            rec.save()?;
         }
     }
-    timeline.save()?;
-    ix(status_pub.send_copy(tally.status(info.run_id, seq, episode, !interrupted)), "env status")?;
-    finish(run_dir, &mut lat, record, tally, interrupted, &info)
+    ix(ports.env_status.send_copy(tally.status(info.run_id, seq, episode, !interrupted)), "env status")?;
+    finish(run_dir, &mut rec, record, tally, interrupted, &info)
+}
+
+/// Which decision round a transition closes, and which agents' actions were fallbacks.
+struct Round {
+    episode: u64,
+    step: u64,
+    seq: u64,
+    fallback_agents: u32,
 }
 
 /// One finished online episode: a row of `<run>/online_episodes.csv`.
@@ -364,19 +470,18 @@ fn decode_action(m: &ActionMsg, space: &ActionSpace) -> Result<Action> {
 
 #[allow(clippy::too_many_arguments)]
 fn publish_transition(
-    publisher: &iceoryx2::port::publisher::Publisher<Ipc, [f32], TransitionHeader>,
+    publisher: &Publisher<Ipc, [f32], TransitionHeader>,
     layout: TransitionLayout,
-    info: &RunInfo,
-    [episode, step, seq]: [u64; 3],
+    run_id: u64,
+    round: &Round,
     obs: &[Vec<f64>],
     joint: &[Action],
     result: &crate::env::Step,
     legal: &[Option<Vec<bool>>],
     env: &dyn crate::env::MultiAgentEnv,
-    fallback_agents: u32,
 ) -> Result<()> {
     let mut sample = ix(publisher.loan_slice_uninit(layout.len()), "loan transition")?;
-    let mut stamp = Stamp::new(info.run_id, 0, episode, step, seq);
+    let mut stamp = Stamp::new(run_id, 0, round.episode, round.step, round.seq);
     stamp.sent_ns = now_ns();
     *sample.user_header_mut() = TransitionHeader {
         stamp,
@@ -387,7 +492,7 @@ fn publish_transition(
         terminal: result.terminated as u8,
         truncated: result.truncated as u8,
         _pad: [0; 2],
-        fallback_agents,
+        fallback_agents: round.fallback_agents,
     };
     let mut sample = sample.write_from_fn(|_| 0.0f32);
     let TransitionLayout { o, a, k, .. } = layout;
@@ -430,13 +535,13 @@ fn publish_transition(
 
 fn finish(
     run_dir: &Path,
-    lat: &mut Latency,
+    rec: &mut RoundLatency,
     record: Recorder,
     tally: EnvTally,
     interrupted: bool,
     info: &RunInfo,
 ) -> Result<EnvReport> {
-    lat.save()?;
+    rec.save()?;
     let returns = record.returns().to_vec();
     let env_steps = record.len() as u64;
     if !record.is_empty() {

@@ -131,10 +131,7 @@ impl Learner<'_> {
         let (algo, rng) = (&mut self.algo, &mut self.rng);
         let m = crate::nn::on_compute_pool(|| algo.update(batch, rng))?;
         self.lat.record_ns(what, t0.elapsed().as_nanos() as u64);
-        if let Some((k, v)) = m.iter().find(|(_, v)| !v.is_finite()) {
-            bail!("{what} diverged at update {}: {k} = {v}", self.updates() + 1);
-        }
-        Ok(())
+        algo::ensure_finite(&m, what, self.updates() + 1)
     }
 
     /// Networks, optimizers and published weights into files named by the update count
