@@ -18,8 +18,8 @@
 //! uninterrupted run exactly.
 use super::graph::{Phases, RunInfo};
 use super::latency::{LearnerEvents, Recorder as Latency};
-use super::messages::{LearnerStatus, Topics, TransitionHeader, TransitionLayout, now_ns, phase};
-use super::ports::{self, CONNECT_EVERY, ix};
+use super::messages::{EnvStatus, LearnerStatus, Topics, TransitionHeader, TransitionLayout, now_ns, phase};
+use super::ports::{self, CONNECT_EVERY, Ipc, ix};
 use super::replay::ReplayBuffer;
 use super::weights::{Published, WeightsPublisher};
 use crate::algo::{self, Algorithm, checkpoint};
@@ -32,6 +32,8 @@ use crate::fsutil::atomic_write;
 use crate::seeds::{self, Stream};
 use anyhow::{Context, Result, bail, ensure};
 use crossbeam::channel::{Receiver, RecvTimeoutError, bounded};
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -228,15 +230,130 @@ impl CheckpointFiles {
         [&self.networks, &self.optimizers, &self.published].iter().any(|p| p.as_path() == path)
     }
 }
+/// Per env step: not seen yet, taken back from the journal, received over IPC.
 const REFILLED: u8 = 1;
 const RECEIVED: u8 = 2;
+
+/// The learner's services (names and payload types in `messages` and `ports`): the
+/// weights to the actors, its status, and the env's status (the env's end).
+struct LearnerPorts {
+    node: Node<Ipc>,
+    weights: WeightsPublisher,
+    status: Publisher<Ipc, LearnerStatus, ()>,
+    env_status: Subscriber<Ipc, EnvStatus, ()>,
+}
+
+impl LearnerPorts {
+    fn open(info: &RunInfo, weights_len: usize, n_agents: usize) -> Result<Self> {
+        let topics = Topics::new(info.run_id);
+        let node = ports::node(&format!("macflow-{:x}-learner", info.run_id))?;
+        Ok(LearnerPorts {
+            weights: WeightsPublisher::new(&node, &topics, info.run_id, weights_len, n_agents)?,
+            status: ix(
+                ports::learner_status(&node, &topics)?.publisher_builder().create(),
+                "learner status",
+            )?,
+            env_status: ix(ports::env_status(&node, &topics)?.subscriber_builder().create(), "env status")?,
+            node,
+        })
+    }
+
+    fn stop_requested(&self) -> bool {
+        ports::stop_requested(&self.node, Duration::ZERO)
+    }
+
+    fn send_status(&self, status: LearnerStatus) -> Result<()> {
+        ix(self.status.send_copy(status), "learner status").map(drop)
+    }
+
+    /// The deployed policy to the actors, as the weights of online update `l`'s count.
+    fn publish(&mut self, l: &mut Learner) -> Result<()> {
+        let t0 = Instant::now();
+        let mut w = l.algo.deployed_weights()?;
+        let export = t0.elapsed();
+        let t1 = Instant::now();
+        let updates = l.state.online_updates as u64;
+        let version = self.weights.publish(&w, updates)?;
+        l.lat.record_ns("weights_export", export.as_nanos() as u64);
+        l.lat.record_ns("weights_publish", t1.elapsed().as_nanos() as u64);
+        l.events.publish(now_ns());
+        l.published = Some(Published { version, updates, flat: std::mem::take(&mut w.flat) });
+        l.state.weights_version = version;
+        Ok(())
+    }
+
+    /// A resumed learner's first publish: the weights the actors acted with at its
+    /// checkpoint, under their version; a fresh one publishes its policy.
+    fn publish_first(&mut self, l: &mut Learner, resumed: bool) -> Result<()> {
+        let Some(w) = l.published.take().filter(|_| resumed) else { return self.publish(l) };
+        let mut d = l.algo.deployed_weights()?;
+        ensure!(
+            w.flat.len() == d.flat.len(),
+            "published_weights.safetensors holds {} weights, the policy has {}",
+            w.flat.len(),
+            d.flat.len()
+        );
+        d.flat = w.flat;
+        self.weights.resume_from(w.version.saturating_sub(1));
+        l.state.weights_version = self.weights.publish(&d, w.updates)?;
+        l.events.publish(now_ns());
+        l.published = Some(Published { version: l.state.weights_version, updates: w.updates, flat: d.flat });
+        Ok(())
+    }
+}
+
+/// The online replay and what the learner knows of the env's transitions.
+struct Online {
+    replay: ReplayBuffer,
+    /// Per env step: 0, [`REFILLED`] or [`RECEIVED`].
+    seen: Vec<u8>,
+    /// Distinct transitions taken (refilled or received).
+    received: u64,
+    duplicates: u64,
+    /// Whether the last transition taken ended an episode (lockstep checkpoints go there).
+    at_episode_end: bool,
+    env_finished: bool,
+}
+
+impl Online {
+    /// Takes one transition from the receiver: new ones into the replay, repeats counted.
+    fn take(&mut self, (h, data): Transition) -> Result<()> {
+        let seq = h.stamp.seq as usize;
+        ensure!(seq < self.seen.len(), "transition {seq} beyond online_steps {}", self.seen.len());
+        match std::mem::replace(&mut self.seen[seq], RECEIVED) {
+            0 => {
+                self.received += 1;
+                self.replay.push(&data, h.terminal != 0);
+                self.at_episode_end = h.terminal != 0 || h.truncated != 0;
+            }
+            // The service's history repeats what the journal gave back.
+            REFILLED => {}
+            _ => self.duplicates += 1,
+        }
+        Ok(())
+    }
+
+    /// Whether an update is owed: the replay holds a batch's worth (or `learning_starts`)
+    /// and fewer updates than `updates_per_step` per transition taken have been made.
+    fn update_due(&self, p: &Phases, updates: usize) -> bool {
+        self.replay.len() >= p.batch_size.min(p.learning_starts.max(1))
+            && (updates as u64) < p.updates_owed(self.received)
+    }
+}
+
+/// What the online phase hands to the report.
+struct OnlineOutcome {
+    interrupted: bool,
+    received: u64,
+    duplicates: u64,
+    refilled: u64,
+    updates_per_second: f64,
+}
 
 pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
     let info = RunInfo::load(run_dir)?;
     let g = info.graph.clone();
     let p = &g.phases;
-    let topics = Topics::new(info.run_id);
-    let node = ports::node(&format!("macflow-{:x}-learner", info.run_id))?;
     let eval_env = make_env(&g.env, &EnvOptions { agent_obsk: g.agent_obsk })?;
     let spec = eval_env.spec().clone();
     let overrides = g.algo_overrides()?;
@@ -260,30 +377,74 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
     if !resumed {
         l.evals.clear()?;
     }
-    let deployed = l.algo.deployed_weights()?;
-    let mut weights =
-        WeightsPublisher::new(&node, &topics, info.run_id, deployed.flat.len(), spec.n_agents())?;
-    weights.resume_from(l.state.weights_version);
-    let status_pub =
-        ix(ports::learner_status(&node, &topics)?.publisher_builder().create(), "learner status")?;
+    let mut ports = LearnerPorts::open(&info, l.algo.deployed_weights()?.flat.len(), spec.n_agents())?;
+    ports.weights.resume_from(l.state.weights_version);
     let dataset = match &info.dataset {
         Some(path) => Some(Dataset::load_for(path, &spec)?),
         None => None,
     };
     let sampler = dataset.as_ref().map(DatasetSampler::new).transpose()?;
     let mut status = LearnerStatus { run_id: info.run_id, phase: phase::OFFLINE, ..Default::default() };
-    let mut interrupted = false;
 
-    // Offline phase.
+    let mut interrupted = offline_phase(&mut l, &ports, sampler.as_ref(), resumed, &mut status)?;
+    if l.state.eval_before.is_none() && !interrupted {
+        l.state.eval_before = Some(l.evaluate_and_log(EvalPhase::Offline)?);
+        l.checkpoint()?;
+    }
+    let online =
+        online_phase(&mut l, &mut ports, &info, &spec, sampler.as_ref(), resumed, interrupted, &mut status)?;
+    interrupted |= online.interrupted;
+
+    let eval_after = if interrupted { None } else { Some(l.evaluate_and_log(EvalPhase::Online)?) };
+    l.state.transitions = online.received;
+    // Interrupted, a lockstep learner keeps its last (exactly resumable) checkpoint; any
+    // other keeps its progress if the journal holds what it has seen.
+    let journal = run_dir.join(super::env_node::JOURNAL);
+    if !interrupted || (!p.lockstep && journal_rows(&spec, &journal)? as u64 >= online.received) {
+        l.checkpoint()?;
+    }
+    l.lat.save()?;
+    l.events.save()?;
+    status.phase = phase::DONE;
+    status.eval_done = eval_after.is_some() as u32;
+    status.eval_return = eval_after.as_ref().map_or(f64::NAN, |e| e.mean_return);
+    ports.send_status(status)?;
+    let report = LearnerReport {
+        offline_updates: l.state.offline_updates,
+        online_updates: l.state.online_updates,
+        weights_version: l.state.weights_version,
+        eval_before: l.state.eval_before.clone(),
+        eval_after,
+        transitions_received: online.received,
+        duplicate_transitions: online.duplicates,
+        updates_per_second_online: online.updates_per_second,
+        interrupted,
+        resumed,
+        optimizer_state_restored: optimizer_restored,
+        transitions_refilled: online.refilled,
+    };
+    atomic_write(&run_dir.join("learner_report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    Ok(report)
+}
+
+/// The offline phase: updates on the dataset, evaluated and checkpointed on their
+/// schedules. Returns whether a stop interrupted it.
+fn offline_phase(
+    l: &mut Learner,
+    ports: &LearnerPorts,
+    sampler: Option<&DatasetSampler>,
+    resumed: bool,
+    status: &mut LearnerStatus,
+) -> Result<bool> {
+    let p = l.p;
     if p.offline_steps > 0 && p.eval_every > 0 && !resumed {
         l.evaluate_and_log(EvalPhase::Offline)?; // the curve's first point: the initial policy
     }
     while l.state.offline_updates < p.offline_steps {
-        if ports::stop_requested(&node, Duration::ZERO) {
-            interrupted = true;
-            break;
+        if ports.stop_requested() {
+            return Ok(true);
         }
-        let sampler = sampler.as_ref().context("offline_steps > 0 needs a dataset")?;
+        let sampler = sampler.context("offline_steps > 0 needs a dataset")?;
         let batch = sampler.sample_for(p.batch_size, l.algo.batch_window(), &mut l.rng);
         l.update(&batch, "offline_update")?;
         l.state.offline_updates += 1;
@@ -292,181 +453,128 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
         if l.state.offline_updates.is_multiple_of(50) {
             status.transitions_received = l.state.offline_updates as u64;
             status.eval_return = l.last_eval.unwrap_or(f64::NAN);
-            ix(status_pub.send_copy(status), "learner status")?;
+            ports.send_status(*status)?;
         }
         if l.state.offline_updates.is_multiple_of(p.checkpoint_every) {
             l.checkpoint()?;
         }
     }
-    if l.state.eval_before.is_none() && !interrupted {
-        l.state.eval_before = Some(l.evaluate_and_log(EvalPhase::Offline)?);
-        l.checkpoint()?;
-    }
+    Ok(false)
+}
 
-    // Online phase.
-    let layout = TransitionLayout::of(&spec);
+/// The online phase: the replay refilled from the journal (resumed) and fed by the
+/// receiver thread, the updates it is owed, weights publishes, evaluations and
+/// checkpoints, until the env has finished and every transition is taken. In lockstep it
+/// takes one transition at a time, after the updates owed to those before it.
+#[allow(clippy::too_many_arguments)]
+fn online_phase(
+    l: &mut Learner,
+    ports: &mut LearnerPorts,
+    info: &RunInfo,
+    spec: &crate::env::EnvSpec,
+    sampler: Option<&DatasetSampler>,
+    resumed: bool,
+    interrupted: bool,
+    status: &mut LearnerStatus,
+) -> Result<OnlineOutcome> {
+    let p = l.p;
+    let layout = TransitionLayout::of(spec);
     let dims =
         crate::data::Dims { t: 0, n: layout.n, o: layout.o, a: layout.a, s: spec.state_dim, k: layout.k };
-    let mut replay = ReplayBuffer::new(layout, dims, p.replay_capacity);
-    // Per env step: 0 not seen, REFILLED taken from the journal, RECEIVED over IPC.
-    let mut seen = vec![0u8; p.online_steps];
-    let journal = run_dir.join(super::env_node::JOURNAL);
+    let mut on = Online {
+        replay: ReplayBuffer::new(layout, dims, p.replay_capacity),
+        seen: vec![0u8; p.online_steps],
+        received: 0,
+        duplicates: 0,
+        at_episode_end: false,
+        env_finished: false,
+    };
+    let journal = l.run_dir.join(super::env_node::JOURNAL);
     // A resumed learner takes back every transition the journal holds (a whole-run resume
     // has cut it to the checkpoint's); the service's history adds any sent since.
-    let refilled = if resumed { refill(&journal, &spec, layout, &mut replay, &mut seen)? } else { 0 };
+    let refilled = if resumed { refill(&journal, spec, layout, &mut on.replay, &mut on.seen)? } else { 0 };
     ensure!(
         refilled >= l.state.transitions,
         "{} holds {refilled} transitions, fewer than the {} the checkpoint has seen",
         journal.display(),
         l.state.transitions
     );
+    on.received = refilled;
+    on.at_episode_end = on.received == l.state.transitions;
     let stop = Arc::new(AtomicBool::new(false));
-    let (rx, receiver) = spawn_receiver(&info, layout, stop.clone())?;
-    let (mut received, mut duplicates) = (refilled, 0u64);
-    let mut env_finished = false;
+    let (rx, receiver) = spawn_receiver(info, layout, stop.clone())?;
     let online_start = Instant::now();
     let updates_at_start = l.state.online_updates;
-    let mut last_connect = Instant::now();
-    // Whether the last transition taken ended an episode (lockstep checkpoints go there).
-    let mut at_episode_end = received == l.state.transitions;
-    let mut checkpoint_due = false;
-    let publish = |l: &mut Learner, weights: &mut WeightsPublisher| -> Result<u64> {
-        let t0 = Instant::now();
-        let mut w = l.algo.deployed_weights()?;
-        let export = t0.elapsed();
-        let t1 = Instant::now();
-        let updates = l.state.online_updates as u64;
-        let v = weights.publish(&w, updates)?;
-        l.lat.record_ns("weights_export", export.as_nanos() as u64);
-        l.lat.record_ns("weights_publish", t1.elapsed().as_nanos() as u64);
-        l.events.publish(now_ns());
-        l.published = Some(Published { version: v, updates, flat: std::mem::take(&mut w.flat) });
-        Ok(v)
-    };
+    let mut interrupted = interrupted;
     if !interrupted {
-        // Resumed: the actors get the weights they acted with at the checkpoint.
-        match l.published.take().filter(|_| resumed) {
-            Some(w) => {
-                deployed_check(&w, &deployed)?;
-                let mut d = deployed;
-                d.flat = w.flat;
-                weights.resume_from(w.version.saturating_sub(1));
-                l.state.weights_version = weights.publish(&d, w.updates)?;
-                l.events.publish(now_ns());
-                l.published =
-                    Some(Published { version: l.state.weights_version, updates: w.updates, flat: d.flat });
-            }
-            None => l.state.weights_version = publish(&mut l, &mut weights)?,
-        }
+        ports.publish_first(l, resumed)?;
         status.phase = phase::ONLINE;
-        let env_status = ix(ports::env_status(&node, &topics)?.subscriber_builder().create(), "env status")?;
+        let mut checkpoint_due = false;
+        let mut last_connect = Instant::now();
         loop {
-            if ports::stop_requested(&node, Duration::ZERO) {
+            if ports.stop_requested() {
                 interrupted = true;
                 break;
             }
-            let min_len = p.batch_size.min(p.learning_starts.max(1));
-            let update_due = |replay: &ReplayBuffer, received: u64, updates: usize| {
-                replay.len() >= min_len && (updates as u64) < p.updates_owed(received)
-            };
             if checkpoint_due
-                && (!p.lockstep || (at_episode_end && !update_due(&replay, received, l.state.online_updates)))
-                && journaled(&journal, &spec, received, p.lockstep, &node)?
+                && (!p.lockstep || (on.at_episode_end && !on.update_due(p, l.state.online_updates)))
+                && journaled(&journal, spec, on.received, p.lockstep, &ports.node)?
             {
-                l.state.transitions = received;
+                l.state.transitions = on.received;
                 l.checkpoint()?;
                 checkpoint_due = false;
             }
             // Take every transition that has arrived; in lockstep, one, and only once the
             // updates owed to those before it are done (and a checkpoint due is written).
-            let mut wait = Duration::from_millis(if env_finished { 0 } else { 1 });
+            let mut wait = Duration::from_millis(if on.env_finished { 0 } else { 1 });
             while !(p.lockstep
-                && (update_due(&replay, received, l.state.online_updates)
-                    || (checkpoint_due && at_episode_end)))
+                && (on.update_due(p, l.state.online_updates) || (checkpoint_due && on.at_episode_end)))
             {
                 match rx.recv_timeout(wait) {
-                    Ok((h, data)) => {
-                        let seq = h.stamp.seq as usize;
-                        ensure!(seq < seen.len(), "transition {seq} beyond online_steps {}", seen.len());
-                        match std::mem::replace(&mut seen[seq], RECEIVED) {
-                            0 => {
-                                received += 1;
-                                replay.push(&data, h.terminal != 0);
-                                at_episode_end = h.terminal != 0 || h.truncated != 0;
-                            }
-                            // The service's history repeats what the journal gave back.
-                            REFILLED => {}
-                            _ => duplicates += 1,
-                        }
-                        wait = Duration::ZERO;
-                    }
+                    Ok(t) => on.take(t)?,
                     Err(RecvTimeoutError::Timeout) => break,
                     Err(RecvTimeoutError::Disconnected) => bail!("the transition receiver stopped"),
                 }
+                wait = Duration::ZERO;
             }
-            env_finished |= ports::newest(&env_status, "env status")?.is_some_and(|s| s.finished != 0);
-            if update_due(&replay, received, l.state.online_updates) {
-                let batch = replay.sample(
-                    p.batch_size,
-                    sampler.as_ref().map(|s| (s, p.offline_fraction)),
-                    &mut l.rng,
-                );
+            on.env_finished |=
+                ports::newest(&ports.env_status, "env status")?.is_some_and(|s| s.finished != 0);
+            if on.update_due(p, l.state.online_updates) {
+                let offline = sampler.map(|s| (s, p.offline_fraction));
+                let batch = on.replay.sample(p.batch_size, offline, &mut l.rng);
                 l.update(&batch, "online_update")?;
                 l.events.update(now_ns());
                 l.state.online_updates += 1;
-                l.state.transitions = received;
+                l.state.transitions = on.received;
                 if l.state.online_updates.is_multiple_of(p.publish_every) {
-                    l.state.weights_version = publish(&mut l, &mut weights)?;
+                    ports.publish(l)?;
                 }
                 l.after_update(EvalPhase::Online)?;
                 checkpoint_due |= l.state.online_updates.is_multiple_of(p.checkpoint_every);
-            } else if env_finished && received as usize >= p.online_steps {
+            } else if on.env_finished && on.received as usize >= p.online_steps {
                 break;
             }
             if last_connect.elapsed() >= CONNECT_EVERY {
-                weights.connect_new_subscribers()?;
+                ports.weights.connect_new_subscribers()?;
                 last_connect = Instant::now();
             }
             status.updates = l.state.online_updates as u64;
             status.eval_return = l.last_eval.unwrap_or(f64::NAN);
             status.weights_version = l.state.weights_version;
-            status.transitions_received = received;
-            ix(status_pub.send_copy(status), "learner status")?;
+            status.transitions_received = on.received;
+            ports.send_status(*status)?;
         }
     }
     stop.store(true, Ordering::Relaxed);
     let _ = receiver.join();
-    let online_seconds = online_start.elapsed().as_secs_f64();
-    let eval_after = if interrupted { None } else { Some(l.evaluate_and_log(EvalPhase::Online)?) };
-    l.state.transitions = received;
-    // Interrupted, a lockstep learner keeps its last (exactly resumable) checkpoint; any
-    // other keeps its progress if the journal holds what it has seen.
-    if !interrupted || (!p.lockstep && journal_rows(&spec, &journal)? as u64 >= received) {
-        l.checkpoint()?;
-    }
-    l.lat.save()?;
-    l.events.save()?;
-    status.phase = phase::DONE;
-    status.eval_done = eval_after.is_some() as u32;
-    status.eval_return = eval_after.as_ref().map_or(f64::NAN, |e| e.mean_return);
-    ix(status_pub.send_copy(status), "learner status")?;
-    let report = LearnerReport {
-        offline_updates: l.state.offline_updates,
-        online_updates: l.state.online_updates,
-        weights_version: l.state.weights_version,
-        eval_before: l.state.eval_before.clone(),
-        eval_after,
-        transitions_received: received,
-        duplicate_transitions: duplicates,
-        updates_per_second_online: (l.state.online_updates - updates_at_start) as f64
-            / online_seconds.max(1e-9),
+    let seconds = online_start.elapsed().as_secs_f64();
+    Ok(OnlineOutcome {
         interrupted,
-        resumed,
-        optimizer_state_restored: optimizer_restored,
-        transitions_refilled: refilled,
-    };
-    atomic_write(&run_dir.join("learner_report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
-    Ok(report)
+        received: on.received,
+        duplicates: on.duplicates,
+        refilled,
+        updates_per_second: (l.state.online_updates - updates_at_start) as f64 / seconds.max(1e-9),
+    })
 }
 
 /// Restores the last checkpoint, if there is one: networks, optimizers, state, random
@@ -492,16 +600,6 @@ fn restore(l: &mut Learner) -> Result<(bool, bool)> {
     l.rng = seeds::rng(l.seed, Stream::Learner, updates);
     l.evals.keep_until(updates)?;
     Ok((true, restored))
-}
-
-fn deployed_check(w: &Published, d: &crate::algo::deploy::DeployedWeights) -> Result<()> {
-    ensure!(
-        w.flat.len() == d.flat.len(),
-        "published_weights.safetensors holds {} weights, the policy has {}",
-        w.flat.len(),
-        d.flat.len()
-    );
-    Ok(())
 }
 
 /// Refills `replay` from the rollout journal, in order; returns the transitions taken.
