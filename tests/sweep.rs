@@ -317,3 +317,26 @@ fn bad_sweep_files_are_refused_before_anything_runs() {
     let (ok, _, err) = macflow(&["sweep", "report", "nowhere"], dir.path());
     assert!(!ok && err.contains("no sweep.json"), "{err}");
 }
+
+/// Every sweep file in configs/sweeps/ parses (no unknown key at any level), and an
+/// offline-to-online one's `[budget.online]` phases make a valid graph `[phases]` table.
+#[test]
+fn every_shipped_sweep_file_parses() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/sweeps");
+    let mut checked = 0;
+    for e in std::fs::read_dir(&dir).unwrap().flatten() {
+        let path = e.path();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let file: macflow::sweep::SweepFile =
+            toml::from_str(&text).unwrap_or_else(|err| panic!("{}: {err}", path.display()));
+        if let Some(online) = &file.budget.online {
+            let mut phases = online.phases.clone();
+            phases.insert("offline_steps".into(), (file.budget.steps as i64).into());
+            phases.insert("online_steps".into(), (online.steps as i64).into());
+            let parsed: Result<macflow::runtime::graph::Phases, _> = toml::Value::Table(phases).try_into();
+            parsed.unwrap_or_else(|err| panic!("{}: budget.online.phases: {err}", path.display()));
+        }
+        checked += 1;
+    }
+    assert!(checked >= 5, "{checked} sweep files in {}", dir.display());
+}
