@@ -32,7 +32,8 @@ pub fn learning_curve(
     points: &[(f64, f64, f64)],
     switch: Option<(f64, &str)>,
 ) -> Result<()> {
-    draw_curves(path, (800, 500), title, x_label, &[(String::new(), points.to_vec())], switch, true)
+    let labels = [x_label, "evaluation return"];
+    draw_curves(path, (800, 500), title, labels, &[(String::new(), points.to_vec())], switch, true)
 }
 
 /// One labelled learning curve: points `(x, mean, std)`.
@@ -44,11 +45,11 @@ pub type Curve = (String, Vec<(f64, f64, f64)>);
 pub fn curves(
     path: &Path,
     title: &str,
-    x_label: &str,
+    [x_label, y_label]: [&str; 2],
     series: &[Curve],
     switch: Option<(f64, &str)>,
 ) -> Result<()> {
-    draw_curves(path, (900, 560), title, x_label, series, switch, false)
+    draw_curves(path, (900, 560), title, [x_label, y_label], series, switch, false)
 }
 
 /// The chart both of the above draw: series (a blue one alone, else the palette's) with
@@ -58,7 +59,7 @@ fn draw_curves(
     path: &Path,
     (w, h): (u32, u32),
     title: &str,
-    x_label: &str,
+    [x_label, y_label]: [&str; 2],
     series: &[Curve],
     switch: Option<(f64, &str)>,
     markers: bool,
@@ -89,7 +90,7 @@ fn draw_curves(
             .map_err(|e| anyhow!("plot: {e}"))?;
         let mut mesh = chart.configure_mesh();
         if text {
-            mesh.x_desc(x_label).y_desc("evaluation return");
+            mesh.x_desc(x_label).y_desc(y_label);
         } else {
             mesh.disable_x_axis().disable_y_axis();
         }

@@ -37,6 +37,20 @@ pub struct SweepFile {
     pub data_dir: PathBuf,
     pub budget: Budget,
     pub algos: Vec<AlgoEntry>,
+    #[serde(default)]
+    pub report: ReportOptions,
+}
+
+/// What the report draws besides the table and the evaluation curves (`[report]`).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReportOptions {
+    /// Columns of the cells' `metrics.csv` (e.g. `q_mean`, `critic_loss`) drawn per dataset
+    /// over updates, each algorithm's mean over seeds with a band of ± one standard
+    /// deviation: `metric-<dataset>-<metric>.png` (training cells only; an algorithm that
+    /// does not log the statistic is left out).
+    #[serde(default)]
+    pub metrics: Vec<String>,
 }
 
 fn default_data_dir() -> PathBuf {
@@ -110,6 +124,8 @@ pub struct Grid {
     pub datasets: Vec<DatasetCell>,
     pub algos: Vec<AlgoCell>,
     pub seeds: Vec<u64>,
+    #[serde(default)]
+    pub report: ReportOptions,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -174,6 +190,10 @@ impl Grid {
                 .with_context(|| format!("{at}: algos[{i}] ({})", a.algo))?;
             algos.push(AlgoCell { name, algo: a.algo.clone(), overrides });
         }
+        ensure!(
+            b.online.is_none() || file.report.metrics.is_empty(),
+            "{at}: report.metrics: the cells of an offline-to-online sweep write no metrics.csv"
+        );
         if let Some(online) = &b.online {
             ensure!(online.steps > 0, "{at}: budget.online.steps must be positive");
             if let Some(k) = BUDGET_PHASES.iter().find(|k| online.phases.contains_key(**k)) {
@@ -187,6 +207,7 @@ impl Grid {
             datasets,
             algos,
             seeds: file.seeds,
+            report: file.report.clone(),
         };
         if grid.budget.online.is_some() {
             // Every column's graph is checked as `macflow run` would check it (an unknown
@@ -676,15 +697,57 @@ pub fn report(out: &Path) -> Result<Results> {
         grid.budget.online.is_some().then_some((grid.budget.steps as f64, "online fine-tuning starts"));
     for (d, series) in curves {
         let name = folder(&grid.datasets[d].name).display().to_string().replace('/', "-");
+        let x_label = if switch.is_some() { "gradient step (offline, then online)" } else { "gradient step" };
         crate::plot::curves(
             &out.join(format!("curves-{name}.png")),
             &format!("{} (mean ± std over seeds)", grid.datasets[d].name),
-            if switch.is_some() { "gradient step (offline, then online)" } else { "gradient step" },
+            [x_label, "evaluation return"],
             &series,
             switch,
         )?;
     }
+    for metric in &grid.report.metrics {
+        metric_figures(&grid, &cells, out, metric)?;
+    }
     Ok(results)
+}
+
+/// Per dataset, `metric` of the cells' `metrics.csv` over updates: each algorithm's mean
+/// over its finished seeds (at the steps they share) with a band of ± one standard
+/// deviation, in `metric-<dataset>-<metric>.png`.
+fn metric_figures(grid: &Grid, cells: &[Cell], out: &Path, metric: &str) -> Result<()> {
+    for (d, ds) in grid.datasets.iter().enumerate() {
+        let mut series = Vec::new();
+        for (a, algo) in grid.algos.iter().enumerate() {
+            let runs: Vec<Vec<(f64, f64)>> = cells
+                .iter()
+                .filter(|c| c.dataset == d && c.algo == a && c.status() == CellStatus::Done)
+                .filter_map(|c| crate::train::metric_series(&c.dir, metric).transpose())
+                .collect::<Result<_>>()?;
+            let len = runs.iter().map(Vec::len).min().unwrap_or(0);
+            if len == 0 {
+                continue;
+            }
+            let points = (0..len)
+                .map(|i| {
+                    let (m, two) = mean_two_std(&runs.iter().map(|r| r[i].1).collect::<Vec<_>>());
+                    (runs[0][i].0, m, two / 2.0)
+                })
+                .collect();
+            series.push((algo.name.clone(), points));
+        }
+        if !series.is_empty() {
+            let name = folder(&ds.name).display().to_string().replace('/', "-");
+            crate::plot::curves(
+                &out.join(format!("metric-{name}-{metric}.png")),
+                &format!("{} on {} (mean ± std over seeds)", metric, ds.name),
+                ["gradient step", metric],
+                &series,
+                None,
+            )?;
+        }
+    }
+    Ok(())
 }
 
 fn results_csv(r: &Results) -> Result<String> {

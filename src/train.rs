@@ -156,6 +156,23 @@ fn prepare_out(out: &Path) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create run directory {}", out.display()))
 }
 
+/// The column `metric` of the run's `metrics.csv` as `(step, value)` rows (rows without
+/// it left out), or `None` if the algorithm logs no such statistic.
+pub fn metric_series(run_dir: &Path, metric: &str) -> Result<Option<Vec<(f64, f64)>>> {
+    let path = run_dir.join("metrics.csv");
+    let mut reader =
+        ::csv::Reader::from_path(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let Some(col) = reader.headers()?.iter().position(|h| h == metric) else { return Ok(None) };
+    let mut out = Vec::new();
+    for (i, row) in reader.records().enumerate() {
+        let row = row.with_context(|| format!("{}: row {}", path.display(), i + 1))?;
+        if let (Some(step), Some(v)) = (row.get(0), row.get(col).filter(|v| !v.is_empty())) {
+            out.push((step.parse()?, v.parse()?));
+        }
+    }
+    Ok(Some(out))
+}
+
 fn csv(rows: &[Metrics], step_of: &[usize]) -> String {
     let mut keys: Vec<&String> = rows.iter().flat_map(|r| r.keys()).collect();
     keys.sort();

@@ -190,8 +190,8 @@ fn configuration_doc_defaults_are_the_serde_defaults() {
     }
 }
 
-/// docs/sweeps.md's four key tables (the sweep file, `[budget]`, `[budget.online]`,
-/// `[[algos]]`) name exactly
+/// docs/sweeps.md's five key tables (the sweep file, `[budget]`, `[budget.online]`,
+/// `[[algos]]`, `[report]`) name exactly
 /// the keys the sweep file's serde structs have, and `required` exactly the keys without
 /// a default.
 #[test]
@@ -217,8 +217,8 @@ fn sweeps_doc_matches_the_sweep_file() {
     }
     assert_eq!(
         tables.len(),
-        4,
-        "{SWEEPS}: expected the sweep file's, [budget]'s, [budget.online]'s and [[algos]]'s tables"
+        5,
+        "{SWEEPS}: expected the sweep file's, [budget]'s, [budget.online]'s, [[algos]]'s and [report]'s tables"
     );
     let minimal = r#"
         out = "o"
@@ -233,6 +233,8 @@ fn sweeps_doc_matches_the_sweep_file() {
         steps = 1
         [[algos]]
         algo = "bc"
+        [report]
+        metrics = []
     "#;
     let file: macflow::sweep::SweepFile = toml::from_str(minimal).unwrap();
     let value = serde_json::to_value(&file).unwrap();
@@ -242,12 +244,13 @@ fn sweeps_doc_matches_the_sweep_file() {
         (&tables[1], &value["budget"]),
         (&tables[2], &value["budget"]["online"]),
         (&tables[3], &value["algos"][0]),
+        (&tables[4], &value["report"]),
     ] {
         let documented: BTreeSet<String> = table.iter().map(|(k, _)| k.clone()).collect();
         assert_eq!(documented, keys(fields), "{SWEEPS}: keys of a table");
     }
     // A key documented as required fails to parse when it is left out, and only those.
-    let sections = ["", "[budget]", "[budget.online]", "[[algos]]"];
+    let sections = ["", "[budget]", "[budget.online]", "[[algos]]", "[report]"];
     for (table, section) in tables.iter().zip(sections) {
         for (key, default) in table {
             if key == "budget" || key == "algos" {
@@ -260,7 +263,7 @@ fn sweeps_doc_matches_the_sweep_file() {
                     let t = l.trim();
                     if t.starts_with('[') {
                         current = match t {
-                            "[budget]" | "[budget.online]" => t,
+                            "[budget]" | "[budget.online]" | "[report]" => t,
                             _ => "[[algos]]",
                         };
                     }

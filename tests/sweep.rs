@@ -114,6 +114,9 @@ algo = "flow-bc"
 algo = "bc"
 name = "bc-diverging"
 config = { adam = { lr = 1e30 } }
+
+[report]
+metrics = ["bc_loss"]
 "#;
 
 fn write_sweep(dir: &Path, name: &str, out: &str) {
@@ -168,6 +171,7 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
     let md = std::fs::read_to_string(whole.join("results.md")).unwrap();
     assert!(md.contains("failed (2 of 2)") && md.contains("**") && md.contains("<u>"), "{md}");
     assert!(whole.join("results.csv").is_file() && whole.join("curves-d.png").is_file());
+    assert!(whole.join("metric-d-bc_loss.png").is_file(), "the [report] metrics figure");
 
     // The same sweep, killed -9 once its first cell is done, then run again.
     write_sweep(dir.path(), "cut.toml", "cut");
@@ -185,7 +189,7 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
 
 /// `sweep` made offline-to-online: its budget followed by 60 online env steps with `phases`.
 fn online(sweep: &str, phases: &str) -> String {
-    sweep.replace(
+    sweep.replace("\n[report]\nmetrics = [\"bc_loss\"]\n", "").replace(
         "log_every = 10\n",
         &format!("log_every = 10\n\n[budget.online]\nsteps = 60\nphases = {{ {phases} }}\n"),
     )
