@@ -102,12 +102,23 @@ fn what_does_not_fit_is_a_clear_error() {
     // Noise for the DDPM chain: x_K and 199 more steps of one value per action dimension.
     let ddpm = make("diffusion-bc", env.spec(), DeviceKind::Flex, 0, Some(&json!({"hidden": [8]}))).unwrap();
     assert_eq!(ddpm.noise_dim(0), 200);
-    // Boxes other than [-1, 1] are rejected at construction.
-    let mut spec = make_env("xor", &EnvOptions::default()).unwrap().spec().clone();
+    // The learners themselves refuse boxes other than [-1, 1]; `make` serves them through
+    // the unit-box map, so agent 1's actions fill its [-2, 2] at twice the unit action.
+    let xor = make_env("xor", &EnvOptions::default()).unwrap().spec().clone();
+    let mut spec = xor.clone();
     spec.agents[1].action = ActionSpace::Continuous { dim: 1, low: -2.0, high: 2.0 };
+    let e = FlowBc::new(&spec, FlowBcConfig::default(), DeviceKind::Flex, 0).err().unwrap().to_string();
+    assert!(e.contains("must live in [-1, 1]"), "{e}");
     for name in BASELINES {
-        let e = make(name, &spec, DeviceKind::Flex, 0, None).err().unwrap().to_string();
-        assert!(e.contains("must live in [-1, 1]"), "{name}: {e}");
+        let wide = make(name, &spec, DeviceKind::Flex, 0, Some(&json!({"hidden": [8]}))).unwrap();
+        let unit = make(name, &xor, DeviceKind::Flex, 0, Some(&json!({"hidden": [8]}))).unwrap();
+        let noise = vec![0.3; unit.noise_dim(1)];
+        let (Action::Continuous(w), Action::Continuous(u)) =
+            (wide.act(1, &[0.0], &noise, None).unwrap(), unit.act(1, &[0.0], &noise, None).unwrap())
+        else {
+            unreachable!("continuous")
+        };
+        assert!((w[0] - 2.0 * u[0]).abs() < 1e-5, "{name}: {w:?} vs 2 × {u:?}");
     }
     let e = DiffusionBc::new(
         env.spec(),

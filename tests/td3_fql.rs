@@ -249,12 +249,16 @@ fn discrete_and_other_action_boxes_are_refused() {
         let e = make(name, discrete.spec(), DeviceKind::Flex, 0, None).err().expect("refused").to_string();
         assert!(e.contains("continuous actions only") && e.contains("mpe-spread-discrete"), "{name}: {e}");
     }
-    // MATD3(+BC) maps its tanh actors onto any bounded box; MA-FQL acts in [-1, 1] only.
+    // MATD3(+BC) maps its tanh actors onto any bounded box; MA-FQL acts in [-1, 1], and
+    // `make` serves it on other boxes through the unit-box map.
     let box01 = make_env("mpe-spread", &EnvOptions::default()).unwrap();
-    for name in ["matd3bc", "matd3"] {
+    for name in ["matd3bc", "matd3", "ma-fql"] {
         assert!(make(name, box01.spec(), DeviceKind::Flex, 0, None).is_ok(), "{name} on [0, 1]");
     }
-    let e = make("ma-fql", box01.spec(), DeviceKind::Flex, 0, None).err().expect("refused").to_string();
+    let e = macflow::algo::fql::MaFql::new(box01.spec(), Default::default(), DeviceKind::Flex, 0)
+        .err()
+        .expect("refused")
+        .to_string();
     assert!(e.contains("acts in [-1, 1]") && e.contains("mpe-spread"), "{e}");
 }
 
