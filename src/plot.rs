@@ -98,10 +98,16 @@ fn draw_curves(
         let mut legend = false;
         if let Some((x, label)) = switch {
             let line = chart
-                .draw_series(LineSeries::new([(x, lo - pad), (x, hi + pad)], BLACK.mix(0.5).stroke_width(1)))
+                .draw_series(DashedLineSeries::new(
+                    [(x, lo - pad), (x, hi + pad)],
+                    8,
+                    5,
+                    BLACK.mix(0.8).stroke_width(2),
+                ))
                 .map_err(|e| anyhow!("plot: {e}"))?;
             if text {
-                line.label(label).legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.mix(0.5)));
+                line.label(label)
+                    .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.mix(0.8).stroke_width(2)));
                 legend = true;
             }
         }
