@@ -583,6 +583,18 @@ impl Scores {
     }
 }
 
+/// Seeds' runs of `(x, value)` points as one curve: at each point they all have (the
+/// shortest run's), the first run's x, the mean and the standard deviation over seeds.
+fn seed_band(runs: &[Vec<(f64, f64)>]) -> Vec<(f64, f64, f64)> {
+    let len = runs.iter().map(Vec::len).min().unwrap_or(0);
+    (0..len)
+        .map(|i| {
+            let (m, two) = mean_two_std(&runs.iter().map(|r| r[i].1).collect::<Vec<_>>());
+            (runs[0][i].0, m, two / 2.0)
+        })
+        .collect()
+}
+
 /// `mean` and `2·std` (population) of `xs`.
 pub fn mean_two_std(xs: &[f64]) -> (f64, f64) {
     let n = xs.len() as f64;
@@ -655,17 +667,12 @@ pub fn report(out: &Path) -> Result<Results> {
                     improvement: per_seed(|e| Some(e.online_end? - e.offline_end?)),
                 }
             });
-            // Curve: mean and std over the finished seeds at each evaluation they share.
             if !runs.is_empty() {
-                let len = runs.iter().map(Vec::len).min().unwrap_or(0);
-                let points = (0..len)
-                    .map(|i| {
-                        let v: Vec<f64> = runs.iter().map(|r| r[i].mean_return).collect();
-                        let (m, two) = mean_two_std(&v);
-                        (runs[0][i].updates as f64, m, two / 2.0)
-                    })
+                let runs: Vec<Vec<(f64, f64)>> = runs
+                    .iter()
+                    .map(|rows| rows.iter().map(|r| (r.updates as f64, r.mean_return)).collect())
                     .collect();
-                curves.entry(d).or_default().push((algo.name.clone(), points));
+                curves.entry(d).or_default().push((algo.name.clone(), seed_band(&runs)));
             }
             entries.push(Entry {
                 dataset: ds.name.clone(),
@@ -724,17 +731,10 @@ fn metric_figures(grid: &Grid, cells: &[Cell], out: &Path, metric: &str) -> Resu
                 .filter(|c| c.dataset == d && c.algo == a && c.status() == CellStatus::Done)
                 .filter_map(|c| crate::train::metric_series(&c.dir, metric).transpose())
                 .collect::<Result<_>>()?;
-            let len = runs.iter().map(Vec::len).min().unwrap_or(0);
-            if len == 0 {
-                continue;
+            let points = seed_band(&runs);
+            if !points.is_empty() {
+                series.push((algo.name.clone(), points));
             }
-            let points = (0..len)
-                .map(|i| {
-                    let (m, two) = mean_two_std(&runs.iter().map(|r| r[i].1).collect::<Vec<_>>());
-                    (runs[0][i].0, m, two / 2.0)
-                })
-                .collect();
-            series.push((algo.name.clone(), points));
         }
         if !series.is_empty() {
             let name = folder(&ds.name).display().to_string().replace('/', "-");
