@@ -190,6 +190,21 @@ enum Command {
         #[arg(long)]
         prepare: bool,
     },
+    /// This machine's share of a graph that spans hosts ([[hosts]]): its processes and the
+    /// zenoh bridge to the other host. Start it on each host, in any order.
+    Host {
+        graph: PathBuf,
+        /// Which of the graph's hosts this machine is.
+        #[arg(long)]
+        name: String,
+        /// Run in this directory (it must not hold a run yet) instead of
+        /// `<out>/<name>-<run id>/<host>/`.
+        #[arg(long, value_name = "DIR")]
+        run_dir: Option<PathBuf>,
+        /// No status line.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Per-agent latency of a run: prints p50/p90/p99/max, writes profile.json and latency.png.
     Profile { run_dir: PathBuf },
 }
@@ -661,19 +676,12 @@ fn main() -> Result<()> {
                 },
                 (None, None) => bail!("macflow run needs a graph file or --resume <run dir>"),
             };
-            let prof = macflow::runtime::latency::Profile {
-                latency: r.latency.clone(),
-                learner: r.learner_latency.clone(),
-                ..Default::default()
-            };
-            println!("{}", macflow::runtime::latency::table(&prof));
-            println!(
-                "{}; restarts {}; {:.0} s; report {}",
-                phase_ends(&r.evals),
-                r.restarts.len(),
-                r.seconds,
-                r.run_dir.join("report.json").display()
-            );
+            print_run_summary(&r);
+            Ok(())
+        }
+        Some(Command::Host { graph, name, run_dir, quiet }) => {
+            let r = macflow::runtime::supervisor::host(&graph, &name, run_dir.as_deref(), !quiet)?;
+            print_run_summary(&r);
             Ok(())
         }
         Some(Command::Profile { run_dir }) => {
@@ -689,6 +697,24 @@ fn main() -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// What `macflow run` and `macflow host` print at the end.
+fn print_run_summary(r: &macflow::runtime::supervisor::RunReport) {
+    let prof = macflow::runtime::latency::Profile {
+        latency: r.latency.clone(),
+        learner: r.learner_latency.clone(),
+        bridge: r.bridge_latency.clone(),
+        ..Default::default()
+    };
+    println!("{}", macflow::runtime::latency::table(&prof));
+    println!(
+        "{}; restarts {}; {:.0} s; report {}",
+        phase_ends(&r.evals),
+        r.restarts.len(),
+        r.seconds,
+        r.run_dir.join("report.json").display()
+    );
 }
 
 /// The evaluation returns either side of the offline/online switch, in one line.

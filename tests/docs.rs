@@ -20,6 +20,16 @@ offline_steps = 0
 online_steps = 1
 "#;
 
+/// The minimal graph across two hosts (`[[hosts]]`, the array's first table standing for
+/// every element, so it has only the keys without default; the second names the
+/// endpoints, which parsing does not check).
+fn with_hosts() -> String {
+    format!(
+        "{MINIMAL}\n[[hosts]]\nname = \"a\"\nprocesses = [\"learner\"]\n\n\
+         [[hosts]]\nname = \"b\"\nprocesses = [\"env\", \"actors\"]\nlisten = [\"tcp/127.0.0.1:7447\"]\n"
+    )
+}
+
 /// The minimal graph with a dataset to collect, again with only the keys without default.
 fn with_dataset() -> String {
     format!(
@@ -37,8 +47,8 @@ struct Row {
 }
 
 /// The doc's key tables by TOML table name (`""` for the top level): a `## ` heading
-/// names the table in brackets (`## `[phases]``; none for the top level), and its rows
-/// are the lines that start with "| `".
+/// names the table in brackets (`## `[phases]``, `## `[[hosts]]`` for an array of
+/// tables; none for the top level), and its rows are the lines that start with "| `".
 fn doc_tables() -> BTreeMap<String, Vec<Row>> {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(DOC);
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
@@ -47,7 +57,7 @@ fn doc_tables() -> BTreeMap<String, Vec<Row>> {
     for line in text.lines() {
         if let Some(heading) = line.strip_prefix("## ") {
             let name = match (heading.find('['), heading.find(']')) {
-                (Some(a), Some(b)) if a < b => heading[a + 1..b].to_string(),
+                (Some(a), Some(b)) if a < b => heading[a + 1..b].trim_start_matches('[').to_string(),
                 _ => String::new(),
             };
             section = Some(name);
@@ -63,12 +73,17 @@ fn doc_tables() -> BTreeMap<String, Vec<Row>> {
     tables
 }
 
-/// Every object in `value`, by its dotted TOML table name.
+/// Every object in `value`, by its dotted TOML table name (an array of tables by its
+/// first element).
 fn collect_tables(name: &str, value: &Map<String, Value>, out: &mut BTreeMap<String, Map<String, Value>>) {
     for (key, v) in value {
-        if let Value::Object(inner) = v {
-            let child = if name.is_empty() { key.clone() } else { format!("{name}.{key}") };
-            collect_tables(&child, inner, out);
+        let child = if name.is_empty() { key.clone() } else { format!("{name}.{key}") };
+        match v {
+            Value::Object(inner) => collect_tables(&child, inner, out),
+            Value::Array(items) if items.first().is_some_and(Value::is_object) => {
+                collect_tables(&child, items[0].as_object().unwrap(), out)
+            }
+            _ => {}
         }
     }
     out.entry(name.to_string()).or_default().extend(value.clone());
@@ -85,9 +100,11 @@ fn to_object(value: impl serde::Serialize) -> Map<String, Value> {
 fn graph_tables() -> BTreeMap<String, Map<String, Value>> {
     let minimal: Graph = toml::from_str(MINIMAL).unwrap();
     let dataset: Graph = toml::from_str(&with_dataset()).unwrap();
+    let hosts: Graph = toml::from_str(&with_hosts()).unwrap();
     let mut tables = BTreeMap::new();
-    // The dataset graph's tables first, so that the minimal graph's values (its defaults,
-    // `dataset` absent) are the ones kept for the tables both have.
+    // The dataset and hosts graphs' tables first, so that the minimal graph's values (its
+    // defaults, `dataset` absent) are the ones kept for the tables they share.
+    collect_tables("", &to_object(&hosts), &mut tables);
     collect_tables("", &to_object(&dataset), &mut tables);
     collect_tables("", &to_object(&minimal), &mut tables);
     tables.retain(|name, _| name != "algo_config" && !name.starts_with("algo_config."));
@@ -118,6 +135,16 @@ fn required_keys() -> BTreeSet<(String, String)> {
     for text in [MINIMAL.to_string(), with_dataset()] {
         let root: toml::Table = toml::from_str(&text).unwrap();
         walk("", &root, &root, &mut out);
+    }
+    // `[[hosts]]`: each key of its first table, taken out of that table alone.
+    let root: toml::Table = toml::from_str(&with_hosts()).unwrap();
+    let first = root["hosts"].as_array().unwrap()[0].as_table().unwrap();
+    for key in first.keys() {
+        let mut without = root.clone();
+        without["hosts"].as_array_mut().unwrap()[0].as_table_mut().unwrap().remove(key);
+        if without.try_into::<Graph>().is_err() {
+            out.insert(("hosts".to_string(), key.clone()));
+        }
     }
     out
 }
@@ -175,8 +202,9 @@ fn configuration_doc_defaults_are_the_serde_defaults() {
                 continue;
             }
             let Some(value) = values.get(key) else { continue };
-            if value.is_object() || value.is_null() {
-                continue; // a table of its own, or absent by default
+            let table_array = value.as_array().is_some_and(|a| a.first().is_some_and(Value::is_object));
+            if value.is_object() || value.is_null() || table_array {
+                continue; // a table (or an array of tables) of its own, or absent by default
             }
             let cell = row.default.trim_matches('`');
             let documented: Value = serde_json::from_str(cell).unwrap_or_else(|e| {

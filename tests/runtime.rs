@@ -554,8 +554,13 @@ fn resources_of_a_crashed_run_are_cleaned_at_the_next_launch() {
     let fake = dir.path().join("fake-run");
     std::fs::create_dir_all(&fake).unwrap();
     let graph = macflow::runtime::graph::Graph::load(&g).unwrap();
-    let info =
-        macflow::runtime::graph::RunInfo { run_id: 0xdead, graph_file: g.clone(), graph, dataset: None };
+    let info = macflow::runtime::graph::RunInfo {
+        run_id: 0xdead,
+        graph_file: g.clone(),
+        graph,
+        dataset: None,
+        host: None,
+    };
     info.save(&fake).unwrap();
     let mut actor = Command::new(env!("CARGO_BIN_EXE_macflow-actor"))
         .arg("--run-dir")

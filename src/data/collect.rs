@@ -369,37 +369,65 @@ pub fn read_journal(
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
         Err(e) => return Err(e).with_context(|| format!("open the rollout journal {}", path.display())),
     };
+    let mut row = JournalRow::default();
+    let rows = (bytes.len() / l.row_bytes()).min(limit.unwrap_or(usize::MAX));
+    for (t, chunk) in bytes.chunks_exact(l.row_bytes()).take(rows).enumerate() {
+        parse_row(&l, chunk, &mut row).with_context(|| format!("{}: row {t}", path.display()))?;
+        f(&row)?;
+    }
+    Ok(rows)
+}
+
+/// The bytes of one journal row of `spec`'s env.
+pub fn journal_row_bytes(spec: &EnvSpec) -> usize {
+    JournalLayout::of(spec).row_bytes()
+}
+
+/// Calls `f` on each row of `bytes`, a whole number of journal rows of `spec`'s env as
+/// [`read_journal`] reads them from a file (the bridge between hosts carries them so).
+pub fn parse_journal_rows(
+    spec: &EnvSpec,
+    bytes: &[u8],
+    mut f: impl FnMut(&JournalRow, &[u8]) -> Result<()>,
+) -> Result<usize> {
+    let l = JournalLayout::of(spec);
+    ensure!(
+        bytes.len().is_multiple_of(l.row_bytes()),
+        "{} bytes are not whole journal rows of {} ({} bytes each)",
+        bytes.len(),
+        spec.id,
+        l.row_bytes()
+    );
+    let mut row = JournalRow::default();
+    for (t, chunk) in bytes.chunks_exact(l.row_bytes()).enumerate() {
+        parse_row(&l, chunk, &mut row).with_context(|| format!("row {t}"))?;
+        f(&row, chunk)?;
+    }
+    Ok(bytes.len() / l.row_bytes())
+}
+
+fn parse_row(l: &JournalLayout, chunk: &[u8], row: &mut JournalRow) -> Result<()> {
     let f32s = |b: &[u8], out: &mut Vec<f32>| {
         out.clear();
         out.extend(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])));
     };
-    let mut row = JournalRow::default();
-    let rows = (bytes.len() / l.row_bytes()).min(limit.unwrap_or(usize::MAX));
-    for (t, chunk) in bytes.chunks_exact(l.row_bytes()).take(rows).enumerate() {
-        let mut at = 0;
-        let mut next = |len: usize| {
-            let b = &chunk[at..at + len];
-            at += len;
-            b
-        };
-        f32s(next(4 * l.n * l.o), &mut row.obs);
-        f32s(next(4 * l.n * l.a), &mut row.actions);
-        f32s(next(4 * l.n), &mut row.rewards);
-        f32s(next(4 * l.s), &mut row.state);
-        let flags = next(2);
-        ensure!(
-            flags[0] <= 1 && flags[1] <= 1,
-            "{}: row {t} has flags {flags:?}; not a rollout journal of {}",
-            path.display(),
-            spec.id
-        );
-        (row.terminal, row.truncated) = (flags[0] == 1, flags[1] == 1);
-        row.legal = next(l.n * l.k).to_vec();
-        f32s(next(4 * l.n * l.o), &mut row.next_obs);
-        row.next_legal = next(l.n * l.k).to_vec();
-        f(&row)?;
-    }
-    Ok(rows)
+    let mut at = 0;
+    let mut next = |len: usize| {
+        let b = &chunk[at..at + len];
+        at += len;
+        b
+    };
+    f32s(next(4 * l.n * l.o), &mut row.obs);
+    f32s(next(4 * l.n * l.a), &mut row.actions);
+    f32s(next(4 * l.n), &mut row.rewards);
+    f32s(next(4 * l.s), &mut row.state);
+    let flags = next(2);
+    ensure!(flags[0] <= 1 && flags[1] <= 1, "flags {flags:?}: not a rollout journal row of this env");
+    (row.terminal, row.truncated) = (flags[0] == 1, flags[1] == 1);
+    row.legal = next(l.n * l.k).to_vec();
+    f32s(next(4 * l.n * l.o), &mut row.next_obs);
+    row.next_legal = next(l.n * l.k).to_vec();
+    Ok(())
 }
 
 /// How many whole rows the journal at `path` holds (0 if it is absent).

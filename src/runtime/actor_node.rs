@@ -33,7 +33,7 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
     let g = &info.graph;
     let spec = g.env_spec()?;
     ensure!(agent < spec.n_agents(), "--agent {agent}: {} has {} agents", g.env, spec.n_agents());
-    let topics = Topics::new(info.run_id);
+    let topics = Topics::of(&info);
     let node = ports::node(&format!("macflow-{:x}-actor-{agent}", info.run_id))?;
     let obs_sub = ix(
         ports::observation(&node, &topics, agent)?.subscriber_builder().create(),

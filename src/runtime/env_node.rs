@@ -62,7 +62,7 @@ struct EnvPorts {
 
 impl EnvPorts {
     fn open(info: &RunInfo, n: usize, layout: TransitionLayout) -> Result<Self> {
-        let (g, topics) = (&info.graph, Topics::new(info.run_id));
+        let (g, topics) = (&info.graph, Topics::of(info));
         let node = ports::node(&format!("macflow-{:x}-env", info.run_id))?;
         let mut observations = Vec::with_capacity(n);
         let mut actions = Vec::with_capacity(n);

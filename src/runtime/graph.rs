@@ -34,6 +34,49 @@ pub struct Graph {
     pub phases: Phases,
     #[serde(default)]
     pub runtime: RuntimeOptions,
+    /// Where the processes run when they span machines (empty: all on this one, with
+    /// `macflow run`). Each host is started with `macflow host <graph> --name <host>`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub hosts: Vec<HostSpec>,
+}
+
+/// One machine of a graph that spans several: the processes it runs and its zenoh
+/// endpoints. Within a host the processes talk over iceoryx2 as on one machine; the
+/// services between hosts go through each host's bridge (`runtime::bridge`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HostSpec {
+    /// Lower-case letters, digits, `-` and `_`; it names the host's run directory and
+    /// its share of the shared-memory namespace.
+    pub name: String,
+    /// `"learner"`, `"env"`, `"actors"`: the env and the actors share a host (their
+    /// decision loop stays on shared memory).
+    pub processes: Vec<Placed>,
+    /// zenoh endpoints this host's bridge listens on (`tcp/<address>:<port>`); nothing
+    /// else listens.
+    #[serde(default)]
+    pub listen: Vec<String>,
+    /// zenoh endpoints of the other hosts that this host's bridge connects to.
+    #[serde(default)]
+    pub connect: Vec<String>,
+}
+
+/// The processes a host can run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Placed {
+    Learner,
+    Env,
+    Actors,
+}
+
+/// Which side of the cross-host link a host is on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Side {
+    /// Runs the learner: receives transitions, sends weights.
+    Learner,
+    /// Runs the env and the actors: sends transitions, receives weights.
+    Sim,
 }
 
 /// The offline dataset, and how to make it when the file is absent.
@@ -251,6 +294,7 @@ impl Graph {
             "{f}: phases: nothing to do (offline_steps = online_steps = 0)"
         );
         ensure!(self.runtime.action_deadline_ms > 0, "{f}: runtime.action_deadline_ms must be positive");
+        self.check_hosts(file)?;
         let device = self.device().with_context(|| format!("{f}"))?;
         let overrides = self.algo_overrides().with_context(|| format!("{f}"))?;
         let learner = algo::make(&self.algo, &spec, device, self.seed, overrides.as_ref())
@@ -286,6 +330,91 @@ impl Graph {
     }
 }
 
+impl Graph {
+    /// The host named `name` and its side of the link; an error naming the graph's hosts
+    /// if there is none.
+    pub fn host(&self, name: &str) -> Result<(&HostSpec, Side)> {
+        let Some(h) = self.hosts.iter().find(|h| h.name == name) else {
+            let names: Vec<&str> = self.hosts.iter().map(|h| h.name.as_str()).collect();
+            bail!("--name {name}: the graph's hosts are {names:?}")
+        };
+        let side = if h.processes.contains(&Placed::Learner) { Side::Learner } else { Side::Sim };
+        Ok((h, side))
+    }
+
+    /// The `[[hosts]]` placement: none, or exactly two hosts, one with the learner and one
+    /// with the env and the actors, each process placed once, endpoints that zenoh's TCP
+    /// transport takes, and at least one host listening.
+    fn check_hosts(&self, file: &Path) -> Result<()> {
+        let f = file.display();
+        if self.hosts.is_empty() {
+            return Ok(());
+        }
+        for h in &self.hosts {
+            let ok = !h.name.is_empty()
+                && h.name.len() <= 32
+                && h.name
+                    .bytes()
+                    .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_');
+            ensure!(ok, "{f}: hosts.name {:?}: use 1 to 32 lower-case letters, digits, '-' or '_'", h.name);
+            ensure!(!h.processes.is_empty(), "{f}: host {}: processes is empty", h.name);
+            for e in h.listen.iter().chain(&h.connect) {
+                check_endpoint(e).with_context(|| format!("{f}: host {}", h.name))?;
+            }
+        }
+        let placed = |p: Placed| self.hosts.iter().filter(|h| h.processes.contains(&p)).count();
+        for (p, what) in [(Placed::Learner, "learner"), (Placed::Env, "env"), (Placed::Actors, "actors")] {
+            ensure!(placed(p) == 1, "{f}: hosts: the {what} must be placed on exactly one host");
+        }
+        for h in &self.hosts {
+            let mut seen = h.processes.clone();
+            seen.dedup();
+            ensure!(seen.len() == h.processes.len(), "{f}: host {}: a process is listed twice", h.name);
+            ensure!(
+                h.processes.contains(&Placed::Env) == h.processes.contains(&Placed::Actors),
+                "{f}: host {}: the env and the actors must share a host (their decision loop stays on \
+                 shared memory)",
+                h.name
+            );
+            ensure!(
+                !(h.processes.contains(&Placed::Learner) && h.processes.contains(&Placed::Env)),
+                "{f}: host {}: with the learner and the env on one host there is nothing to cross; drop \
+                 [[hosts]] and use macflow run",
+                h.name
+            );
+        }
+        ensure!(
+            self.hosts.len() == 2,
+            "{f}: hosts: a graph spans exactly two hosts (learner | env + actors)"
+        );
+        ensure!(
+            self.hosts[0].name != self.hosts[1].name,
+            "{f}: hosts: two hosts named {}",
+            self.hosts[0].name
+        );
+        ensure!(
+            self.hosts.iter().any(|h| !h.listen.is_empty())
+                && self.hosts.iter().any(|h| !h.connect.is_empty()),
+            "{f}: hosts: one host must listen and the other connect to it"
+        );
+        ensure!(
+            !self.phases.lockstep,
+            "{f}: phases.lockstep is not supported across hosts yet; run lockstep graphs on one host"
+        );
+        Ok(())
+    }
+}
+
+/// A zenoh TCP endpoint, `tcp/<address>:<port>` (the only transport this build has).
+fn check_endpoint(e: &str) -> Result<()> {
+    let Some(addr) = e.strip_prefix("tcp/") else {
+        bail!("endpoint {e:?}: only tcp/<address>:<port> endpoints are supported")
+    };
+    let port = addr.rsplit_once(':').map(|(_, p)| p);
+    ensure!(port.is_some_and(|p| p.parse::<u16>().is_ok()), "endpoint {e:?}: expected tcp/<address>:<port>");
+    Ok(())
+}
+
 /// What the supervisor tells every process of one run: `<run dir>/run.json`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -296,6 +425,9 @@ pub struct RunInfo {
     pub graph: Graph,
     /// The dataset to train on offline (resolved, collected if it was absent).
     pub dataset: Option<PathBuf>,
+    /// The host of `[[hosts]]` this run directory belongs to (absent: a one-machine run).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub host: Option<String>,
 }
 
 impl RunInfo {

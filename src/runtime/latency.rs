@@ -450,6 +450,10 @@ pub struct Profile {
     pub latency: BTreeMap<String, AgentProfile>,
     /// Learner histograms (update time, weights publish time).
     pub learner: BTreeMap<String, Summary>,
+    /// A host of a multi-host graph: the cross-host round trips its bridge measured
+    /// (`rows_round_trip` on the sim host, `weights_round_trip` on the learner host).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub bridge: BTreeMap<String, Summary>,
     pub timeline: RunTimeline,
 }
 
@@ -463,10 +467,13 @@ pub fn profile(run_dir: &Path) -> Result<Profile> {
     anyhow::ensure!(!all.is_empty(), "{}: no latency histograms (is this a run directory?)", dir.display());
     let mut latency: BTreeMap<String, AgentProfile> = BTreeMap::new();
     let mut learner = BTreeMap::new();
+    let mut bridge = BTreeMap::new();
     let mut parts: BTreeMap<String, BTreeMap<String, Summary>> = BTreeMap::new();
     for (process, name, h) in all {
         if process == "learner" {
             learner.insert(name, Summary::of(&h));
+        } else if process == "bridge" {
+            bridge.insert(name, Summary::of(&h));
         } else if process == "env" {
             if let Some(rest) = name.strip_prefix("agent_")
                 && let Some((i, measure)) = rest.split_once('_')
@@ -495,7 +502,7 @@ pub fn profile(run_dir: &Path) -> Result<Profile> {
             },
         );
     }
-    Ok(Profile { latency, learner, timeline: RunTimeline::load(&dir)? })
+    Ok(Profile { latency, learner, bridge, timeline: RunTimeline::load(&dir)? })
 }
 
 /// The table `macflow profile` and `macflow run` print.
@@ -519,6 +526,9 @@ pub fn table(p: &Profile) -> String {
     }
     for (name, l) in &p.learner {
         s += &format!("learner {name}: p50 {:.0} µs, p99 {:.0} µs, n = {}\n", l.p50_us, l.p99_us, l.count);
+    }
+    for (name, l) in &p.bridge {
+        s += &format!("cross-host {name}: p50 {:.0} µs, p99 {:.0} µs, n = {}\n", l.p50_us, l.p99_us, l.count);
     }
     let t = &p.timeline;
     if let Some(w) = t.round_trip.iter().max_by(|a, b| a.p99_us.total_cmp(&b.p99_us)) {

@@ -245,7 +245,7 @@ struct LearnerPorts {
 
 impl LearnerPorts {
     fn open(info: &RunInfo, weights_len: usize, n_agents: usize) -> Result<Self> {
-        let topics = Topics::new(info.run_id);
+        let topics = Topics::of(info);
         let node = ports::node(&format!("macflow-{:x}-learner", info.run_id))?;
         Ok(LearnerPorts {
             weights: WeightsPublisher::new(&node, &topics, info.run_id, weights_len, n_agents)?,
@@ -647,12 +647,11 @@ fn spawn_receiver(
     stop: Arc<AtomicBool>,
 ) -> Result<(Receiver<Transition>, std::thread::JoinHandle<Result<()>>)> {
     let (tx, rx) = bounded::<Transition>(65_536);
-    let (run_id, online_steps) = (info.run_id, info.graph.phases.online_steps);
+    let (run_id, online_steps, topics) = (info.run_id, info.graph.phases.online_steps, Topics::of(info));
     let (ready_tx, ready_rx) = bounded::<Result<()>>(1);
     let handle = std::thread::spawn(move || -> Result<()> {
         let setup = (|| {
             let node = ports::node(&format!("macflow-{run_id:x}-learner-rx"))?;
-            let topics = Topics::new(run_id);
             let sub = ix(
                 ports::transitions(&node, &topics, online_steps)?.subscriber_builder().create(),
                 "transition subscriber",

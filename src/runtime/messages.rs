@@ -5,10 +5,15 @@
 //! publisher's shared-memory sample in place. Observations and actions are fixed-size;
 //! transitions and weights are `f32` slices sized for the run, behind a fixed header.
 //!
-//! Services of one run are namespaced `macflow/<run id>/...`, so two graphs on one
-//! machine never cross. Every header carries the run id, episode, step and agent, so each
+//! Services of one run are namespaced `macflow/<run id>/...` (and, in a graph that spans
+//! hosts, `macflow/<run id>/host/<host>/...`), so two graphs, or two hosts, on one machine
+//! never cross. Every header carries the run id, episode, step and agent, so each
 //! consumer checks order and detects loss or duplication.
+//!
+//! Between hosts, [`Link`] names the zenoh keys and [`LinkRows`], [`LinkWeights`],
+//! [`LinkAck`] are what crosses (postcard-encoded), besides the two status types.
 use iceoryx2::prelude::*;
+use serde::{Deserialize, Serialize};
 
 /// Bumped whenever a payload layout or a topic below changes; checked on every received
 /// header.
@@ -215,7 +220,7 @@ impl TransitionLayout {
 }
 
 /// One layer of a deployed network (see [`crate::nn::MlpLayout`]).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 pub struct LayerDesc {
     pub input: u32,
@@ -227,7 +232,7 @@ pub struct LayerDesc {
 /// `n_nets` networks of the same layout back to back; agent i evaluates net
 /// `i` (per-agent weights) or net 0 (shared weights, with a one-hot id in its input).
 /// Every actor reads the one sample in place; a new `version` replaces it between steps.
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 pub struct WeightsHeader {
     pub protocol: u32,
@@ -267,7 +272,7 @@ pub mod phase {
 }
 
 /// Learner → env and supervisor (latest value kept): progress of the learner.
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 pub struct LearnerStatus {
     pub run_id: u64,
@@ -282,7 +287,7 @@ pub struct LearnerStatus {
 }
 
 /// Env → supervisor and learner (latest value kept): progress of the env.
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, Deserialize)]
 #[repr(C)]
 pub struct EnvStatus {
     pub run_id: u64,
@@ -305,6 +310,15 @@ pub struct Topics {
 impl Topics {
     pub fn new(run_id: u64) -> Self {
         Topics { prefix: format!("macflow/{run_id:016x}") }
+    }
+
+    /// The services of the run directory's processes: the run's, or in a graph that spans
+    /// hosts, its host's share of them (the other host's are reached through the bridge).
+    pub fn of(info: &super::graph::RunInfo) -> Self {
+        match &info.host {
+            None => Topics::new(info.run_id),
+            Some(h) => Topics { prefix: format!("macflow/{:016x}/host/{h}", info.run_id) },
+        }
     }
 
     /// What every service name of the run starts with.
@@ -345,6 +359,136 @@ impl Topics {
     }
 }
 
+/// The zenoh keys a run's two bridges exchange (`macflow/<run id>/link/...`), and the
+/// key under which the learner's host tells the other host the run it belongs to.
+#[derive(Debug, Clone)]
+pub struct Link {
+    prefix: String,
+}
+
+impl Link {
+    pub fn new(run_id: u64) -> Self {
+        Link { prefix: format!("macflow/{run_id:016x}/link") }
+    }
+
+    /// Rollout journal rows, sim host → learner host ([`LinkRows`]).
+    pub fn rows(&self) -> String {
+        format!("{}/rows", self.prefix)
+    }
+    /// Policy weights, learner host → sim host ([`LinkWeights`]).
+    pub fn weights(&self) -> String {
+        format!("{}/weights", self.prefix)
+    }
+    /// [`LearnerStatus`], learner host → sim host.
+    pub fn learner_status(&self) -> String {
+        format!("{}/learner_status", self.prefix)
+    }
+    /// [`EnvStatus`], sim host → learner host.
+    pub fn env_status(&self) -> String {
+        format!("{}/env_status", self.prefix)
+    }
+    /// What the bridge on `side`'s host has taken ([`LinkAck`]).
+    pub fn ack(&self, side: super::graph::Side) -> String {
+        let s = match side {
+            super::graph::Side::Learner => "learner",
+            super::graph::Side::Sim => "sim",
+        };
+        format!("{}/ack/{s}", self.prefix)
+    }
+
+    /// Queried by the sim host's `macflow host`, answered by the learner host's bridge
+    /// with its `run.json`, so both hosts join one run id.
+    pub fn run_info(graph_name: &str) -> String {
+        format!("macflow/graph/{graph_name}/run_info")
+    }
+}
+
+/// Sim host → learner host: rows `first ..` of the env's rollout journal, byte for byte
+/// as the env wrote them (`rows` holds a whole number of rows). The journal is the source
+/// of truth: what the learner host's ack does not cover is sent again from it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LinkRows {
+    pub protocol: u32,
+    pub run_id: u64,
+    pub first: u64,
+    /// [`now_ns`] of the sender, echoed in the ack (the hop is measured as a round trip).
+    pub sent_ns: u64,
+    #[serde(with = "serde_bytes_vec")]
+    pub rows: Vec<u8>,
+}
+
+/// Learner host → sim host: one weights version, header and networks.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LinkWeights {
+    pub protocol: u32,
+    pub sent_ns: u64,
+    pub header: WeightsHeader,
+    pub flat: Vec<f32>,
+}
+
+/// What a bridge has taken from the other side, sent after each receipt and every
+/// [`LINK_ACK_EVERY`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct LinkAck {
+    pub protocol: u32,
+    pub run_id: u64,
+    /// Learner host: the journal rows it holds (every row before this one).
+    pub rows: u64,
+    /// Sim host: the newest weights version it has taken, and its `published_ns` (a
+    /// restarted learner numbers on from its checkpoint, so versions alone can repeat).
+    pub weights_version: u64,
+    pub weights_published_ns: u64,
+    /// Sim host: the learner phase it has relayed to its processes.
+    pub learner_phase: u32,
+    /// The `sent_ns` of the last rows or weights message taken, for the sender's round
+    /// trip; 0 if none since the last ack.
+    pub echo_ns: u64,
+    /// Learner host: rows past `rows` arrived since the last ack and were not taken (a
+    /// restarted bridge, a lost message): send again from `rows`.
+    pub gap: bool,
+}
+
+/// How often each bridge repeats its ack and the latest statuses (a restarted peer is
+/// brought up to date within this).
+pub const LINK_ACK_EVERY: std::time::Duration = std::time::Duration::from_millis(50);
+
+/// postcard writes a `Vec<u8>` as a length and the bytes; this keeps it so (serde's
+/// default would go element by element through the generic sequence path).
+mod serde_bytes_vec {
+    use serde::{Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &[u8], s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_bytes(v)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u8>, D::Error> {
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = Vec<u8>;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("bytes")
+            }
+            fn visit_bytes<E>(self, v: &[u8]) -> Result<Vec<u8>, E> {
+                Ok(v.to_vec())
+            }
+            fn visit_byte_buf<E>(self, v: Vec<u8>) -> Result<Vec<u8>, E> {
+                Ok(v)
+            }
+        }
+        d.deserialize_byte_buf(V)
+    }
+}
+
+/// Encodes a link message.
+pub fn encode<T: Serialize>(m: &T) -> Vec<u8> {
+    postcard::to_allocvec(m).expect("link messages always encode")
+}
+
+/// Decodes a link message, checking its protocol where it has one.
+pub fn decode<'a, T: Deserialize<'a>>(bytes: &'a [u8], what: &str) -> anyhow::Result<T> {
+    postcard::from_bytes(bytes).map_err(|e| anyhow::anyhow!("{what}: not a message of this build ({e})"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -368,6 +512,39 @@ mod tests {
         let (a, b) = (Topics::new(1), Topics::new(2));
         assert_ne!(a.observation(0), b.observation(0));
         assert_eq!(a.action(3), "macflow/0000000000000001/agent/3/action");
+    }
+
+    #[test]
+    fn link_messages_round_trip_and_host_topics_stay_apart() {
+        let rows =
+            LinkRows { protocol: PROTOCOL_VERSION, run_id: 9, first: 4, sent_ns: 7, rows: vec![1, 2, 255] };
+        let bytes = encode(&rows);
+        // A length byte and the bytes themselves, not one entry per element.
+        assert!(bytes.len() < 4 + 1 + 8 + 8 + 1 + 3 + 4, "{} bytes", bytes.len());
+        assert_eq!(decode::<LinkRows>(&bytes, "rows").unwrap(), rows);
+        let w = LinkWeights {
+            protocol: 2,
+            sent_ns: 1,
+            header: WeightsHeader { version: 3, ..Default::default() },
+            flat: vec![0.5, -1.0],
+        };
+        assert_eq!(decode::<LinkWeights>(&encode(&w), "weights").unwrap(), w);
+        assert!(decode::<LinkWeights>(&[1, 2], "weights").is_err());
+        let info = |host: Option<&str>| super::super::graph::RunInfo {
+            run_id: 1,
+            graph_file: "g.toml".into(),
+            graph: toml::from_str(
+                "name='g'\nenv='e'\nalgo='a'\nout='o'\n[phases]\noffline_steps=0\nonline_steps=1",
+            )
+            .unwrap(),
+            dataset: None,
+            host: host.map(String::from),
+        };
+        let (one, a, b) =
+            (Topics::of(&info(None)), Topics::of(&info(Some("a"))), Topics::of(&info(Some("b"))));
+        assert_eq!(one.transitions(), Topics::new(1).transitions());
+        assert_ne!(a.transitions(), b.transitions());
+        assert_ne!(a.observations_ready(), one.observations_ready());
     }
 
     #[test]

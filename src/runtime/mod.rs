@@ -8,9 +8,11 @@
 //! * [`wait`]: wait strategies (spin, yield, event, hybrid);
 //! * [`weights`]: one shared-memory weights sample read in place by every actor;
 //! * [`replay`]: the learner's online replay buffer;
-//! * [`graph`]: the TOML process graph.
+//! * [`graph`]: the TOML process graph;
+//! * [`bridge`]: the zenoh link between the two hosts of a graph that spans machines.
 pub mod actor_node;
 pub mod bench_ipc;
+pub mod bridge;
 pub mod env_node;
 pub mod futex;
 pub mod graph;

@@ -7,7 +7,7 @@
 //!
 //! Every process is told only the run directory; `run.json` there holds the run id
 //! (which namespaces every service name) and the graph.
-use super::graph::{Graph, RunInfo};
+use super::graph::{Graph, RunInfo, Side};
 use super::latency;
 use super::messages::{EnvStatus, LearnerStatus, Topics, phase};
 use super::ports::{self, ix};
@@ -45,6 +45,12 @@ pub struct RunReport {
     pub algo: String,
     pub latency: std::collections::BTreeMap<String, latency::AgentProfile>,
     pub learner_latency: std::collections::BTreeMap<String, latency::Summary>,
+    /// A host of a multi-host graph: the cross-host round trips its bridge measured.
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub bridge_latency: std::collections::BTreeMap<String, latency::Summary>,
+    /// A host of a multi-host graph: `bridge_report.json`.
+    #[serde(default, skip_serializing_if = "serde_json::Value::is_null")]
+    pub bridge_report: serde_json::Value,
     pub eval_return_before: Option<f64>,
     pub eval_return_after: Option<f64>,
     pub env_report: serde_json::Value,
@@ -84,6 +90,8 @@ pub struct Prepared {
     pub bin_dir: PathBuf,
     pub n_agents: usize,
     pub dead_nodes_cleaned: usize,
+    /// In a graph that spans hosts: this host's side (its processes and a bridge).
+    pub side: Option<Side>,
 }
 
 impl Prepared {
@@ -108,6 +116,15 @@ pub fn prepare(graph_file: &Path, progress: bool) -> Result<Prepared> {
 pub fn prepare_in(graph_file: &Path, run_dir: Option<&Path>, progress: bool) -> Result<Prepared> {
     let graph = Graph::load(graph_file)?;
     graph.validate(graph_file)?;
+    if !graph.hosts.is_empty() {
+        let names: Vec<&str> = graph.hosts.iter().map(|h| h.name.as_str()).collect();
+        bail!(
+            "{}: the graph places its processes on the hosts {names:?}: start each with \
+             macflow host {} --name <host>",
+            graph_file.display(),
+            graph_file.display()
+        );
+    }
     let bin_dir = binaries()?;
     let dataset = ensure_dataset(&graph, progress)?;
     let dead_nodes_cleaned = clean_stale();
@@ -122,10 +139,84 @@ pub fn prepare_in(graph_file: &Path, run_dir: Option<&Path>, progress: bool) -> 
         None => graph.out.join(format!("{}-{run_id:016x}", graph.name)),
     };
     std::fs::create_dir_all(run_dir.join("logs")).with_context(|| format!("create {}", run_dir.display()))?;
-    let info = RunInfo { run_id, graph_file: graph_file.to_path_buf(), graph: graph.clone(), dataset };
+    let info =
+        RunInfo { run_id, graph_file: graph_file.to_path_buf(), graph: graph.clone(), dataset, host: None };
     info.save(&run_dir)?;
     let n = graph.env_spec()?.n_agents();
-    Ok(Prepared { info, run_dir, bin_dir, n_agents: n, dead_nodes_cleaned })
+    Ok(Prepared { info, run_dir, bin_dir, n_agents: n, dead_nodes_cleaned, side: None })
+}
+
+/// `macflow host <graph> --name <host>`: this machine's share of a graph that spans
+/// hosts. The learner's host makes the run (its id, dataset and `run.json`) and answers
+/// the other host's query for it over zenoh; the other host waits for that answer, so the
+/// two may start in either order. Each host writes `<out>/<name>-<run id>/<host>/` (or
+/// `run_dir`), launches its processes and its bridge, restarts them as `macflow run`
+/// does, and ends once its own work is done: the learner host when the learner has
+/// finished and the other host knows, the sim host when the env and the bridge have.
+pub fn host(graph_file: &Path, name: &str, run_dir: Option<&Path>, progress: bool) -> Result<RunReport> {
+    let graph = Graph::load(graph_file)?;
+    let spec = graph.validate(graph_file)?;
+    anyhow::ensure!(
+        !graph.hosts.is_empty(),
+        "{}: the graph names no [[hosts]]; run it on one machine with macflow run",
+        graph_file.display()
+    );
+    let (h, side) = graph.host(name).with_context(|| format!("{}", graph_file.display()))?;
+    let bin_dir = binaries()?;
+    anyhow::ensure!(
+        bin_dir.join("macflow-bridge").exists(),
+        "macflow-bridge is missing next to {} (build all binaries: cargo build --release --bins)",
+        bin_dir.display()
+    );
+    let info = match side {
+        Side::Learner => {
+            let dataset = ensure_dataset(&graph, progress)?;
+            let run_id: u64 = rand::random::<u64>() ^ std::process::id() as u64;
+            RunInfo {
+                run_id,
+                graph_file: graph_file.to_path_buf(),
+                graph: graph.clone(),
+                dataset,
+                host: None,
+            }
+        }
+        Side::Sim => {
+            let learner_host = graph.hosts.iter().find(|o| o.name != name).map_or("", |o| o.name.as_str());
+            if progress {
+                let via: Vec<&String> = h.connect.iter().chain(&h.listen).collect();
+                eprintln!("host {name}: asking host {learner_host} for its run (zenoh on {via:?})");
+            }
+            let mut told = 0;
+            let theirs = super::bridge::query_run_info(h, &graph.name, |waited| {
+                if progress && waited.as_secs() >= told + 10 {
+                    told = waited.as_secs();
+                    eprintln!("host {name}: still waiting for host {learner_host} ({told} s)");
+                }
+            })?;
+            anyhow::ensure!(
+                serde_json::to_value(&theirs.graph)? == serde_json::to_value(&graph)?,
+                "{}: host {learner_host} runs a different graph (compare its run.json with this file)",
+                graph_file.display()
+            );
+            RunInfo { dataset: None, graph_file: graph_file.to_path_buf(), ..theirs }
+        }
+    };
+    let info = RunInfo { host: Some(name.to_string()), ..info };
+    let dead_nodes_cleaned = clean_stale();
+    let run_dir = match run_dir {
+        Some(d) => {
+            if RunInfo::path(d).exists() {
+                bail!("{} already holds a run", d.display());
+            }
+            d.to_path_buf()
+        }
+        None => graph.out.join(format!("{}-{:016x}", graph.name, info.run_id)).join(name),
+    };
+    std::fs::create_dir_all(run_dir.join("logs")).with_context(|| format!("create {}", run_dir.display()))?;
+    info.save(&run_dir)?;
+    let prepared =
+        Prepared { info, run_dir, bin_dir, n_agents: spec.n_agents(), dead_nodes_cleaned, side: Some(side) };
+    launch(prepared, false, progress)
 }
 
 /// The directory of the runtime's binaries (next to this one), checked.
@@ -213,12 +304,18 @@ pub fn resume(run_dir: &Path, progress: bool) -> Result<RunReport> {
         remove_if_present(&run_dir.join(stale))?;
     }
     let dead_nodes_cleaned = clean_stale();
+    anyhow::ensure!(
+        info.host.is_none(),
+        "{}: a host's share of a multi-host run cannot be resumed yet; start the graph again",
+        run_dir.display()
+    );
     let prepared = Prepared {
         n_agents: spec.n_agents(),
         info,
         run_dir: run_dir.to_path_buf(),
         bin_dir: binaries()?,
         dead_nodes_cleaned,
+        side: None,
     };
     launch(prepared, state.is_some(), progress)
 }
@@ -236,7 +333,7 @@ fn remove_if_present(path: &Path) -> Result<()> {
 /// `resumed`, the env from its journal when there is one) and supervises them to the end.
 fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport> {
     let start = Instant::now();
-    let Prepared { info, run_dir, bin_dir, n_agents: n, dead_nodes_cleaned } = prepared;
+    let Prepared { info, run_dir, bin_dir, n_agents: n, dead_nodes_cleaned, side } = prepared;
     let (graph, run_id) = (info.graph.clone(), info.run_id);
     if progress {
         eprintln!(
@@ -254,7 +351,7 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
     }
 
     let node = ports::node(&format!("macflow-{run_id:x}-supervisor"))?;
-    let topics = Topics::new(run_id);
+    let topics = Topics::of(&info);
     let env_status = ix(ports::env_status(&node, &topics)?.subscriber_builder().create(), "env status")?;
     let learner_status =
         ix(ports::learner_status(&node, &topics)?.subscriber_builder().create(), "learner status")?;
@@ -266,19 +363,40 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
         args
     };
     let env_resumes = run_dir.join(super::env_node::JOURNAL).exists();
-    let mut procs = vec![spawn(
-        &bin_dir,
-        &run_dir,
-        "learner",
-        "macflow-learner",
-        with_resume(vec!["--run-dir".into(), dir.clone()], resumed),
-    )?];
-    let env_args = with_resume(vec!["--run-dir".into(), dir.clone()], env_resumes);
-    procs.push(spawn(&bin_dir, &run_dir, "env", "macflow-env", env_args)?);
-    for i in 0..n {
-        let args = vec!["--run-dir".into(), dir.clone(), "--agent".into(), i.to_string()];
-        procs.push(spawn(&bin_dir, &run_dir, &format!("actor_{i}"), "macflow-actor", args)?);
+    let (learner_here, sim_here) = match side {
+        None => (true, true),
+        Some(Side::Learner) => (true, false),
+        Some(Side::Sim) => (false, true),
+    };
+    let mut procs = Vec::new();
+    if learner_here {
+        let args = with_resume(vec!["--run-dir".into(), dir.clone()], resumed);
+        procs.push(spawn(&bin_dir, &run_dir, "learner", "macflow-learner", args)?);
     }
+    if sim_here {
+        let env_args = with_resume(vec!["--run-dir".into(), dir.clone()], env_resumes);
+        procs.push(spawn(&bin_dir, &run_dir, "env", "macflow-env", env_args)?);
+        for i in 0..n {
+            let args = vec!["--run-dir".into(), dir.clone(), "--agent".into(), i.to_string()];
+            procs.push(spawn(&bin_dir, &run_dir, &format!("actor_{i}"), "macflow-actor", args)?);
+        }
+    }
+    if side.is_some() {
+        procs.push(spawn(
+            &bin_dir,
+            &run_dir,
+            "bridge",
+            "macflow-bridge",
+            vec!["--run-dir".into(), dir.clone()],
+        )?);
+    }
+    // The run (this host's share of it) is over once these have finished: the learner on
+    // one machine; on a host, its learner or env, and its bridge.
+    let finishers: Vec<&str> = match side {
+        None => vec!["learner"],
+        Some(Side::Learner) => vec!["learner", "bridge"],
+        Some(Side::Sim) => vec!["env", "bridge"],
+    };
     let bar = if progress {
         indicatif::ProgressBar::new_spinner()
             .with_style(indicatif::ProgressStyle::with_template("{spinner} {msg}").expect("template"))
@@ -328,6 +446,7 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
             let bin = match p.name.as_str() {
                 "learner" => "macflow-learner",
                 "env" => "macflow-env",
+                "bridge" => "macflow-bridge",
                 _ => "macflow-actor",
             };
             let times = p.restarts + 1;
@@ -344,8 +463,8 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
         if let Some(e) = fatal {
             break Some(e);
         }
-        if procs[0].done {
-            break None; // the learner finished: the run is complete
+        if finishers.iter().all(|f| procs.iter().any(|p| p.name == *f && p.done)) {
+            break None; // the run (this host's share) is complete
         }
         if let Some(msg) = rate.line(&es, &ls) {
             // Long runs outlive terminals: the line also goes to the run's status.log.
@@ -361,7 +480,7 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
     bar.finish_and_clear();
     // Stop whoever is left (actors wait for observations forever; the env may be paced).
     stop_all(&mut procs);
-    super::futex::remove_run(super::messages::Topics::new(info.run_id).prefix());
+    super::futex::remove_run(Topics::of(&info).prefix());
     if let Some(e) = failure {
         return Err(e);
     }
@@ -509,10 +628,16 @@ fn summarize(
         algo: info.graph.algo.clone(),
         latency: prof.latency,
         learner_latency: prof.learner,
+        bridge_latency: prof.bridge,
+        bridge_report: read_json(&run_dir.join("bridge_report.json")),
         eval_return_before: eval("eval_before"),
         eval_return_after: eval("eval_after"),
+        // A host without the learner (a multi-host graph's sim host) judges by its env.
         interrupted: interrupted
-            || learner_report.get("interrupted").and_then(|v| v.as_bool()).unwrap_or(true),
+            || match info.host.is_some() && learner_report.is_null() {
+                true => env_report.get("interrupted").and_then(|v| v.as_bool()).unwrap_or(true),
+                false => learner_report.get("interrupted").and_then(|v| v.as_bool()).unwrap_or(true),
+            },
         env_report,
         learner_report,
         restarts,
@@ -531,17 +656,23 @@ fn summarize(
 }
 
 /// `macflow profile <run dir>`: `profile.json` and `latency.png` from the run's
-/// histograms and timelines; returns the profile.
+/// histograms and timelines (no `latency.png` on a learner-only host); returns the profile.
 pub fn write_profile(run_dir: &Path) -> Result<latency::Profile> {
     let prof = latency::profile(run_dir)?;
     crate::fsutil::atomic_write(
         &run_dir.join("profile.json"),
         serde_json::to_string_pretty(&prof)?.as_bytes(),
     )?;
+    let info = RunInfo::load(run_dir).ok();
+    // The learner host of a multi-host graph runs no decision loop: the figure is the
+    // other host's.
+    if info.as_ref().is_some_and(|i| i.host.is_some()) && prof.latency.is_empty() {
+        return Ok(prof);
+    }
     let what = "Decision round trip (observation sent → action back)";
-    let title = match RunInfo::load(run_dir) {
-        Ok(info) => format!("{what} · {} on {} · {}", info.graph.algo, info.graph.env, info.graph.name),
-        Err(_) => what.to_string(),
+    let title = match info {
+        Some(info) => format!("{what} · {} on {} · {}", info.graph.algo, info.graph.env, info.graph.name),
+        None => what.to_string(),
     };
     crate::plot::latency(&run_dir.join("latency.png"), &latency_figure(&prof, title))?;
     Ok(prof)
