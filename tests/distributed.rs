@@ -2,7 +2,7 @@
 //! host and for the env and actors' host, each in its own run directory and its own share
 //! of the shared-memory service names, so the only way between them is the zenoh link
 //! of their bridges (on loopback). Transitions are counted end to end; the bridges are
-//! killed mid-run.
+//! killed mid-run; a lockstep graph split across hosts repeats the one-machine run.
 mod common;
 use common::pids;
 use serde_json::Value;
@@ -15,8 +15,9 @@ fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
-/// The runtime test's tiny MAC-Flow graph, learner | env + actors.
-fn split_graph(dir: &Path, online_steps: usize) -> PathBuf {
+/// The runtime test's tiny MAC-Flow graph, learner | env + actors; `extra` goes at the end
+/// of `[phases]` (and may open `[runtime]`).
+fn split_graph(dir: &Path, online_steps: usize, extra: &str) -> PathBuf {
     let ds = dir.join("hc.safetensors");
     let mut env = macflow::env::make_env("halfcheetah-6x1", &Default::default()).unwrap();
     let mut policy = macflow::env::RandomPolicy;
@@ -43,6 +44,7 @@ batch_size = 16
 publish_every = 25
 eval_episodes = 1
 checkpoint_every = 50
+{extra}
 
 [[hosts]]
 name = "learner"
@@ -156,7 +158,7 @@ fn assert_split_run(learner: &Path, sim: &Path, online_steps: u64) -> (Value, Va
 #[test]
 fn a_graph_split_across_two_hosts_runs_to_the_end_over_zenoh() {
     let dir = tempfile::tempdir().unwrap();
-    let graph = split_graph(dir.path(), 300);
+    let graph = split_graph(dir.path(), 300, "");
     let (learner, sim) = (dir.path().join("learner"), dir.path().join("sim"));
     // The sim host first: it waits for the learner host's run.
     let sim_host = host(&graph, "sim", &sim);
@@ -188,7 +190,7 @@ fn a_graph_split_across_two_hosts_runs_to_the_end_over_zenoh() {
 #[test]
 fn killed_bridges_are_restarted_and_every_transition_still_arrives_once() {
     let dir = tempfile::tempdir().unwrap();
-    let graph = split_graph(dir.path(), 600);
+    let graph = split_graph(dir.path(), 600, "");
     let (learner, sim) = (dir.path().join("learner"), dir.path().join("sim"));
     let learner_host = host(&graph, "learner", &learner);
     let sim_host = host(&graph, "sim", &sim);
@@ -220,7 +222,7 @@ fn killed_bridges_are_restarted_and_every_transition_still_arrives_once() {
 #[test]
 fn a_graph_with_hosts_is_refused_by_macflow_run_and_bad_placements_name_the_key() {
     let dir = tempfile::tempdir().unwrap();
-    let graph = split_graph(dir.path(), 10);
+    let graph = split_graph(dir.path(), 10, "");
     let out =
         Command::new(env!("CARGO_BIN_EXE_macflow")).args(["run", "--quiet"]).arg(&graph).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
@@ -229,7 +231,7 @@ fn a_graph_with_hosts_is_refused_by_macflow_run_and_bad_placements_name_the_key(
     assert!(!dir.path().join("runs").exists(), "nothing is written");
     let text = std::fs::read_to_string(&graph).unwrap();
     let sim = r#"processes = ["env", "actors"]"#;
-    let cases: [(&[(&str, &str)], &str); 6] = [
+    let cases: [(&[(&str, &str)], &str); 5] = [
         (&[(sim, r#"processes = ["env"]"#)], "the actors must be placed"),
         (&[(r#"processes = ["learner"]"#, r#"processes = ["learner", "actors"]"#)], "exactly one host"),
         (
@@ -241,7 +243,6 @@ fn a_graph_with_hosts_is_refused_by_macflow_run_and_bad_placements_name_the_key(
         ),
         (&[(r#"name = "sim""#, r#"name = "Sim!""#)], "hosts.name"),
         (&[("listen = [\"tcp/127.0.0.1:", "listen = [\"udp/127.0.0.1:")], "only tcp"),
-        (&[("[phases]\n", "[phases]\nlockstep = true\n")], "lockstep"),
     ];
     for (edits, says) in cases {
         let bad = dir.path().join("bad.toml");
@@ -262,4 +263,57 @@ fn a_graph_with_hosts_is_refused_by_macflow_run_and_bad_placements_name_the_key(
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--name nowhere") && err.contains("learner"), "{err}");
+}
+
+/// The tensors of a safetensors file by name, without its header (burn's parameter ids
+/// are new in every process).
+fn tensors(path: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    st.tensors().into_iter().map(|(k, v)| (k, v.data().to_vec())).collect()
+}
+
+#[test]
+fn a_lockstep_graph_split_across_hosts_repeats_the_one_machine_run_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let lockstep = "lockstep = true\n[runtime]\naction_deadline_ms = 60000";
+    let split = split_graph(dir.path(), 150, lockstep);
+    let (learner, sim) = (dir.path().join("learner"), dir.path().join("sim"));
+    let learner_host = host(&split, "learner", &learner);
+    let sim_host = host(&split, "sim", &sim);
+    finish(learner_host, "learner");
+    finish(sim_host, "sim");
+    assert_split_run(&learner, &sim, 150);
+    // The same graph on one machine.
+    let text = std::fs::read_to_string(&split).unwrap();
+    let one = dir.path().join("one.toml");
+    std::fs::write(&one, &text[..text.find("[[hosts]]").unwrap()]).unwrap();
+    let whole = dir.path().join("whole");
+    let out = Command::new(env!("CARGO_BIN_EXE_macflow"))
+        .args(["run", "--quiet", "--run-dir"])
+        .arg(&whole)
+        .arg(&one)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (a, b) = (
+        macflow::data::Dataset::load(&sim.join("rollouts.safetensors")).unwrap(),
+        macflow::data::Dataset::load(&whole.join("rollouts.safetensors")).unwrap(),
+    );
+    assert!(a.actions == b.actions, "the actors took the same actions on either side of the link");
+    assert!(a.observations == b.observations && a.rewards == b.rewards);
+    let ckpt = "checkpoint.safetensors";
+    assert!(
+        tensors(&learner.join(ckpt)) == tensors(&whole.join(ckpt)),
+        "the learner ended with the same weights"
+    );
+    let (x, y) = (json(&learner.join("learner_report.json")), json(&whole.join("learner_report.json")));
+    for key in ["online_updates", "weights_version", "eval_before", "eval_after"] {
+        assert_eq!(x[key], y[key], "{key}");
+    }
+    for i in 0..6 {
+        let actor =
+            |d: &Path| json(&d.join(format!("actor_{i}_report.json")))["last_weights_version"].clone();
+        assert_eq!(actor(&sim), actor(&whole));
+    }
 }

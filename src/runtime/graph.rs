@@ -397,10 +397,6 @@ impl Graph {
                 && self.hosts.iter().any(|h| !h.connect.is_empty()),
             "{f}: hosts: one host must listen and the other connect to it"
         );
-        ensure!(
-            !self.phases.lockstep,
-            "{f}: phases.lockstep is not supported across hosts yet; run lockstep graphs on one host"
-        );
         Ok(())
     }
 }
