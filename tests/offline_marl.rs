@@ -243,7 +243,7 @@ fn icq_bootstraps_from_the_data_next_actions() {
     none.next_actions = None;
     let mut icq = make("icq", env.spec(), DeviceKind::Flex, 0, Some(&small("icq"))).unwrap();
     let e = icq.update(&none, &mut rng).unwrap_err().to_string();
-    assert!(e.contains("next actions") && e.contains("offline only"), "{e}");
+    assert!(e.contains("next actions") && e.contains("needs_next_actions"), "{e}");
 }
 
 /// Data with two modes per agent, −0.5 (team reward 0) and 0.5 (reward 1): plain BC acts

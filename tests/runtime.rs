@@ -182,11 +182,12 @@ fn offline_then_online_through_real_processes() {
 #[test]
 fn baselines_fine_tune_through_real_processes() {
     let _g = serial();
-    for algo in ["macql", "omar", "omiga"] {
+    for algo in ["macql", "omar", "omiga", "icq"] {
         let dir = tempfile::tempdir().unwrap();
         // A deadline no loaded machine misses: the test is about what the actors run.
         let g = graph(dir.path(), algo, 60, "[runtime]\naction_deadline_ms = 60000");
-        let settings = if algo == "omiga" { "mixer_hidden = [8]\n" } else { "cql_samples = 2\n" };
+        let settings =
+            if matches!(algo, "omiga" | "icq") { "mixer_hidden = [8]\n" } else { "cql_samples = 2\n" };
         let text = std::fs::read_to_string(&g)
             .unwrap()
             .replace("algo = \"macflow\"", &format!("algo = \"{algo}\""))
@@ -613,10 +614,6 @@ fn config_errors_name_the_file_and_field_before_any_process_starts() {
         (text.replace("hidden = [32, 32]", "hiden = [32, 32]"), "hiden"),
         (text.replace("hc.safetensors", "missing.safetensors"), "does not exist"),
         (text.replace("env = \"halfcheetah-6x1\"", "env = \"hopper-3x1\""), "dataset"),
-        (
-            text.replace("algo = \"macflow\"", "algo = \"icq\"").replace("flow_steps = 2\n", ""),
-            "algo 'icq' trains offline only",
-        ),
     ];
     for (i, (bad, expect)) in cases.iter().enumerate() {
         let path = dir.path().join(format!("bad{i}.toml"));

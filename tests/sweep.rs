@@ -301,11 +301,6 @@ fn bad_sweep_files_are_refused_before_anything_runs() {
         ("an unknown override key", good.replace("lr = 1e30", "learning_rate = 1e30"), "learning_rate"),
         ("an empty seed list", good.replace("seeds = [0, 1]", "seeds = []"), "seeds"),
         (
-            "an offline-only algorithm in an offline-to-online sweep",
-            online(&good, "lockstep = true").replace("algo = \"flow-bc\"", "algo = \"icq\""),
-            "trains offline only",
-        ),
-        (
             "a phases key the budget sets",
             online(&good, "batch_size = 4"),
             "budget.online.phases.batch_size is set by [budget]",

@@ -19,7 +19,8 @@
 //! code omits the factor, which shrinks the bootstrap by about 1/B); the actor's weights
 //! use an advantage with a baseline, as ICQ-MA's do; ICQ-MA's TD(λ) over sampled
 //! trajectories is replaced by the one-step target (batches here are i.i.d. transitions).
-//! Online, the replay buffer stores no next actions, so ICQ trains offline only.
+//! Online, the replay buffer gives each transition its successor's action once that has
+//! arrived, and ICQ's batches draw only such transitions.
 use super::nets::{
     AgentMlp, MixNet, MixedCritic, Sharing, TanhGaussian, TwinCritic, check_batch, ensemble_min, joint_obs,
     mix, tensor2, to_vec,
@@ -221,8 +222,8 @@ impl Algorithm for Icq {
         let (n, o, a, b) = (self.n, self.o, self.a, batch.size);
         check_batch(batch, n, o, a, false, &self.spec.id)?;
         let next_actions = batch.next_actions.as_ref().context(
-            "ICQ's in-sample target needs the data's next actions, which only offline batches carry \
-             (the online replay buffer stores single transitions): ICQ trains offline only",
+            "ICQ's in-sample target needs the batch's next actions (offline batches carry them; the \
+             online replay gives them when asked: Algorithm::needs_next_actions)",
         )?;
         let cfg = self.cfg.clone();
         let (dev, d) = (self.train_device.clone(), self.infer_device.clone());
@@ -303,8 +304,8 @@ impl Algorithm for Icq {
         self.policy.deployed_weights(&self.nets().actor, 2 * self.a)
     }
 
-    fn trains_online(&self) -> bool {
-        false
+    fn needs_next_actions(&self) -> bool {
+        true
     }
 
     fn set_exploration(&mut self, on: bool) {

@@ -109,10 +109,10 @@ pub trait Algorithm: Send {
         None
     }
 
-    /// Whether the algorithm can train on the online replay buffer's batches. ICQ's
-    /// in-sample target needs the data's next actions, which the replay does not store.
-    fn trains_online(&self) -> bool {
-        true
+    /// Whether its batches must carry the data's next actions (ICQ's in-sample target):
+    /// the online replay then draws only transitions whose successor has arrived.
+    fn needs_next_actions(&self) -> bool {
+        false
     }
 
     /// Every agent's decentralized policy as plain weights, for the runtime's actor

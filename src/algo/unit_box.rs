@@ -126,8 +126,8 @@ impl Algorithm for UnitBox {
         self.inner.batch_window()
     }
 
-    fn trains_online(&self) -> bool {
-        self.inner.trains_online()
+    fn needs_next_actions(&self) -> bool {
+        self.inner.needs_next_actions()
     }
 
     fn deployed_weights(&self) -> Result<deploy::DeployedWeights> {

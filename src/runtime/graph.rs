@@ -300,12 +300,6 @@ impl Graph {
         let learner = algo::make(&self.algo, &spec, device, self.seed, overrides.as_ref())
             .with_context(|| format!("{f}: algo '{}' / algo_config", self.algo))?;
         learner.deployed_weights().with_context(|| format!("{f}: algo '{}'", self.algo))?;
-        ensure!(
-            p.online_steps == 0 || learner.trains_online(),
-            "{f}: algo '{}' trains offline only (its target needs the data's next actions, which the \
-             online replay buffer does not store); set phases.online_steps = 0",
-            self.algo
-        );
         match &self.dataset {
             Some(ds) if ds.path.exists() => {
                 Dataset::load_for(&ds.path, &spec).with_context(|| format!("{f}: dataset.path"))?;

@@ -313,6 +313,11 @@ struct Online {
     /// Whether the last transition taken ended an episode (lockstep checkpoints go there).
     at_episode_end: bool,
     env_finished: bool,
+    /// `(episode, seq)` of the last transition taken: the next one follows it when it is
+    /// the same episode's next step (its action is then the last one's next action).
+    last: Option<(u64, u64)>,
+    /// The algorithm's batches carry the data's next actions (ICQ's in-sample target).
+    next_actions: bool,
 }
 
 impl Online {
@@ -323,8 +328,11 @@ impl Online {
         match std::mem::replace(&mut self.seen[seq], RECEIVED) {
             0 => {
                 self.received += 1;
-                self.replay.push(&data, h.terminal != 0);
+                let (episode, seq) = (h.stamp.episode, h.stamp.seq);
+                let follows = self.last.is_some_and(|l| l == (episode, seq.wrapping_sub(1)));
+                self.replay.push(&data, h.terminal != 0, h.truncated != 0, follows);
                 self.at_episode_end = h.terminal != 0 || h.truncated != 0;
+                self.last = Some((episode, seq));
             }
             // The service's history repeats what the journal gave back.
             REFILLED => {}
@@ -337,6 +345,7 @@ impl Online {
     /// and fewer updates than `updates_per_step` per transition taken have been made.
     fn update_due(&self, p: &Phases, updates: usize) -> bool {
         self.replay.len() >= p.batch_size.min(p.learning_starts.max(1))
+            && (!self.next_actions || self.replay.len_with_next_actions() > 0)
             && (updates as u64) < p.updates_owed(self.received)
     }
 }
@@ -488,11 +497,14 @@ fn online_phase(
         duplicates: 0,
         at_episode_end: false,
         env_finished: false,
+        last: None,
+        next_actions: l.algo.needs_next_actions(),
     };
     let journal = l.run_dir.join(super::env_node::JOURNAL);
     // A resumed learner takes back every transition the journal holds (a whole-run resume
     // has cut it to the checkpoint's); the service's history adds any sent since.
-    let refilled = if resumed { refill(&journal, spec, layout, &mut on.replay, &mut on.seen)? } else { 0 };
+    let refilled =
+        if resumed { refill(&journal, spec, layout, &mut on.replay, &mut on.seen, &mut on.last)? } else { 0 };
     ensure!(
         refilled >= l.state.transitions,
         "{} holds {refilled} transitions, fewer than the {} the checkpoint has seen",
@@ -541,7 +553,7 @@ fn online_phase(
                 ports::newest(&ports.env_status, "env status")?.is_some_and(|s| s.finished != 0);
             if on.update_due(p, l.state.online_updates) {
                 let offline = sampler.map(|s| (s, p.offline_fraction));
-                let batch = on.replay.sample(p.batch_size, offline, &mut l.rng);
+                let batch = on.replay.sample(p.batch_size, offline, on.next_actions, &mut l.rng);
                 l.update(&batch, "online_update")?;
                 l.events.update(now_ns());
                 l.state.online_updates += 1;
@@ -609,9 +621,18 @@ fn refill(
     layout: TransitionLayout,
     replay: &mut ReplayBuffer,
     seen: &mut [u8],
+    last: &mut Option<(u64, u64)>,
 ) -> Result<u64> {
+    // The journal's rows are consecutive steps; episodes are counted as the env counts
+    // them, so the first transition received after the refill links to the last row.
+    let (mut episode, mut follows) = (0u64, false);
     let rows = read_journal(spec, journal, Some(seen.len()), |row| {
-        replay.push(&layout.from_journal_row(row), row.terminal);
+        replay.push(&layout.from_journal_row(row), row.terminal, row.truncated, follows);
+        *last = Some((episode, last.map_or(0, |(_, s)| s + 1)));
+        follows = !(row.terminal || row.truncated);
+        if !follows {
+            episode += 1;
+        }
         Ok(())
     })?;
     seen[..rows].fill(REFILLED);

@@ -13,6 +13,15 @@ pub struct ReplayBuffer {
     /// `[capacity, layout.len()]` transitions, row `i % capacity` holding push `i`.
     rows: Vec<f32>,
     terminal: Vec<f32>,
+    /// Per row, the joint action of the transition that followed it in its episode
+    /// (zeros after a terminal one), for in-sample targets (ICQ's); `has_next` says
+    /// whether it is known yet (never, for the last row of a truncated episode).
+    next_actions: Vec<f32>,
+    has_next: Vec<bool>,
+    /// Rows with `has_next`.
+    with_next: usize,
+    /// The row of the last push, while it waits for its successor.
+    waiting: Option<usize>,
     pushed: usize,
     dims: Dims,
 }
@@ -20,7 +29,18 @@ pub struct ReplayBuffer {
 impl ReplayBuffer {
     pub fn new(layout: TransitionLayout, dims: Dims, capacity: usize) -> Self {
         assert!(capacity > 0, "replay capacity must be positive");
-        ReplayBuffer { layout, capacity, rows: Vec::new(), terminal: Vec::new(), pushed: 0, dims }
+        ReplayBuffer {
+            layout,
+            capacity,
+            rows: Vec::new(),
+            terminal: Vec::new(),
+            next_actions: Vec::new(),
+            has_next: Vec::new(),
+            with_next: 0,
+            waiting: None,
+            pushed: 0,
+            dims,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -31,43 +51,76 @@ impl ReplayBuffer {
         self.pushed == 0
     }
 
+    /// Rows whose next action is known (what a batch with next actions draws from).
+    pub fn len_with_next_actions(&self) -> usize {
+        self.with_next
+    }
+
     /// Stores one transition (`data` in [`TransitionLayout`] order), evicting the oldest
-    /// once full.
-    pub fn push(&mut self, data: &[f32], terminal: bool) {
-        let w = self.layout.len();
+    /// once full. `follows`: it is the successor, in the same episode, of the transition
+    /// pushed before it, whose next action it therefore gives.
+    pub fn push(&mut self, data: &[f32], terminal: bool, truncated: bool, follows: bool) {
+        let (w, na) = (self.layout.len(), self.layout.n * self.layout.a);
         assert_eq!(data.len(), w, "transition width");
+        let actions = &self.layout.split(data)[1];
+        if let Some(prev) = self.waiting.take()
+            && follows
+        {
+            self.next_actions[prev * na..(prev + 1) * na].copy_from_slice(actions);
+            self.set_has_next(prev, true);
+        }
+        let i = self.pushed % self.capacity;
         if self.rows.len() < self.capacity * w {
             self.rows.extend_from_slice(data);
-            self.terminal.push(terminal as u8 as f32);
+            self.terminal.push(0.0);
+            self.next_actions.extend(std::iter::repeat_n(0.0, na));
+            self.has_next.push(false);
         } else {
-            let i = self.pushed % self.capacity;
             self.rows[i * w..(i + 1) * w].copy_from_slice(data);
-            self.terminal[i] = terminal as u8 as f32;
+            self.next_actions[i * na..(i + 1) * na].fill(0.0);
         }
+        self.terminal[i] = terminal as u8 as f32;
+        // A terminal transition bootstraps from nothing: its next action is known (zeros).
+        self.set_has_next(i, terminal);
+        self.waiting = (!terminal && !truncated).then_some(i);
         self.pushed += 1;
+    }
+
+    fn set_has_next(&mut self, i: usize, v: bool) {
+        if self.has_next[i] != v {
+            self.has_next[i] = v;
+            if v {
+                self.with_next += 1;
+            } else {
+                self.with_next -= 1;
+            }
+        }
     }
 
     /// `size` transitions drawn uniformly; with `offline` and `offline_fraction` > 0, that
     /// share of the rows comes from the offline dataset instead (appendix E's online
     /// phase trains on new rollouts; mixing is an option).
+    /// With `next_actions`, only rows whose next action is known are drawn, and the batch
+    /// carries them (call with [`len_with_next_actions`](Self::len_with_next_actions) > 0).
     pub fn sample(
         &self,
         size: usize,
         offline: Option<(&DatasetSampler<'_>, f64)>,
+        next_actions: bool,
         rng: &mut ChaCha8Rng,
     ) -> Batch {
         let from_offline = match offline {
             Some((_, f)) if f > 0.0 => ((size as f64 * f).round() as usize).min(size),
             _ => 0,
         };
-        let mut b = self.gather(size - from_offline, rng);
+        let mut b = self.gather(size - from_offline, next_actions, rng);
         if let Some((sampler, _)) = offline.filter(|_| from_offline > 0) {
             append(&mut b, sampler.sample(from_offline, rng));
         }
         b
     }
 
-    fn gather(&self, size: usize, rng: &mut ChaCha8Rng) -> Batch {
+    fn gather(&self, size: usize, with_next: bool, rng: &mut ChaCha8Rng) -> Batch {
         let l = self.layout;
         let (d, w) = (self.dims, l.len());
         let discrete = l.k > 0;
@@ -79,12 +132,20 @@ impl ReplayBuffer {
             rewards: Vec::with_capacity(size * l.n),
             next_obs: Vec::with_capacity(size * l.n * l.o),
             terminal: Vec::with_capacity(size),
-            next_actions: None,
+            next_actions: with_next.then(|| Vec::with_capacity(size * l.n * l.a)),
             legal: discrete.then(Vec::new),
             next_legal: discrete.then(Vec::new),
         };
+        assert!(!with_next || self.with_next > 0, "no replay row has its next action yet");
+        let na = l.n * l.a;
         for _ in 0..size {
-            let i = rng.random_range(0..self.len());
+            let mut i = rng.random_range(0..self.len());
+            while with_next && !self.has_next[i] {
+                i = rng.random_range(0..self.len());
+            }
+            if let Some(next) = b.next_actions.as_mut() {
+                next.extend_from_slice(&self.next_actions[i * na..(i + 1) * na]);
+            }
             let [obs, act, rew, next, legal, next_legal] = l.split(&self.rows[i * w..(i + 1) * w]);
             b.obs.extend_from_slice(obs);
             b.actions.extend_from_slice(act);
@@ -108,8 +169,13 @@ fn append(b: &mut Batch, more: Batch) {
     b.rewards.extend(more.rewards);
     b.next_obs.extend(more.next_obs);
     b.terminal.extend(more.terminal);
-    // Replay rows have no next action, so a mixed batch has none either.
-    b.next_actions = None;
+    b.next_actions = match (b.next_actions.take(), more.next_actions) {
+        (Some(mut x), Some(y)) => {
+            x.extend(y);
+            Some(x)
+        }
+        _ => None,
+    };
     if let (Some(l), Some(m)) = (b.legal.as_mut(), more.legal) {
         l.extend(m);
     }
@@ -130,10 +196,10 @@ mod tests {
         let mut r = ReplayBuffer::new(layout, dims, 2);
         for x in 0..3 {
             let x = x as f32;
-            r.push(&[x, 10.0 + x, 20.0 + x, 30.0 + x], x == 2.0);
+            r.push(&[x, 10.0 + x, 20.0 + x, 30.0 + x], x == 2.0, false, true);
         }
         assert_eq!(r.len(), 2);
-        let b = r.sample(50, None, &mut ChaCha8Rng::seed_from_u64(0));
+        let b = r.sample(50, None, false, &mut ChaCha8Rng::seed_from_u64(0));
         assert_eq!(b.size, 50);
         for i in 0..50 {
             let x = b.obs[i];
@@ -141,5 +207,45 @@ mod tests {
             assert_eq!((b.actions[i], b.rewards[i], b.next_obs[i]), (10.0 + x, 20.0 + x, 30.0 + x));
             assert_eq!(b.terminal[i], (x == 2.0) as u8 as f32);
         }
+    }
+
+    #[test]
+    fn next_actions_are_the_successors_within_an_episode() {
+        let layout = TransitionLayout { n: 1, o: 1, a: 1, k: 0 };
+        let dims = Dims { t: 0, n: 1, o: 1, a: 1, s: 0, k: 0 };
+        let mut r = ReplayBuffer::new(layout, dims, 8);
+        // Episode 0: obs 0, 1, 2 (2 terminal); episode 1: 3, 4 (4 truncated); episode 2: 5.
+        let row = |x: f32| [x, 10.0 + x, 0.0, 0.0];
+        for (x, terminal, truncated, follows) in [
+            (0.0, false, false, false),
+            (1.0, false, false, true),
+            (2.0, true, false, true),
+            (3.0, false, false, false),
+            (4.0, false, true, true),
+            (5.0, false, false, false),
+        ] {
+            r.push(&row(x), terminal, truncated, follows);
+        }
+        // 0 and 1 have their successors, 2 is terminal, 3 has 4; 4 (truncated) never
+        // gets one and 5 waits.
+        assert_eq!(r.len_with_next_actions(), 4);
+        let b = r.sample(200, None, true, &mut ChaCha8Rng::seed_from_u64(1));
+        let next = b.next_actions.as_ref().unwrap();
+        for (&obs, &next) in b.obs.iter().zip(next) {
+            let want = match obs {
+                0.0 => 11.0,
+                1.0 => 12.0,
+                2.0 => 0.0,
+                3.0 => 14.0,
+                x => panic!("row {x} has no next action"),
+            };
+            assert_eq!(next, want, "row {obs}");
+        }
+        assert_eq!(b.obs.len(), 200);
+        // A push that does not follow (a restarted env's first step) links nothing.
+        r.push(&row(6.0), false, false, false);
+        assert_eq!(r.len_with_next_actions(), 4);
+        r.push(&row(7.0), false, false, true);
+        assert_eq!(r.len_with_next_actions(), 5);
     }
 }
