@@ -265,6 +265,29 @@ fn a_graph_with_hosts_is_refused_by_macflow_run_and_bad_placements_name_the_key(
     assert!(err.contains("--name nowhere") && err.contains("learner"), "{err}");
 }
 
+#[test]
+fn a_killed_learner_on_its_host_resumes_from_that_hosts_journal() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = split_graph(dir.path(), 600, "");
+    let (learner, sim) = (dir.path().join("learner"), dir.path().join("sim"));
+    let learner_host = host(&graph, "learner", &learner);
+    let sim_host = host(&graph, "sim", &sim);
+    // Past the first online checkpoint (every 50 updates), so the restarted learner
+    // takes its replay back from the learner host's journal.
+    wait_rows(&sim, 250);
+    let victims = pids(&["macflow-learner", &learner.display().to_string()]);
+    assert_eq!(victims.len(), 1, "{victims:?}");
+    assert_eq!(unsafe { libc::kill(victims[0], libc::SIGKILL) }, 0);
+    finish(learner_host, "learner");
+    finish(sim_host, "sim");
+    let (lr, _) = assert_split_run(&learner, &sim, 600);
+    let restarts = lr["restarts"].as_array().unwrap();
+    assert_eq!((restarts.len(), &restarts[0]["process"]), (1, &Value::from("learner")), "{lr}");
+    let learned = json(&learner.join("learner_report.json"));
+    assert_eq!(learned["resumed"], true, "{learned}");
+    assert!(learned["transitions_refilled"].as_u64().unwrap() >= 50, "{learned}");
+}
+
 /// The tensors of a safetensors file by name, without its header (burn's parameter ids
 /// are new in every process).
 fn tensors(path: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
