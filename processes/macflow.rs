@@ -193,10 +193,15 @@ enum Command {
     /// This machine's share of a graph that spans hosts ([[hosts]]): its processes and the
     /// zenoh bridge to the other host. Start it on each host, in any order.
     Host {
-        graph: PathBuf,
+        #[arg(required_unless_present = "resume")]
+        graph: Option<PathBuf>,
         /// Which of the graph's hosts this machine is.
-        #[arg(long)]
-        name: String,
+        #[arg(long, required_unless_present = "resume")]
+        name: Option<String>,
+        /// Continue this host's share of a run (its directory), whose processes all died,
+        /// while the other host goes on.
+        #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["graph", "name", "run_dir"])]
+        resume: Option<PathBuf>,
         /// Run in this directory (it must not hold a run yet) instead of
         /// `<out>/<name>-<run id>/<host>/`.
         #[arg(long, value_name = "DIR")]
@@ -679,8 +684,14 @@ fn main() -> Result<()> {
             print_run_summary(&r);
             Ok(())
         }
-        Some(Command::Host { graph, name, run_dir, quiet }) => {
-            let r = macflow::runtime::supervisor::host(&graph, &name, run_dir.as_deref(), !quiet)?;
+        Some(Command::Host { graph, name, resume, run_dir, quiet }) => {
+            let r = match (graph, name, resume) {
+                (_, _, Some(dir)) => macflow::runtime::supervisor::resume(&dir, !quiet)?,
+                (Some(graph), Some(name), None) => {
+                    macflow::runtime::supervisor::host(&graph, &name, run_dir.as_deref(), !quiet)?
+                }
+                _ => bail!("macflow host needs a graph and --name, or --resume <run dir>"),
+            };
             print_run_summary(&r);
             Ok(())
         }

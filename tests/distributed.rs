@@ -288,6 +288,47 @@ fn a_killed_learner_on_its_host_resumes_from_that_hosts_journal() {
     assert!(learned["transitions_refilled"].as_u64().unwrap() >= 50, "{learned}");
 }
 
+/// kill -9 of a host's supervisor (its processes stop on their parent-death signal), then
+/// `macflow host --resume` of its run directory.
+fn kill_and_resume(mut supervisor: Child, run: &Path) -> Child {
+    supervisor.kill().unwrap();
+    supervisor.wait().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !pids(&[&run.display().to_string()]).is_empty() {
+        assert!(Instant::now() < deadline, "{}: processes outlived their supervisor", run.display());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Command::new(env!("CARGO_BIN_EXE_macflow"))
+        .args(["host", "--quiet", "--resume"])
+        .arg(run)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+#[test]
+fn each_host_whose_supervisor_died_is_resumed_while_the_other_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = split_graph(dir.path(), 600, "");
+    let (learner, sim) = (dir.path().join("learner"), dir.path().join("sim"));
+    let learner_host = host(&graph, "learner", &learner);
+    let sim_host = host(&graph, "sim", &sim);
+    wait_rows(&sim, 200);
+    let sim_host = kill_and_resume(sim_host, &sim);
+    wait_rows(&sim, 400);
+    let learner_host = kill_and_resume(learner_host, &learner);
+    finish(learner_host, "learner (resumed)");
+    finish(sim_host, "sim (resumed)");
+    let (lr, sr) = assert_split_run(&learner, &sim, 600);
+    for r in [&lr, &sr] {
+        assert_eq!((r["resumed"].clone(), r["restarts"].as_array().unwrap().len()), (true.into(), 0), "{r}");
+    }
+    let learned = json(&learner.join("learner_report.json"));
+    assert!(learned["transitions_refilled"].as_u64().unwrap() >= 200, "{learned}");
+    assert!(pids(&[&dir.path().display().to_string()]).is_empty());
+}
+
 /// The tensors of a safetensors file by name, without its header (burn's parameter ids
 /// are new in every process).
 fn tensors(path: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {

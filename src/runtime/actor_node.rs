@@ -34,7 +34,7 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
     let spec = g.env_spec()?;
     ensure!(agent < spec.n_agents(), "--agent {agent}: {} has {} agents", g.env, spec.n_agents());
     let topics = Topics::of(&info);
-    let node = ports::node(&format!("macflow-{:x}-actor-{agent}", info.run_id))?;
+    let node = ports::node(&ports::node_name(&info, &format!("actor-{agent}")))?;
     let obs_sub = ix(
         ports::observation(&node, &topics, agent)?.subscriber_builder().create(),
         "observation subscriber",

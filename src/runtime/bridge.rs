@@ -165,7 +165,7 @@ pub fn run(run_dir: &Path) -> Result<BridgeReport> {
     let (spec_h, side) = info.graph.host(&host)?;
     let spec = info.graph.env_spec()?;
     let z = open_session(spec_h)?;
-    let node = ports::node(&format!("macflow-{:x}-bridge", info.run_id))?;
+    let node = ports::node(&ports::node_name(&info, "bridge"))?;
     let mut lat = Latency::open(run_dir, "bridge")?;
     let report = match side {
         Side::Learner => learner_side(run_dir, &info, &spec, &z, &node, &mut lat)?,

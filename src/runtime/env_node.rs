@@ -63,7 +63,7 @@ struct EnvPorts {
 impl EnvPorts {
     fn open(info: &RunInfo, n: usize, layout: TransitionLayout) -> Result<Self> {
         let (g, topics) = (&info.graph, Topics::of(info));
-        let node = ports::node(&format!("macflow-{:x}-env", info.run_id))?;
+        let node = ports::node(&ports::node_name(info, "env"))?;
         let mut observations = Vec::with_capacity(n);
         let mut actions = Vec::with_capacity(n);
         for i in 0..n {

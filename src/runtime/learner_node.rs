@@ -246,7 +246,7 @@ struct LearnerPorts {
 impl LearnerPorts {
     fn open(info: &RunInfo, weights_len: usize, n_agents: usize) -> Result<Self> {
         let topics = Topics::of(info);
-        let node = ports::node(&format!("macflow-{:x}-learner", info.run_id))?;
+        let node = ports::node(&ports::node_name(info, "learner"))?;
         Ok(LearnerPorts {
             weights: WeightsPublisher::new(&node, &topics, info.run_id, weights_len, n_agents)?,
             status: ix(
@@ -669,10 +669,11 @@ fn spawn_receiver(
 ) -> Result<(Receiver<Transition>, std::thread::JoinHandle<Result<()>>)> {
     let (tx, rx) = bounded::<Transition>(65_536);
     let (run_id, online_steps, topics) = (info.run_id, info.graph.phases.online_steps, Topics::of(info));
+    let node_name = ports::node_name(info, "learner-rx");
     let (ready_tx, ready_rx) = bounded::<Result<()>>(1);
     let handle = std::thread::spawn(move || -> Result<()> {
         let setup = (|| {
-            let node = ports::node(&format!("macflow-{run_id:x}-learner-rx"))?;
+            let node = ports::node(&node_name)?;
             let sub = ix(
                 ports::transitions(&node, &topics, online_steps)?.subscriber_builder().create(),
                 "transition subscriber",

@@ -68,11 +68,24 @@ pub fn cleanup_dead_nodes() -> usize {
     cleaned
 }
 
-/// How many live iceoryx2 nodes belong to run `run_id` (every node of a run is named
-/// `macflow-<run id>-<role>`).
-pub fn live_nodes_of(run_id: u64) -> usize {
+/// The name of a run's node for `role` (`env`, `actor-3`, ...): `macflow-<run id>-<role>`,
+/// or on a host of a multi-host graph `macflow-<run id>@<host>-<role>`.
+pub fn node_name(info: &super::graph::RunInfo, role: &str) -> String {
+    format!("{}{role}", node_prefix(info))
+}
+
+fn node_prefix(info: &super::graph::RunInfo) -> String {
+    match &info.host {
+        None => format!("macflow-{:x}-", info.run_id),
+        Some(h) => format!("macflow-{:x}@{h}-", info.run_id),
+    }
+}
+
+/// How many live iceoryx2 nodes belong to the run (or the host's share of it) that
+/// `info` describes (see [`node_name`]).
+pub fn live_nodes_of(info: &super::graph::RunInfo) -> usize {
     quiet();
-    let prefix = format!("macflow-{run_id:x}-");
+    let prefix = node_prefix(info);
     let mut live = 0;
     let _ = Node::<Ipc>::list(Config::global_config(), |state| {
         if let NodeState::<Ipc>::Alive(view) = &state

@@ -252,10 +252,16 @@ pub fn run_in(graph_file: &Path, run_dir: &Path, progress: bool) -> Result<RunRe
     launch(prepare_in(graph_file, Some(run_dir), progress)?, false, progress)
 }
 
-/// Whether the run in `run_dir` completed (its learner finished uninterrupted).
+/// Whether the run in `run_dir` completed (its learner finished uninterrupted; on the
+/// sim host of a multi-host graph, its env).
 pub fn is_complete(run_dir: &Path) -> bool {
-    let learner = read_json(&run_dir.join("learner_report.json"));
-    learner.get("interrupted").and_then(|v| v.as_bool()) == Some(false)
+    let finished = |file: &str| {
+        read_json(&run_dir.join(file)).get("interrupted").and_then(|v| v.as_bool()) == Some(false)
+    };
+    let sim_host = RunInfo::load(run_dir).is_ok_and(|i| {
+        i.host.as_deref().is_some_and(|h| i.graph.host(h).is_ok_and(|(_, side)| side == Side::Sim))
+    });
+    finished(if sim_host { "env_report.json" } else { "learner_report.json" })
         && run_dir.join("report.json").exists()
 }
 
@@ -274,7 +280,7 @@ pub fn resume(run_dir: &Path, progress: bool) -> Result<RunReport> {
     // The processes of a supervisor that was just killed stop on their own (their
     // parent-death signal); wait for them before touching their files.
     let until = Instant::now() + STOP_GRACE;
-    while ports::live_nodes_of(info.run_id) > 0 {
+    while ports::live_nodes_of(&info) > 0 {
         if Instant::now() > until {
             bail!(
                 "run {:016x} in {} is still running; stop it before resuming",
@@ -287,6 +293,9 @@ pub fn resume(run_dir: &Path, progress: bool) -> Result<RunReport> {
     let spec = info.graph.env_spec()?;
     let journal = run_dir.join(super::env_node::JOURNAL);
     let state = super::learner_node::LearnerState::load(run_dir)?;
+    if let Some(host) = info.host.clone() {
+        return resume_host(run_dir, info, &host, progress);
+    }
     match &state {
         Some(s) if journal.exists() => {
             crate::data::collect::truncate_journal(&spec, &journal, s.transitions as usize)
@@ -304,11 +313,6 @@ pub fn resume(run_dir: &Path, progress: bool) -> Result<RunReport> {
         remove_if_present(&run_dir.join(stale))?;
     }
     let dead_nodes_cleaned = clean_stale();
-    anyhow::ensure!(
-        info.host.is_none(),
-        "{}: a host's share of a multi-host run cannot be resumed yet; start the graph again",
-        run_dir.display()
-    );
     let prepared = Prepared {
         n_agents: spec.n_agents(),
         info,
@@ -318,6 +322,34 @@ pub fn resume(run_dir: &Path, progress: bool) -> Result<RunReport> {
         side: None,
     };
     launch(prepared, state.is_some(), progress)
+}
+
+/// [`resume`] of one host's share of a multi-host run, while the other host goes on (or
+/// is resumed too). Nothing is cut: the learner refills from its host's whole journal,
+/// the env continues its own, and the sim host's bridge sends the learner host whatever
+/// its ack lacks.
+fn resume_host(run_dir: &Path, info: RunInfo, host: &str, progress: bool) -> Result<RunReport> {
+    let (_, side) = info.graph.host(host)?;
+    for stale in [
+        "rollouts.safetensors",
+        "env_report.json",
+        "learner_report.json",
+        "bridge_report.json",
+        "report.json",
+    ] {
+        remove_if_present(&run_dir.join(stale))?;
+    }
+    let dead_nodes_cleaned = clean_stale();
+    let prepared = Prepared {
+        n_agents: info.graph.env_spec()?.n_agents(),
+        info,
+        run_dir: run_dir.to_path_buf(),
+        bin_dir: binaries()?,
+        dead_nodes_cleaned,
+        side: Some(side),
+    };
+    // A learner without a checkpoint starts afresh under --resume too.
+    launch(prepared, true, progress)
 }
 
 fn remove_if_present(path: &Path) -> Result<()> {
@@ -350,7 +382,7 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
         }
     }
 
-    let node = ports::node(&format!("macflow-{run_id:x}-supervisor"))?;
+    let node = ports::node(&ports::node_name(&info, "supervisor"))?;
     let topics = Topics::of(&info);
     let env_status = ix(ports::env_status(&node, &topics)?.subscriber_builder().create(), "env status")?;
     let learner_status =
