@@ -507,10 +507,15 @@ pub fn profile(run_dir: &Path) -> Result<Profile> {
 
 /// The table `macflow profile` and `macflow run` print.
 pub fn table(p: &Profile) -> String {
-    let mut s = format!(
-        "{:<9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>11} {:>9}\n",
-        "agent", "decisions", "p50 µs", "p90 µs", "p99 µs", "max µs", "infer p50", "ipc p50"
-    );
+    // A learner-only host of a multi-host graph has no decision loop to tabulate.
+    let mut s = if p.latency.is_empty() && !p.bridge.is_empty() {
+        String::new()
+    } else {
+        format!(
+            "{:<9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>11} {:>9}\n",
+            "agent", "decisions", "p50 µs", "p90 µs", "p99 µs", "max µs", "infer p50", "ipc p50"
+        )
+    };
     for (agent, a) in &p.latency {
         let part = |n: &str| a.parts.get(n).map_or(f64::NAN, |x| x.p50_us);
         s += &format!(
