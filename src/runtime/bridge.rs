@@ -368,20 +368,10 @@ impl Mirror {
                 report.rows_out_of_order += 1;
             } else {
                 let mut sample = ix(transitions.loan_slice_uninit(self.layout.len()), "loan transition")?;
-                let mut stamp = Stamp::new(self.run_id, 0, self.episode, self.step, seq);
-                stamp.sent_ns = now_ns();
-                *sample.user_header_mut() = TransitionHeader {
-                    stamp,
-                    n: self.layout.n as u32,
-                    o: self.layout.o as u32,
-                    a: self.layout.a as u32,
-                    k: self.layout.k as u32,
-                    terminal: row.terminal as u8,
-                    truncated: row.truncated as u8,
-                    _pad: [0; 2],
-                    // The journal does not record which actions were the deadline's.
-                    fallback_agents: 0,
-                };
+                let stamp = Stamp::new(self.run_id, 0, self.episode, self.step, seq);
+                // The journal does not record which actions were the deadline's.
+                *sample.user_header_mut() =
+                    TransitionHeader::new(stamp, self.layout, row.terminal, row.truncated, 0);
                 let data = self.layout.from_journal_row(row);
                 ix(sample.write_from_slice(&data).send(), "send transition")?;
                 self.file.write_all(bytes).context("append to the learner host's journal")?;

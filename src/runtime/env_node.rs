@@ -481,19 +481,9 @@ fn publish_transition(
     env: &dyn crate::env::MultiAgentEnv,
 ) -> Result<()> {
     let mut sample = ix(publisher.loan_slice_uninit(layout.len()), "loan transition")?;
-    let mut stamp = Stamp::new(run_id, 0, round.episode, round.step, round.seq);
-    stamp.sent_ns = now_ns();
-    *sample.user_header_mut() = TransitionHeader {
-        stamp,
-        n: layout.n as u32,
-        o: layout.o as u32,
-        a: layout.a as u32,
-        k: layout.k as u32,
-        terminal: result.terminated as u8,
-        truncated: result.truncated as u8,
-        _pad: [0; 2],
-        fallback_agents: round.fallback_agents,
-    };
+    let stamp = Stamp::new(run_id, 0, round.episode, round.step, round.seq);
+    *sample.user_header_mut() =
+        TransitionHeader::new(stamp, layout, result.terminated, result.truncated, round.fallback_agents);
     let mut sample = sample.write_from_fn(|_| 0.0f32);
     let TransitionLayout { o, a, k, .. } = layout;
     let [s_obs, s_act, s_rew, s_next, s_legal, s_next_legal] = layout.split_mut(sample.payload_mut());

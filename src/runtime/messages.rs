@@ -148,6 +148,30 @@ pub struct TransitionHeader {
     pub fallback_agents: u32,
 }
 
+impl TransitionHeader {
+    /// The header of a transition laid out by `layout`, stamped now.
+    pub fn new(
+        mut stamp: Stamp,
+        layout: TransitionLayout,
+        terminal: bool,
+        truncated: bool,
+        fallback_agents: u32,
+    ) -> Self {
+        stamp.sent_ns = now_ns();
+        TransitionHeader {
+            stamp,
+            n: layout.n as u32,
+            o: layout.o as u32,
+            a: layout.a as u32,
+            k: layout.k as u32,
+            terminal: terminal as u8,
+            truncated: truncated as u8,
+            _pad: [0; 2],
+            fallback_agents,
+        }
+    }
+}
+
 /// Offsets of one transition's fields in its `f32` slice, for `n` agents with observations
 /// padded to `o`, actions of width `a` (one-hot for discrete) and `k` legal-mask entries
 /// (0 for continuous): `obs [n·o] | actions [n·a] | rewards [n] | next_obs [n·o] |
