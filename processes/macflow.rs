@@ -104,8 +104,8 @@ enum Command {
         /// Hidden sizes of every network, e.g. 512,512,512,512 (the paper's default).
         #[arg(long, value_delimiter = ',')]
         hidden: Option<Vec<usize>>,
-        /// Matrix products of the Dense layers: f32, or bf16 on the CPU's AMX tiles (f32
-        /// where the CPU has none); the config's `matmul` [default: f32].
+        /// Matrix products of the Dense layers: f32, or bf16 on the CPU's AMX tiles or AVX-512
+        /// BF16 (f32 where the CPU has neither); the config's `matmul` [default: f32].
         #[arg(long, value_enum)]
         matmul: Option<macflow::nn::Matmul>,
         /// Further config overrides as a JSON object, e.g. '{"alpha": 1.0, "td_actions": "one_step"}'.
@@ -128,6 +128,10 @@ enum Command {
         /// Cells trained at once (each is a `macflow train` process).
         #[arg(long, default_value_t = 1)]
         jobs: usize,
+        /// The sweep's folder instead of the file's `out` (e.g. to sweep datasets made on
+        /// this machine beside the committed cells of `results/sweeps/`).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Evaluate a checkpoint in its environment.
     Eval {
@@ -153,7 +157,7 @@ enum Command {
         run: RunArgs,
         #[arg(long, value_delimiter = ',', default_value = "256,256")]
         hidden: Vec<usize>,
-        /// Matrix products in training: f32, or bf16 on the CPU's AMX tiles.
+        /// Matrix products in training: f32, or bf16 on the CPU's AMX tiles or AVX-512 BF16.
         #[arg(long, value_enum, default_value = "f32")]
         matmul: macflow::nn::Matmul,
         /// Landmark only: agent counts to run [default: 3,40].
@@ -351,7 +355,7 @@ enum BenchCommand {
         report: Option<PathBuf>,
     },
     /// GFLOP/s of a Dense layer's three matrix products (forward, input and weight
-    /// gradients) in f32 (burn-flex) and in bf16 on AMX, beside both engines' peaks.
+    /// gradients) in f32 (burn-flex) and in bf16 on the CPU's bf16 engine, beside both engines' peaks.
     Matmul {
         /// Batch sizes (rows of X).
         #[arg(long, value_delimiter = ',', default_value = "64,256,1536")]
@@ -456,7 +460,7 @@ fn main() -> Result<()> {
         }
         Some(Command::Dataset { command: DatasetCommand::Info { file } }) => {
             let ds = Dataset::load(&file)?;
-            println!("{}\n{}", file.display(), ds.summary());
+            println!("{}\n{}\ndata sha256: {}", file.display(), ds.summary(), Dataset::data_sha256(&file)?);
             Ok(())
         }
         Some(Command::Dataset { command: DatasetCommand::Make { recipe: path, kinds, tiny } }) => {
@@ -565,9 +569,17 @@ fn main() -> Result<()> {
             println!("{}", std::fs::read_to_string(out.join("results.md"))?);
             Ok(())
         }
-        Some(Command::Sweep { command: None, file, jobs }) => {
+        Some(Command::Sweep { command: None, file, jobs, out }) => {
             let file = file.context("a sweep file")?;
-            let grid = macflow::sweep::Grid::load(&file)?;
+            let mut grid = macflow::sweep::Grid::load(&file)?;
+            if let Some(out) = out {
+                grid.out = out;
+            }
+            for name in grid.bf16_without_engine() {
+                eprintln!(
+                    "warning: column {name} asks for bf16 products, but this CPU has no bf16 engine (AMX or AVX-512 BF16): it trains with f32 products"
+                );
+            }
             let out = grid.out.clone();
             let exe = std::env::current_exe().context("the macflow executable")?;
             let failed = macflow::sweep::run(&grid, &out, &exe, jobs)?;

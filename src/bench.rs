@@ -322,8 +322,8 @@ pub struct TrainBench {
     /// One full MAC-Flow update (flow BC, critic, distillation), TD actions from the joint
     /// flow, with `matmul = "f32"`.
     pub ms_per_update_f32: f64,
-    /// The same update with `matmul = "bf16"` (the Dense layers on AMX), timed in the same
-    /// interleaved rounds; None where the CPU has no AMX.
+    /// The same update with `matmul = "bf16"` (the Dense layers on the bf16 engine), timed in
+    /// the same interleaved rounds; None where the CPU has no bf16 engine.
     pub ms_per_update_bf16: Option<f64>,
     /// `ms_per_update_f32 / ms_per_update_bf16`.
     pub bf16_speedup: Option<f64>,
@@ -400,7 +400,7 @@ pub fn bench_train(
     crate::nn::fused::set_enabled(true);
     let mut burn_ops = burn_ops?;
     let mut single = MacFlow::new(&spec, cfg.clone(), DeviceKind::Flex, 0)?;
-    let amx = crate::nn::amx::available();
+    let bf16_hw = crate::nn::bf16_matmul::available();
     let mut bf16 = MacFlow::new(
         &spec,
         MacFlowConfig { matmul: crate::nn::Matmul::Bf16, ..cfg.clone() },
@@ -441,7 +441,7 @@ pub fn bench_train(
             (&mut snapshot, &mut g, true, true),
             (&mut released, &mut h, true, true),
             (&mut burn_ops, &mut c, false, true),
-            (&mut bf16, &mut k, true, amx),
+            (&mut bf16, &mut k, true, bf16_hw),
         ] {
             if !run_it {
                 continue;
@@ -469,7 +469,7 @@ pub fn bench_train(
     }
     crate::nn::fused::set_enabled(true);
     let (ms_per_update, ms_per_update_burn_ops, ms_per_update_one_thread) = (median(a), median(c), median(d));
-    let ms_per_update_bf16 = amx.then(|| median(k));
+    let ms_per_update_bf16 = bf16_hw.then(|| median(k));
     Ok(TrainBench {
         env: env_id.into(),
         hidden: hidden.to_vec(),
@@ -486,7 +486,7 @@ pub fn bench_train(
         ms_per_update_one_thread,
         ms_per_flow_rollout: median(f),
         phases_ms_f32: paper.phase_times().map(|p| p.mean_ms()).unwrap_or_default(),
-        phases_ms_bf16: if amx {
+        phases_ms_bf16: if bf16_hw {
             bf16.phase_times().map(|p| p.mean_ms()).unwrap_or_default()
         } else {
             BTreeMap::new()
@@ -508,8 +508,8 @@ pub struct AlgoTrainBench {
     pub batch_size: usize,
     /// Median over rounds of the mean milliseconds per update, `matmul = "f32"`.
     pub ms_per_update_f32: f64,
-    /// The same with `matmul = "bf16"` (AMX), timed in the same interleaved rounds; None
-    /// where the CPU has no AMX.
+    /// The same with `matmul = "bf16"` (the bf16 engine), timed in the same interleaved
+    /// rounds; None where the CPU has no bf16 engine.
     pub ms_per_update_bf16: Option<f64>,
     /// `ms_per_update_f32 / ms_per_update_bf16`.
     pub bf16_speedup: Option<f64>,
@@ -531,7 +531,7 @@ pub fn bench_train_algo(
     let mut env = crate::env::make_env(env_id, &crate::env::EnvOptions::default())?;
     let ds = crate::data::collect::collect(env.as_mut(), &mut RandomPolicy, 2, 0, 1, |_, _| {})?;
     let sampler = DatasetSampler::new(&ds)?;
-    let settings: &[crate::nn::Matmul] = if crate::nn::amx::available() {
+    let settings: &[crate::nn::Matmul] = if crate::nn::bf16_matmul::available() {
         &[crate::nn::Matmul::F32, crate::nn::Matmul::Bf16]
     } else {
         &[crate::nn::Matmul::F32]
@@ -646,22 +646,24 @@ pub struct MatmulCase {
     pub n: usize,
     /// burn-flex's f32 product (the gemm crate, AVX-512 FMAs) on one thread.
     pub gflops_f32: f64,
-    /// The AMX kernel on operands already packed.
-    pub gflops_amx_kernel: Option<f64>,
-    /// The AMX kernel including the rounding and packing of both operands (what a Dense
+    /// The bf16 engine's kernel on operands already packed.
+    pub gflops_bf16_kernel: Option<f64>,
+    /// The bf16 kernel including the rounding and packing of both operands (what a Dense
     /// layer pays when neither operand is cached).
-    pub gflops_amx_packed: Option<f64>,
+    pub gflops_bf16_packed: Option<f64>,
     /// Microseconds of packing both operands.
     pub pack_us: f64,
 }
 
-/// `macflow bench matmul`: GFLOP/s of the products training uses, f32 against bf16 AMX,
+/// `macflow bench matmul`: GFLOP/s of the products training uses, f32 against bf16 on the CPU's bf16 engine,
 /// beside the peaks of both engines on one core.
 #[derive(Debug, Serialize)]
 pub struct MatmulBench {
-    pub amx_available: bool,
-    /// `TDPBF16PS` on registers only ([`crate::nn::amx::peak_gflops`]).
-    pub amx_peak_gflops: Option<f64>,
+    /// The bf16 engine ([`crate::nn::bf16_matmul::engine_name`]).
+    pub bf16_engine: &'static str,
+    /// Its instruction on registers only (`TDPBF16PS` or `VDPBF16PS`,
+    /// [`crate::nn::bf16_matmul::peak_gflops`]).
+    pub bf16_peak_gflops: Option<f64>,
     /// AVX-512 f32 FMAs on registers only (16 independent accumulators).
     pub fma_peak_gflops: Option<f64>,
     pub cases: Vec<MatmulCase>,
@@ -702,7 +704,7 @@ pub fn fma_peak_gflops(iters: usize) -> Option<f64> {
 }
 
 pub fn bench_matmul(rows: &[usize], width: usize, reps: usize) -> Result<MatmulBench> {
-    use crate::nn::amx;
+    use crate::nn::bf16_matmul;
     use burn::tensor::{Tensor, TensorData};
     use rand::Rng;
     anyhow::ensure!(!rows.is_empty() && width > 0 && reps > 0, "--rows, --width and --reps must be positive");
@@ -746,18 +748,19 @@ pub fn bench_matmul(rows: &[usize], width: usize, reps: usize) -> Result<MatmulB
                 flops / time(&mut || drop(at.clone().matmul(bt.clone()).into_data())) / 1e9
             });
             let pack_s = time(&mut || {
-                std::hint::black_box((amx::pack_a(&a, m, k, ta), amx::pack_b(&bm, k, n, tb)));
+                std::hint::black_box((bf16_matmul::pack_a(&a, m, k, ta), bf16_matmul::pack_b(&bm, k, n, tb)));
             });
             let (mut kernel, mut packed) = (None, None);
-            if amx::available() {
-                let (pa, pb) = (amx::pack_a(&a, m, k, ta), amx::pack_b(&bm, k, n, tb));
+            if bf16_matmul::available() {
+                let (pa, pb) = (bf16_matmul::pack_a(&a, m, k, ta), bf16_matmul::pack_b(&bm, k, n, tb));
                 let mut out = vec![0.0f32; m * n];
-                kernel = Some(flops / time(&mut || amx::matmul(&pa, &pb, &mut out)) / 1e9);
+                kernel = Some(flops / time(&mut || bf16_matmul::matmul(&pa, &pb, &mut out)) / 1e9);
                 packed = Some(
                     flops
                         / time(&mut || {
-                            let (pa, pb) = (amx::pack_a(&a, m, k, ta), amx::pack_b(&bm, k, n, tb));
-                            amx::matmul(&pa, &pb, &mut out)
+                            let (pa, pb) =
+                                (bf16_matmul::pack_a(&a, m, k, ta), bf16_matmul::pack_b(&bm, k, n, tb));
+                            bf16_matmul::matmul(&pa, &pb, &mut out)
                         })
                         / 1e9,
                 );
@@ -768,15 +771,15 @@ pub fn bench_matmul(rows: &[usize], width: usize, reps: usize) -> Result<MatmulB
                 k,
                 n,
                 gflops_f32,
-                gflops_amx_kernel: kernel,
-                gflops_amx_packed: packed,
+                gflops_bf16_kernel: kernel,
+                gflops_bf16_packed: packed,
                 pack_us: pack_s * 1e6,
             });
         }
     }
     Ok(MatmulBench {
-        amx_available: amx::available(),
-        amx_peak_gflops: amx::peak_gflops(2_000_000),
+        bf16_engine: bf16_matmul::engine_name(),
+        bf16_peak_gflops: bf16_matmul::peak_gflops(2_000_000),
         fma_peak_gflops: fma_peak_gflops(20_000_000),
         cases,
         machine: machine(),
@@ -805,8 +808,8 @@ pub struct Bf16GradientBench {
     pub env: String,
     pub hidden: Vec<usize>,
     pub batch_size: usize,
-    /// Whether the bf16 side ran on AMX (else on its f32 emulation, same numbers).
-    pub amx: bool,
+    /// The engine the bf16 side ran on (`none`: on its f32 emulation, the same numbers).
+    pub bf16_engine: &'static str,
     /// Relative error of the network outputs.
     pub critic_output_rel_error: f64,
     pub critic: Vec<LayerGradientError>,
@@ -840,12 +843,12 @@ fn gradient_errors(
     let mut runs = Vec::new();
     for m in [Matmul::F32, Matmul::Bf16] {
         let c = cfg.clone().with_matmul(m);
-        // Force the bf16 kernels' host path even where the CPU has no AMX: the dense op
+        // Force the bf16 kernels' host path even where the CPU has no bf16 engine: the dense op
         // emulates them, so the study's numbers hold for every machine.
         let net = c.init(7, &dev)?;
         let xt = Tensor::<2>::from_data(TensorData::new(x.to_vec(), [rows, cfg.input]), &dev);
         let tt = Tensor::<2>::from_data(TensorData::new(target.to_vec(), [rows, cfg.output]), &dev);
-        let y = if m == Matmul::Bf16 && !crate::nn::amx::available() {
+        let y = if m == Matmul::Bf16 && !crate::nn::bf16_matmul::available() {
             let mut h = xt;
             for (i, layer) in net.layers.iter().enumerate() {
                 h = crate::nn::bf16_dense::dense(h, layer.weight.val(), layer.bias.as_ref().unwrap().val());
@@ -942,7 +945,7 @@ pub fn bench_bf16_gradients(env_id: &str, hidden: &[usize], batch_size: usize) -
         env: env_id.into(),
         hidden: hidden.to_vec(),
         batch_size,
-        amx: crate::nn::amx::available(),
+        bf16_engine: crate::nn::bf16_matmul::engine_name(),
         critic_output_rel_error: critic_out,
         critic,
         flow_output_rel_error: flow_out,

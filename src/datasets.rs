@@ -217,7 +217,13 @@ impl Recipe {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DatasetEntry {
     pub file: PathBuf,
+    /// The file's SHA-256 (its bytes, metadata included: it differs between two makings of
+    /// the same data, whose behaviour runs have their own run ids).
     pub sha256: String,
+    /// The SHA-256 of the transitions alone ([`crate::data::Dataset::data_sha256`]): equal
+    /// for two makings of the same data ("" in an index written before the field existed).
+    #[serde(default)]
+    pub data_sha256: String,
     pub transitions: usize,
     pub episodes: usize,
     pub return_mean: f64,
@@ -430,6 +436,7 @@ pub fn make(
             DatasetEntry {
                 file: file.clone(),
                 sha256: sha256_file(&file)?,
+                data_sha256: crate::data::Dataset::data_sha256(&file)?,
                 transitions: ds.meta.transitions,
                 episodes: ds.meta.episodes,
                 return_mean: ds.meta.mean_return,

@@ -51,6 +51,10 @@ pub struct ReportOptions {
     /// does not log the statistic is left out).
     #[serde(default)]
     pub metrics: Vec<String>,
+    /// Also report normalized scores `100 × (S − S_random) / (S_expert − S_random)`, with
+    /// each dataset's reference returns from its `datasets.json` ([`Reference`]).
+    #[serde(default)]
+    pub normalize: bool,
 }
 
 fn default_data_dir() -> PathBuf {
@@ -137,6 +141,32 @@ pub struct DatasetCell {
     pub agent_obsk: usize,
     /// The dataset's own mean episode return.
     pub mean_return: f64,
+    /// The SHA-256 of the dataset's transitions ([`crate::data::Dataset::data_sha256`]): a
+    /// sweep folder's cells are only ever aggregated over the same data ("" in a
+    /// `sweep.json` written before the field existed).
+    #[serde(default)]
+    pub data_sha256: String,
+    /// The scenario's reference returns, for a `scenario/kind` dataset whose
+    /// `datasets.json` has them.
+    #[serde(default)]
+    pub reference: Option<Reference>,
+}
+
+/// The returns a normalized score is measured between (D4RL's convention, which the paper
+/// uses for MPE): the uniform random policy's evaluation return (`random_return` in
+/// `datasets.json`) and the Expert checkpoint's evaluation return (exploration off), both
+/// on the behaviour run's evaluation episodes.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Reference {
+    pub random: f64,
+    pub expert: f64,
+}
+
+impl Reference {
+    /// `100 × (score − random) / (expert − random)`: 0 is the random policy, 100 the expert.
+    pub fn normalize(&self, score: f64) -> f64 {
+        100.0 * (score - self.random) / (self.expert - self.random)
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -190,6 +220,15 @@ impl Grid {
                 .with_context(|| format!("{at}: algos[{i}] ({})", a.algo))?;
             algos.push(AlgoCell { name, algo: a.algo.clone(), overrides });
         }
+        if file.report.normalize
+            && let Some(ds) = datasets.iter().find(|d| d.reference.is_none())
+        {
+            bail!(
+                "{at}: report.normalize: dataset {:?} has no reference returns (a `scenario/kind` \
+                 dataset whose datasets.json has `random_return` and an Expert checkpoint has them)",
+                ds.name
+            );
+        }
         ensure!(
             b.online.is_none() || file.report.metrics.is_empty(),
             "{at}: report.metrics: the cells of an offline-to-online sweep write no metrics.csv"
@@ -221,6 +260,20 @@ impl Grid {
             }
         }
         Ok(grid)
+    }
+
+    /// The columns that ask for bf16 products (`matmul` or `critic_matmul`) while this CPU
+    /// has no bf16 engine, so they would train with f32 products.
+    pub fn bf16_without_engine(&self) -> Vec<&str> {
+        if crate::nn::bf16_matmul::available() {
+            return vec![];
+        }
+        let bf16 = |a: &AlgoCell, key: &str| a.overrides.get(key).and_then(|v| v.as_str()) == Some("bf16");
+        self.algos
+            .iter()
+            .filter(|a| bf16(a, "matmul") || bf16(a, "critic_matmul"))
+            .map(|a| a.name.as_str())
+            .collect()
     }
 
     /// The process graph of an offline-to-online cell (its `graph.toml`): the cell's env,
@@ -277,6 +330,7 @@ fn folder(name: &str) -> PathBuf {
 }
 
 fn resolve_dataset(name: &str, data_dir: &Path) -> Result<DatasetCell> {
+    let mut reference = None;
     let file = if name.ends_with(".safetensors") {
         PathBuf::from(name)
     } else {
@@ -294,6 +348,11 @@ fn resolve_dataset(name: &str, data_dir: &Path) -> Result<DatasetCell> {
                 index.kinds.keys().collect::<Vec<_>>()
             )
         })?;
+        let expert =
+            index.kinds.get("expert").and_then(|e| e.checkpoint.as_ref()).map(|c| c.eval.mean_return);
+        if let (Some(random), Some(expert)) = (index.random_return, expert) {
+            reference = Some(Reference { random, expert });
+        }
         if entry.file.is_absolute() || entry.file.exists() {
             entry.file.clone()
         } else {
@@ -302,12 +361,15 @@ fn resolve_dataset(name: &str, data_dir: &Path) -> Result<DatasetCell> {
     };
     ensure!(file.is_file(), "no dataset file {}", file.display());
     let meta = crate::data::Dataset::read_meta(&file)?;
+    let data_sha256 = crate::data::Dataset::data_sha256(&file)?;
     Ok(DatasetCell {
         name: name.to_string(),
         file,
         env: meta.env_id.clone(),
         agent_obsk: meta.agent_obsk,
         mean_return: meta.mean_return,
+        data_sha256,
+        reference,
     })
 }
 
@@ -416,6 +478,21 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
             "{} was swept with another [budget]; choose another `out`",
             out.display()
         );
+        // Cells made on other bytes (a dataset remade on another machine, say) must not be
+        // mixed into this table.
+        for ds in &grid.datasets {
+            let Some(old) = before.datasets.iter().find(|o| o.name == ds.name) else { continue };
+            ensure!(
+                old.data_sha256.is_empty() || old.data_sha256 == ds.data_sha256,
+                "{} was swept on other data under {} ({}: data sha256 {}, the sweep's cells were trained on {}); \
+                 restore that dataset or choose another `out`",
+                out.display(),
+                ds.name,
+                ds.file.display(),
+                ds.data_sha256,
+                old.data_sha256
+            );
+        }
     }
     atomic_write(&grid_path, serde_json::to_string_pretty(grid)?.as_bytes())?;
     let cells = grid.cells(out);
@@ -526,13 +603,24 @@ fn die_with_parent(cmd: &mut std::process::Command) {
 }
 
 /// The machine a finished cell trained on, as its `report.json` records it ("unrecorded" for
-/// reports written before the field existed).
-fn cell_machine(dir: &Path) -> Result<String> {
+/// reports written before the field existed). A report that names other data (another
+/// [`crate::data::Dataset::data_sha256`]) than the grid's is an error: its number belongs to
+/// another table.
+fn cell_machine(dir: &Path, dataset: &DatasetCell) -> Result<String> {
     let path = dir.join("report.json");
     let text = std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
     let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
-    Ok(match (v["machine"].as_str(), v["amx"].as_bool()) {
-        (Some(m), Some(amx)) => format!("{m}, AMX {}", if amx { "yes" } else { "no" }),
+    if let (Some(trained_on), false) = (v["data_sha256"].as_str(), dataset.data_sha256.is_empty()) {
+        ensure!(
+            trained_on == dataset.data_sha256,
+            "{}: trained on data sha256 {trained_on}, but the sweep's {} is {}",
+            path.display(),
+            dataset.name,
+            dataset.data_sha256
+        );
+    }
+    Ok(match (v["machine"].as_str(), v["bf16_engine"].as_str()) {
+        (Some(m), Some(engine)) => format!("{m}, bf16 engine {engine}"),
         _ => "unrecorded".into(),
     })
 }
@@ -553,6 +641,9 @@ pub struct Entry {
     pub two_std: Option<f64>,
     pub mean_last3: Option<f64>,
     pub two_std_last3: Option<f64>,
+    /// With `[report] normalize`: each seed's final score normalized by the dataset's
+    /// [`Reference`], with their mean and two standard deviations.
+    pub normalized: Option<Scores>,
     /// Offline-to-online sweeps only: each seed's return at the end of the offline phase,
     /// at the end of the online phase, and the online one minus the offline one.
     pub o2o: Option<O2oEntry>,
@@ -612,8 +703,8 @@ pub struct Results {
     pub algos: Vec<String>,
     pub entries: Vec<Entry>,
     /// The machines the finished cells trained on (from their `report.json`), each with
-    /// whether it has AMX: a sweep resumed on another machine mixes them, and a
-    /// `matmul = "bf16"` column trained on a CPU without AMX ran f32 products.
+    /// its bf16 engine: a sweep resumed on another machine mixes them, and a
+    /// `matmul = "bf16"` column trained where the engine is `none` ran f32 products.
     pub machines: Vec<String>,
 }
 
@@ -652,7 +743,7 @@ pub fn report(out: &Path) -> Result<Results> {
                 status.insert(c.seed, st);
                 if done {
                     runs.push(rows);
-                    machines.insert(cell_machine(&c.dir)?);
+                    machines.insert(cell_machine(&c.dir, ds)?);
                 }
             }
             let final_scores = Scores::of(scores.clone());
@@ -674,7 +765,12 @@ pub fn report(out: &Path) -> Result<Results> {
                     .collect();
                 curves.entry(d).or_default().push((algo.name.clone(), seed_band(&runs)));
             }
+            let normalized = grid.report.normalize.then(|| {
+                let reference = ds.reference.expect("checked when the grid was loaded");
+                Scores::of(scores.iter().map(|(&k, s)| (k, s.map(|s| reference.normalize(s)))).collect())
+            });
             entries.push(Entry {
+                normalized,
                 dataset: ds.name.clone(),
                 algo: algo.name.clone(),
                 scores,
@@ -768,6 +864,8 @@ fn results_csv(r: &Results) -> Result<String> {
         "online_end_two_std",
         "improvement_mean",
         "improvement_two_std",
+        "normalized_mean",
+        "normalized_two_std",
     ])?;
     let f = |x: Option<f64>| x.map(|v| format!("{v}")).unwrap_or_default();
     for e in &r.entries {
@@ -796,6 +894,8 @@ fn results_csv(r: &Results) -> Result<String> {
             on_s,
             d_m,
             d_s,
+            f(e.normalized.as_ref().and_then(|n| n.mean)),
+            f(e.normalized.as_ref().and_then(|n| n.two_std)),
         ])?;
     }
     Ok(String::from_utf8(w.into_inner()?)?)
@@ -870,6 +970,29 @@ fn results_md(r: &Results) -> String {
         let cells: Vec<String> = row.iter().map(|e| score_cell(e, (e.mean, e.two_std), &means)).collect();
         s.push_str(&format!("| {} | {:.1} | {} |\n", ds.name, ds.mean_return, cells.join(" | ")));
     }
+    if r.entries.iter().any(|e| e.normalized.is_some()) {
+        s.push_str(
+            "\nNormalized score 100 × (S − S_random) / (S_expert − S_random), mean ± two standard deviations \
+             over seeds; S_random is the uniform random policy's evaluation return and S_expert the Expert \
+             checkpoint's (datasets.json).\n\n",
+        );
+        s.push_str(&format!("| dataset | S_random | S_expert | {} |\n", r.algos.join(" | ")));
+        s.push_str(&format!("| --- | --- | --- |{}\n", " --- |".repeat(r.algos.len())));
+        for ds in &r.datasets {
+            let row = row(r, ds);
+            let pick = |e: &Entry| e.normalized.as_ref().map_or((None, None), |n| (n.mean, n.two_std));
+            let means: Vec<Option<f64>> = row.iter().map(|e| pick(e).0).collect();
+            let cells: Vec<String> = row.iter().map(|e| score_cell(e, pick(e), &means)).collect();
+            let reference = ds.reference.expect("normalized entries have references");
+            s.push_str(&format!(
+                "| {} | {:.1} | {:.1} | {} |\n",
+                ds.name,
+                reference.random,
+                reference.expert,
+                cells.join(" | ")
+            ));
+        }
+    }
     s + &machines_line(r)
 }
 
@@ -907,4 +1030,82 @@ fn o2o_md(r: &Results) -> String {
         }
     }
     s + &machines_line(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn normalized_scores_put_random_at_0_and_expert_at_100() {
+        let r = Reference { random: -21.1, expert: -13.3 };
+        assert!(r.normalize(-21.1).abs() < 1e-12);
+        assert!((r.normalize(-13.3) - 100.0).abs() < 1e-12);
+        // (−17.2 + 21.1) / (−13.3 + 21.1) = 3.9 / 7.8.
+        assert!((r.normalize(-17.2) - 50.0).abs() < 1e-9);
+        assert!((r.normalize(-25.0) + 50.0).abs() < 1e-9, "below random is negative");
+    }
+
+    #[test]
+    fn the_table_ranks_normalized_entries_and_names_the_references() {
+        let reference = Reference { random: -20.0, expert: -10.0 };
+        let ds = DatasetCell {
+            name: "mpe-spread/medium".into(),
+            file: "m.safetensors".into(),
+            env: "mpe-spread".into(),
+            agent_obsk: 1,
+            mean_return: -21.0,
+            data_sha256: String::new(),
+            reference: Some(reference),
+        };
+        let entry = |algo: &str, finals: [f64; 2]| {
+            let scores: BTreeMap<u64, Option<f64>> = [(0, Some(finals[0])), (1, Some(finals[1]))].into();
+            let s = Scores::of(scores.clone());
+            Entry {
+                dataset: ds.name.clone(),
+                algo: algo.into(),
+                scores_last3: scores.clone(),
+                status: [(0, CellStatus::Done), (1, CellStatus::Done)].into(),
+                mean: s.mean,
+                two_std: s.two_std,
+                mean_last3: s.mean,
+                two_std_last3: s.two_std,
+                normalized: Some(Scores::of(
+                    scores.iter().map(|(&k, v)| (k, v.map(|v| reference.normalize(v)))).collect(),
+                )),
+                scores,
+                o2o: None,
+            }
+        };
+        let r = Results {
+            budget: Budget {
+                steps: 10,
+                eval_every: 5,
+                eval_episodes: 1,
+                batch_size: 4,
+                hidden: None,
+                log_every: 1,
+                online: None,
+            },
+            seeds: vec![0, 1],
+            datasets: vec![ds.clone()],
+            algos: vec!["a".into(), "b".into(), "c".into()],
+            entries: vec![entry("a", [-15.0, -13.0]), entry("b", [-12.0, -12.0]), entry("c", [-19.0, -17.0])],
+            machines: vec![],
+        };
+        let md = results_md(&r);
+        // a: -14 ± 2 → 60 ± 20; b: -12 ± 0 → 80 ± 0 (best); c: -18 ± 2 → 20 ± 20.
+        assert!(
+            md.contains(
+                "| mpe-spread/medium | -20.0 | -10.0 | <u>60.0 ± 20.0</u> | **80.0 ± 0.0** | 20.0 ± 20.0 |"
+            ),
+            "{md}"
+        );
+        assert!(
+            md.contains("| mpe-spread/medium | -21.0 | <u>-14.0 ± 2.0</u> | **-12.0 ± 0.0** | -18.0 ± 2.0 |"),
+            "{md}"
+        );
+        let csv = results_csv(&r).unwrap();
+        assert!(csv.lines().nth(2).unwrap().ends_with(",80,0"), "{csv}");
+    }
 }

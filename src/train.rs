@@ -129,6 +129,9 @@ pub struct TrainReport {
     pub algo: String,
     pub env: String,
     pub dataset: String,
+    /// The SHA-256 of the dataset's transitions ([`crate::data::Dataset::data_sha256`]), so
+    /// a result names the exact data it was trained on.
+    pub data_sha256: String,
     pub dataset_mean_return: f64,
     pub steps: usize,
     pub seed: u64,
@@ -140,9 +143,10 @@ pub struct TrainReport {
     pub ms_per_update: f64,
     /// The CPU the run trained on ([`crate::bench::machine`]).
     pub machine: String,
-    /// Whether this CPU runs bf16 products on AMX tiles; where it does not, a
-    /// `matmul = "bf16"` config trained with f32 products.
-    pub amx: bool,
+    /// The engine that ran bf16 products here ([`crate::nn::bf16_matmul::engine_name`]:
+    /// `amx`, `avx512-bf16` or `none`; with none, a `matmul = "bf16"` config trained with
+    /// f32 products).
+    pub bf16_engine: String,
 }
 
 /// Refuses to reuse a run directory that already holds a run.
@@ -295,6 +299,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         algo: opts.algo.clone(),
         env: opts.env.clone(),
         dataset: opts.dataset.display().to_string(),
+        data_sha256: Dataset::data_sha256(&opts.dataset)?,
         dataset_mean_return: ds.meta.mean_return,
         steps: opts.steps,
         seed: opts.seed,
@@ -305,7 +310,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         seconds: start.elapsed().as_secs_f64(),
         ms_per_update: update_seconds * 1e3 / opts.steps as f64,
         machine: crate::bench::machine(),
-        amx: crate::nn::amx::available(),
+        bf16_engine: crate::nn::bf16_matmul::engine_name().into(),
     };
     atomic_write(&opts.out.join("report.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     // Finished: the resume point is no longer needed.

@@ -66,6 +66,38 @@ fn round_trip_keeps_everything_and_provenance() {
 }
 
 #[test]
+fn the_data_digest_covers_the_transitions_and_not_the_provenance() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = small("mpe-spread", 2, 1);
+    let (a, b, c) = (
+        dir.path().join("a.safetensors"),
+        dir.path().join("b.safetensors"),
+        dir.path().join("c.safetensors"),
+    );
+    ds.save(&a).unwrap();
+    let mut other_provenance = ds.clone();
+    other_provenance.meta.behaviour_policy = "online rollouts of macflow run 0123456789abcdef (matd3)".into();
+    other_provenance.save(&b).unwrap();
+    let mut other_reward = ds.clone();
+    other_reward.rewards[7] += 1e-6;
+    other_reward.save(&c).unwrap();
+    let file = |p: &Path| macflow::datasets::sha256_file(p).unwrap();
+    let data = |p: &Path| Dataset::data_sha256(p).unwrap();
+    assert_ne!(file(&a), file(&b), "the metadata is part of the file");
+    assert_eq!(data(&a), data(&b), "the same transitions under other provenance");
+    assert_ne!(data(&a), data(&c), "one reward changed");
+    assert_eq!(data(&a).len(), 64);
+    // A reshaped tensor with the same bytes is other data.
+    let d = dir.path().join("d.safetensors");
+    let dims = ds.dims();
+    write_raw(&d, &ds, |_| {}, |_| {});
+    let e = dir.path().join("e.safetensors");
+    write_raw(&e, &ds, |_| {}, |t| t[2].2 = vec![dims.n, dims.t]);
+    assert_eq!(data(&d), data(&a), "the digest does not depend on the writer's layout");
+    assert_ne!(data(&e), data(&d));
+}
+
+#[test]
 fn collection_is_reproducible_from_the_seed() {
     assert_eq!(small("halfcheetah-6x1", 1, 3), small("halfcheetah-6x1", 1, 3));
     assert_ne!(small("halfcheetah-6x1", 1, 3).observations, small("halfcheetah-6x1", 1, 4).observations);

@@ -557,7 +557,7 @@ fn pure_coordination_outcome_at_small_size() {
     pure_coordination_outcome(macflow::nn::Matmul::F32);
 }
 
-/// The same outcome with the Dense layers in bf16 on AMX (f32 on a CPU without AMX).
+/// The same outcome with the Dense layers in bf16 on the CPU's bf16 engine (f32 on a CPU without one).
 #[test]
 fn pure_coordination_outcome_in_bf16() {
     pure_coordination_outcome(macflow::nn::Matmul::Bf16);
@@ -629,9 +629,9 @@ fn lean_deployment_path_matches_act() {
 fn benchmarks_report_every_phase_and_deployed_actor() {
     let b = macflow::bench::bench_train("hopper-3x1", &[16], 8, 2, 1).unwrap();
     assert!(macflow::nn::fused::enabled(), "the benchmark leaves the fused ops on");
-    // bf16 figures exactly where the CPU runs bf16 products on AMX, and the speed-up is
+    // bf16 figures exactly where the CPU runs bf16 products in hardware, and the speed-up is
     // their ratio.
-    assert_eq!(b.ms_per_update_bf16.is_some(), macflow::nn::amx::available());
+    assert_eq!(b.ms_per_update_bf16.is_some(), macflow::nn::bf16_matmul::available());
     if let Some(bf16) = b.ms_per_update_bf16 {
         assert!((b.bf16_speedup.unwrap() - b.ms_per_update_f32 / bf16).abs() < 1e-9);
     }
@@ -665,7 +665,7 @@ fn xor_joint_flow_keeps_both_modes_and_factorized_policies_collapse() {
     xor_outcome(macflow::nn::Matmul::F32);
 }
 
-/// The same outcome with the Dense layers in bf16 on AMX (f32 on a CPU without AMX).
+/// The same outcome with the Dense layers in bf16 on the CPU's bf16 engine (f32 on a CPU without one).
 #[test]
 fn xor_outcome_in_bf16() {
     xor_outcome(macflow::nn::Matmul::Bf16);

@@ -185,6 +185,24 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
     assert_eq!(std::fs::metadata(&first).unwrap().modified().unwrap(), done_then);
     let cut = results(&dir.path().join("cut/results.json"));
     assert_eq!(cut["entries"], r["entries"], "the resumed sweep's results differ");
+
+    // Each cell names the data it trained on; a sweep folder refuses a dataset remade
+    // since (other transitions under the same name), and leaves its cells as they were.
+    let grid = results(&whole.join("sweep.json"));
+    let sha = grid["datasets"][0]["data_sha256"].as_str().unwrap().to_string();
+    assert_eq!(sha.len(), 64, "{grid}");
+    assert_eq!(results(&whole.join("d/bc/seed0/report.json"))["data_sha256"], sha.as_str());
+    let (ok, _, err) = macflow(
+        &["collect", "--env", "hopper-3x1", "--episodes", "4", "--out", "d.safetensors", "--force"],
+        dir.path(),
+    );
+    assert!(ok, "{err}");
+    let (ok, _, err) = macflow(&["sweep", "whole.toml"], dir.path());
+    assert!(
+        !ok && err.contains("was swept on other data under d.safetensors") && err.contains(&sha),
+        "{err}"
+    );
+    assert_eq!(results(&whole.join("sweep.json"))["datasets"][0]["data_sha256"], sha.as_str());
 }
 
 /// `sweep` made offline-to-online: its budget followed by 60 online env steps with `phases`.
@@ -306,6 +324,11 @@ fn bad_sweep_files_are_refused_before_anything_runs() {
             "budget.online.phases.batch_size is set by [budget]",
         ),
         ("an unknown phases key", online(&good, "lockstp = true"), "lockstp"),
+        (
+            "normalized scores of a dataset without reference returns",
+            good.replace("[report]", "[report]\nnormalize = true"),
+            "report.normalize: dataset \"d.safetensors\" has no reference returns",
+        ),
     ] {
         std::fs::write(dir.path().join("bad.toml"), text).unwrap();
         let (ok, _, err) = macflow(&["sweep", "bad.toml"], dir.path());

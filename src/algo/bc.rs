@@ -25,8 +25,9 @@ pub struct BcConfig {
     pub layer_norm: bool,
     pub adam: AdamSettings,
     pub sharing: Sharing,
-    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's AMX
-    /// tiles (f32 accumulation and f32 weights; f32 where the CPU has no AMX).
+    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's bf16
+    /// engine, AMX or AVX-512 BF16 (f32 accumulation and f32 weights; f32 where it has
+    /// neither).
     pub matmul: Matmul,
 }
 

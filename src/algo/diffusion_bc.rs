@@ -64,8 +64,9 @@ pub struct DiffusionBcConfig {
     pub cosine_offset: f64,
     /// Cap on every β_k (the last one would be 1).
     pub max_beta: f64,
-    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's AMX
-    /// tiles (f32 accumulation and f32 weights; f32 where the CPU has no AMX).
+    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's bf16
+    /// engine, AMX or AVX-512 BF16 (f32 accumulation and f32 weights; f32 where it has
+    /// neither).
     pub matmul: Matmul,
     /// The noise inputs at evaluation: `fresh` at every step, `fixed` (one draw reused),
     /// or `zero`.

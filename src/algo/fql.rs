@@ -53,8 +53,9 @@ pub struct MaFqlConfig {
     /// Scale each agent's Q term by `1 / mean|Q_i|` (stop-gradient), FQL's `normalize_q_loss`.
     pub normalize_q: bool,
     pub sharing: Sharing,
-    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's AMX
-    /// tiles (f32 accumulation and f32 weights; f32 where the CPU has no AMX).
+    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's bf16
+    /// engine, AMX or AVX-512 BF16 (f32 accumulation and f32 weights; f32 where it has
+    /// neither).
     pub matmul: Matmul,
     /// The critics' products, if they differ from `matmul` (e.g. `f32` critics with `bf16`
     /// policies).

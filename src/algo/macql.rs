@@ -64,7 +64,7 @@ pub struct MaCqlConfig {
     /// Std of the Gaussian noise added to the deterministic action `tanh(mean)` when it
     /// acts online (0: offline evaluation acts with the mean).
     pub exploration_noise: f64,
-    /// Matrix products of the Dense layers in training (`f32`, or `bf16` on AMX).
+    /// Matrix products of the Dense layers in training (`f32`, or `bf16` on the CPU's bf16 engine).
     pub matmul: Matmul,
     /// The critics' products, if they differ from `matmul`.
     pub critic_matmul: Option<Matmul>,

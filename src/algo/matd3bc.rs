@@ -62,8 +62,9 @@ pub struct Matd3BcConfig {
     /// Std of the Gaussian noise `act` adds to the deterministic action (online
     /// exploration as a behaviour policy; 0 offline).
     pub exploration_noise: f64,
-    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's AMX
-    /// tiles (f32 accumulation and f32 weights; f32 where the CPU has no AMX).
+    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's bf16
+    /// engine, AMX or AVX-512 BF16 (f32 accumulation and f32 weights; f32 where it has
+    /// neither).
     pub matmul: Matmul,
     /// The critics' products, if they differ from `matmul` (e.g. `f32` critics with `bf16`
     /// policies).

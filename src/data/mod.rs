@@ -196,6 +196,52 @@ impl Dataset {
         serde_json::from_str(raw).with_context(|| format!("{}: metadata", at()))
     }
 
+    /// The SHA-256 of a dataset file's transitions alone: every tensor's name, dtype, shape
+    /// and bytes, in name order, and not the metadata. Two files hold the same data exactly
+    /// when their digests agree, whatever their provenance says (a behaviour run's id, its
+    /// checkpoints' paths), so this is what a result names as the data it trained on.
+    pub fn data_sha256(path: &Path) -> Result<String> {
+        use sha2::{Digest, Sha256};
+        use std::io::{Read, Seek, SeekFrom};
+        let at = || format!("invalid dataset {}", path.display());
+        let mut f =
+            std::fs::File::open(path).with_context(|| format!("cannot read dataset {}", path.display()))?;
+        let mut len = [0u8; 8];
+        f.read_exact(&mut len).with_context(at)?;
+        let len = u64::from_le_bytes(len);
+        anyhow::ensure!(len < 100 << 20, "{}: header of {len} bytes", at());
+        let mut header = vec![0u8; len as usize];
+        f.read_exact(&mut header).with_context(at)?;
+        let header: serde_json::Map<String, serde_json::Value> =
+            serde_json::from_slice(&header).with_context(at)?;
+        let mut tensors: Vec<(&String, &serde_json::Value)> =
+            header.iter().filter(|(name, _)| name.as_str() != "__metadata__").collect();
+        tensors.sort_by(|a, b| a.0.cmp(b.0));
+        let mut h = Sha256::new();
+        let mut buf = vec![0u8; 1 << 20];
+        for (name, t) in tensors {
+            let offsets = t["data_offsets"].as_array().with_context(|| format!("{}: tensor {name}", at()))?;
+            let (Some(start), Some(end)) = (offsets[0].as_u64(), offsets.get(1).and_then(|v| v.as_u64()))
+            else {
+                anyhow::bail!("{}: tensor {name}: data_offsets", at());
+            };
+            anyhow::ensure!(start <= end, "{}: tensor {name}: data_offsets", at());
+            // The description first (lengths framed so no two tensors' texts run together).
+            let desc = format!("{name}\0{}\0{}\0", t["dtype"], t["shape"]);
+            h.update((desc.len() as u64).to_le_bytes());
+            h.update(desc.as_bytes());
+            f.seek(SeekFrom::Start(8 + len + start)).with_context(at)?;
+            let mut left = end - start;
+            while left > 0 {
+                let n = left.min(buf.len() as u64) as usize;
+                f.read_exact(&mut buf[..n]).with_context(at)?;
+                h.update(&buf[..n]);
+                left -= n as u64;
+            }
+        }
+        Ok(format!("{:x}", h.finalize()))
+    }
+
     pub fn from_bytes(bytes: &[u8]) -> Result<Dataset> {
         let st = SafeTensors::deserialize(bytes)
             .map_err(|e| anyhow::anyhow!("not a valid safetensors file: {e}"))?;

@@ -28,7 +28,7 @@ pub struct ExperimentOptions {
     pub seed: u64,
     #[serde(skip)]
     pub device: DeviceKind,
-    /// The Dense layers' products in training (`bf16`: on AMX where the CPU has it).
+    /// The Dense layers' products in training (`bf16`: on the CPU's bf16 engine, AMX or AVX-512 BF16, where it has one).
     pub matmul: crate::nn::Matmul,
 }
 

@@ -1,5 +1,5 @@
-//! The Dense layer `y = x·W + b` with its three matrix products on AMX in bf16
-//! ([`crate::nn::amx`]), as one training op with a hand-written backward, added to burn as
+//! The Dense layer `y = x·W + b` with its three matrix products in bf16 on the CPU's bf16
+//! engine ([`crate::nn::bf16_matmul`]), as one training op with a hand-written backward, added to burn as
 //! a backend extension the way [`crate::nn::fused`] adds the activations.
 //!
 //! Forward `y = x·W + b`; backward from `dy`: `dx = dy·Wᵀ`, `dW = xᵀ·dy`, `db = Σ_rows dy`.
@@ -10,12 +10,12 @@
 //! only `dx`.
 //!
 //! [`crate::nn::Mlp`] uses this op for its layers when its config says
-//! [`crate::nn::Matmul::Bf16`] and the CPU has AMX; elsewhere it keeps burn's f32 `Linear`.
-//! The host code falls back to [`crate::nn::amx::matmul_emulated`] without AMX, so the
+//! [`crate::nn::Matmul::Bf16`] and the CPU has a bf16 engine; elsewhere it keeps burn's f32 `Linear`.
+//! The host code falls back to [`crate::nn::bf16_matmul::matmul_emulated`] without one, so the
 //! tests check this op's values and gradients on every machine.
 #![allow(deprecated)] // burn-ndarray, kept selectable (see `nn::device`)
 
-use crate::nn::amx;
+use crate::nn::bf16_matmul;
 use crate::nn::fused::HostTensor;
 use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
 use burn::backend::autodiff::grads::Gradients;
@@ -64,9 +64,9 @@ fn forward<B: HostTensor>(x: FloatTensor<B>, w: FloatTensor<B>, b: FloatTensor<B
     assert_eq!(bv.len(), output, "Dense bias width");
     let rows = xv.len() / input.max(1);
     let mut y = with_packed(|a, b| {
-        amx::pack_a_into(a, &xv, rows, input, false);
-        amx::pack_b_into(b, &wv, input, output, false);
-        amx::product_vec(a, b)
+        bf16_matmul::pack_a_into(a, &xv, rows, input, false);
+        bf16_matmul::pack_b_into(b, &wv, input, output, false);
+        bf16_matmul::product_vec(a, b)
     });
     for row in y.chunks_exact_mut(output.max(1)) {
         for (v, bias) in row.iter_mut().zip(bv.iter()) {
@@ -79,10 +79,10 @@ fn forward<B: HostTensor>(x: FloatTensor<B>, w: FloatTensor<B>, b: FloatTensor<B
 
 thread_local! {
     /// The packed operands, reused by every product on this thread.
-    static PACKED: std::cell::RefCell<(amx::PackedA, amx::PackedB)> = std::cell::RefCell::default();
+    static PACKED: std::cell::RefCell<(bf16_matmul::PackedA, bf16_matmul::PackedB)> = std::cell::RefCell::default();
 }
 
-fn with_packed<R>(f: impl FnOnce(&mut amx::PackedA, &mut amx::PackedB) -> R) -> R {
+fn with_packed<R>(f: impl FnOnce(&mut bf16_matmul::PackedA, &mut bf16_matmul::PackedB) -> R) -> R {
     PACKED.with_borrow_mut(|(a, b)| f(a, b))
 }
 
@@ -105,18 +105,18 @@ impl<B: HostTensor> Backward<B, 3> for DenseBackward {
         if let Some(node) = node_x {
             // dx = dy · Wᵀ: W [in × out] read transposed as the [out × in] right operand.
             let dx = with_packed(|a, b| {
-                amx::pack_a_into(a, &dyv, rows, output, false);
-                amx::pack_b_into(b, &wv, output, input, true);
-                amx::product_vec(a, b)
+                bf16_matmul::pack_a_into(a, &dyv, rows, output, false);
+                bf16_matmul::pack_b_into(b, &wv, output, input, true);
+                bf16_matmul::product_vec(a, b)
             });
             grads.register::<B>(node.id, B::tensor(dx, xshape, &x));
         }
         if let Some(node) = node_w {
             // dW = xᵀ · dy: x [rows × in] read transposed as the [in × rows] left operand.
             let dw = with_packed(|a, b| {
-                amx::pack_a_into(a, &xv, input, rows, true);
-                amx::pack_b_into(b, &dyv, rows, output, false);
-                amx::product_vec(a, b)
+                bf16_matmul::pack_a_into(a, &xv, input, rows, true);
+                bf16_matmul::pack_b_into(b, &dyv, rows, output, false);
+                bf16_matmul::product_vec(a, b)
             });
             grads.register::<B>(node.id, B::tensor(dw, vec![input, output], &x));
         }
@@ -158,7 +158,7 @@ mod tests {
     }
 
     fn round(v: &[f32]) -> Vec<f64> {
-        v.iter().map(|&x| amx::from_bf16(amx::to_bf16(x)) as f64).collect()
+        v.iter().map(|&x| bf16_matmul::from_bf16(bf16_matmul::to_bf16(x)) as f64).collect()
     }
 
     /// `a [m × k] · b [k × n]` in f64.
@@ -178,7 +178,7 @@ mod tests {
     }
 
     /// Values and all three gradients against the f64 products of the bf16-rounded inputs,
-    /// on a ragged batch, through burn's autodiff, on both CPU backends (with AMX where the
+    /// on a ragged batch, through burn's autodiff, on both CPU backends (with the bf16 engine where the
     /// machine has it, its emulation elsewhere).
     #[test]
     fn values_and_gradients_are_the_rounded_products() {

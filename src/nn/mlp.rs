@@ -29,8 +29,8 @@ pub enum Matmul {
     /// f32 products (burn-flex's gemm, AVX-512 FMAs).
     #[default]
     F32,
-    /// bf16 inputs with f32 accumulation on the CPU's AMX tiles ([`crate::nn::bf16_dense`]);
-    /// f32 where the CPU has no AMX.
+    /// bf16 inputs with f32 accumulation on the CPU's bf16 engine, AMX tiles or AVX-512 BF16
+    /// ([`crate::nn::bf16_dense`]); f32 where the CPU has neither.
     Bf16,
 }
 
@@ -43,9 +43,9 @@ impl Matmul {
         }
     }
 
-    /// Whether the layers really run in bf16 here: [`Matmul::Bf16`] on a CPU with AMX.
+    /// Whether the layers really run in bf16 here: [`Matmul::Bf16`] on a CPU with a bf16 engine.
     pub fn runs_bf16(self) -> bool {
-        self == Matmul::Bf16 && crate::nn::amx::available()
+        self == Matmul::Bf16 && crate::nn::bf16_matmul::available()
     }
 }
 

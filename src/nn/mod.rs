@@ -6,14 +6,14 @@
 //! * [`store`]: safetensors save/load, atomic.
 //! * [`fused`]: GELU (+ LayerNorm) as one training op with its own backward;
 //!   [`elementwise`]: the scalar math it and [`infer`] share.
-//! * [`amx`]: bf16 matrix products on the CPU's AMX tiles; [`bf16_dense`]: the Dense layer
+//! * [`bf16_matmul`]: bf16 matrix products on the CPU's AMX tiles or AVX-512 BF16; [`bf16_dense`]: the Dense layer
 //!   on them (an [`Mlp`] whose config says [`Matmul::Bf16`]).
 //! * [`infer`]: the lean batch-1 deployment path ([`InferenceMlp`]); [`int8`]: its int8
 //!   hidden layers.
 //! * [`bench`](mod@bench): [`bench_forward`], latency of all of the above.
-pub mod amx;
 pub mod bench;
 pub mod bf16_dense;
+pub mod bf16_matmul;
 pub mod device;
 pub mod elementwise;
 pub mod fused;

@@ -65,9 +65,10 @@ pub struct RunReport {
     /// The CPU the learner trained on ([`crate::bench::machine`]).
     #[serde(default)]
     pub machine: String,
-    /// Whether that CPU has AMX (a `matmul = "bf16"` learner ran f32 products without it).
+    /// Its bf16 engine (`amx`, `avx512-bf16` or `none`: with none, a `matmul = "bf16"`
+    /// learner ran f32 products).
     #[serde(default)]
-    pub amx: bool,
+    pub bf16_engine: String,
     /// From `evals.csv`: the return at the end of the offline phase, the best and the last
     /// online one.
     #[serde(default)]
@@ -677,7 +678,7 @@ fn summarize(
         resumed,
         seconds: start.elapsed().as_secs_f64(),
         machine: crate::bench::machine(),
-        amx: crate::nn::amx::available(),
+        bf16_engine: crate::nn::bf16_matmul::engine_name().into(),
         evals: crate::eval::PhaseEnds::of(crate::eval::EvalLog::open(run_dir)?.rows()),
     };
     crate::fsutil::atomic_write(

@@ -106,8 +106,9 @@ pub struct MacFlowConfig {
     /// Offline batches as windows of this many consecutive transitions (the released code:
     /// 20); `None` samples i.i.d. rows (the paper).
     pub batch_window: Option<usize>,
-    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's AMX
-    /// tiles (f32 accumulation and f32 weights; f32 where the CPU has no AMX).
+    /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's bf16
+    /// engine, AMX or AVX-512 BF16 (f32 accumulation and f32 weights; f32 where it has
+    /// neither).
     pub matmul: Matmul,
     /// The critics' products, if they differ from `matmul` (e.g. `f32` critics with `bf16`
     /// policies).

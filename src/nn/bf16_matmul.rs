@@ -1,30 +1,33 @@
-//! Matrix products on the CPU's AMX tile engine: bf16 inputs (rounded to nearest even),
-//! f32 accumulation in the tiles, f32 output.
+//! Matrix products with bf16 inputs (rounded to nearest even), f32 accumulation and f32
+//! output, on the CPU's bf16 engine: AMX tiles ([`amx`]) or AVX-512 BF16 ([`avx512`]).
 //!
-//! Why: a MAC-Flow or MATD3 update is mostly matrix products, and on AVX-512 f32 FMAs one
-//! core peaks near 160-190 GFLOP/s, while `TDPBF16PS` on four accumulator tiles reaches
-//! about ten times that (`macflow bench matmul` measures both on the machine at hand). Only
-//! the products' inputs are rounded; master weights, gradients, optimizer state and
-//! activations stay f32 (see [`crate::nn::bf16_dense`], which runs the Dense layers on
-//! these kernels).
+//! Why: a MAC-Flow or MATD3 update is mostly matrix products. On AVX-512 f32 FMAs one
+//! core peaks near 110-190 GFLOP/s; `TDPBF16PS` on four accumulator tiles reaches about ten
+//! times that, and `VDPBF16PS` twice (`macflow bench matmul` measures them on the machine
+//! at hand). Only the products' inputs are rounded; master weights, gradients, optimizer
+//! state and activations stay f32 (see [`crate::nn::bf16_dense`], which runs the Dense
+//! layers on these kernels).
 //!
-//! Layout. A product `C[M×N] = A[M×K] · B[K×N]` is computed on packed operands:
+//! Layout. A product `C[M×N] = A[M×K] · B[K×N]` is computed on packed operands, the same
+//! for both engines:
 //! * [`PackedA`]: A as bf16, row-major, zero-padded to multiples of 32 rows and 32 columns
 //!   (a tile row is 32 bf16 = 64 bytes), rows [`PackedA::stride`] apart;
-//! * [`PackedB`]: B in the pair-interleaved ("VNNI") layout the instruction wants: row `r`
+//! * [`PackedB`]: B in the pair-interleaved ("VNNI") layout both instructions want: row `r`
 //!   holds the pairs `(B[2r][n], B[2r+1][n])` for every column `n`, zero-padded to 32
 //!   columns, rows [`PackedB::stride`] pairs apart.
 //!
 //! Both packers read a row-major f32 source either as it is or transposed, which covers
 //! the three products of a Dense layer: forward `X·W`, and backward `dY·Wᵀ` and `Xᵀ·dY`.
-//! The kernel keeps a 32×32 block of C in four accumulator tiles (tmm0-3) and streams
-//! two A tiles (tmm4-5) and two B tiles (tmm6-7) over K, so each loaded tile serves two
-//! products.
 //!
 //! [`matmul_emulated`] computes the same product in plain f32 from the same rounded
-//! inputs and in the same summation order over K pairs, so the AMX path is checked against
-//! it on machines with AMX, and the rounding and packing on every machine.
+//! inputs and in the same summation order over K pairs, so each engine is checked against
+//! it where the CPU has it, and the rounding and packing on every machine.
 use std::sync::OnceLock;
+
+#[cfg(target_arch = "x86_64")]
+pub mod amx;
+#[cfg(target_arch = "x86_64")]
+pub mod avx512;
 
 /// Rows and columns of the tile grid: operands are padded to multiples of this.
 pub const BLOCK: usize = 32;
@@ -50,39 +53,66 @@ pub fn from_bf16(b: u16) -> f32 {
     f32::from_bits((b as u32) << 16)
 }
 
-/// Whether this process can run the AMX kernels: the CPU has AMX-TILE and AMX-BF16 and
-/// Linux granted the tile state (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`,
-/// asked once per process, on the first call). Setting `MACFLOW_AMX=0` in the environment
-/// answers false, which runs the f32 path on an AMX machine.
+/// The hardware that runs the bf16 products.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Engine {
+    /// AMX tiles (`TDPBF16PS`).
+    Amx,
+    /// AVX-512 BF16 (`VDPBF16PS`).
+    Avx512Bf16,
+}
+
+impl Engine {
+    /// The name reports, the CLI and `MACFLOW_BF16_ENGINE` use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Engine::Amx => "amx",
+            Engine::Avx512Bf16 => "avx512-bf16",
+        }
+    }
+}
+
+/// The engine this process runs bf16 products on: AMX where the CPU has it and Linux grants
+/// the tile state (asked once per process, on the first call), else AVX-512 BF16 where the
+/// CPU has it, else none (the Dense layers then keep the f32 path). `MACFLOW_BF16_ENGINE`
+/// in the environment chooses instead: `none` (the f32 path on any CPU), `amx` or
+/// `avx512-bf16` (each none where the CPU lacks it).
+///
+/// # Panics
+/// On another value of `MACFLOW_BF16_ENGINE`, naming it.
+pub fn engine() -> Option<Engine> {
+    static ENGINE: OnceLock<Option<Engine>> = OnceLock::new();
+    *ENGINE.get_or_init(|| {
+        let wanted = std::env::var("MACFLOW_BF16_ENGINE").ok();
+        let (amx_ok, avx_ok) = match wanted.as_deref() {
+            None | Some("") => (true, true),
+            Some("none") => (false, false),
+            Some("amx") => (true, false),
+            Some("avx512-bf16") => (false, true),
+            Some(other) => panic!("MACFLOW_BF16_ENGINE={other:?}: expected none, amx or avx512-bf16"),
+        };
+        #[cfg(target_arch = "x86_64")]
+        {
+            if amx_ok && amx::detect_and_request() {
+                return Some(Engine::Amx);
+            }
+            if avx_ok && avx512::detected() {
+                return Some(Engine::Avx512Bf16);
+            }
+        }
+        let _ = (amx_ok, avx_ok);
+        None
+    })
+}
+
+/// Whether bf16 products run in hardware here ([`engine`] is some).
 pub fn available() -> bool {
-    static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    *AVAILABLE.get_or_init(|| std::env::var("MACFLOW_AMX").as_deref() != Ok("0") && detect_and_request())
+    engine().is_some()
 }
 
-#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
-fn detect_and_request() -> bool {
-    use std::arch::x86_64::__cpuid_count;
-    // SAFETY: `cpuid` exists on every x86_64 CPU; leaf 7 is read only if the CPU has it.
-    let (max_leaf, leaf7_edx) = (__cpuid_count(0, 0).eax, __cpuid_count(7, 0).edx);
-    if max_leaf < 7 {
-        return false;
-    }
-    let amx_bf16 = leaf7_edx & (1 << 22) != 0;
-    let amx_tile = leaf7_edx & (1 << 24) != 0;
-    if !(amx_bf16 && amx_tile) {
-        return false;
-    }
-    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
-    const XFEATURE_XTILEDATA: libc::c_long = 18;
-    // SAFETY: arch_prctl with these arguments only changes which XSAVE features this
-    // process may use; it fails cleanly (returns -1) where the kernel does not allow it.
-    let rc = unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) };
-    rc == 0
-}
-
-#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
-fn detect_and_request() -> bool {
-    false
+/// [`engine`]'s name, `"none"` where there is none: what reports record.
+pub fn engine_name() -> &'static str {
+    engine().map_or("none", Engine::name)
 }
 
 /// The left operand, packed (see the module docs).
@@ -307,12 +337,12 @@ mod simd {
     }
 }
 
-/// `out[rows × cols] = A · B` (overwritten), on AMX. Large products are split by rows
+/// `out[rows × cols] = A · B` (overwritten), on the [`engine`]. Large products are split by rows
 /// over the calling rayon pool's threads (two at most: the kernel is near its peak on one
 /// core, and the callers already run independent networks on their own cores).
 ///
 /// # Panics
-/// If the operands do not fit each other or `out`, or if [`available`] is false.
+/// If the operands do not fit each other or `out`, or if there is no [`engine`].
 pub fn matmul(a: &PackedA, b: &PackedB, out: &mut [f32]) {
     check_shapes(a, b, out.len());
     // SAFETY: `out` holds rows × cols f32 (checked).
@@ -340,8 +370,16 @@ pub fn product_vec(a: &PackedA, b: &PackedB) -> Vec<f32> {
 /// # Safety
 /// `out` must be valid for writes of `a.rows × b.cols` f32.
 unsafe fn matmul_raw(a: &PackedA, b: &PackedB, out: *mut f32) {
+    let engine = engine().expect("bf16 matmul called where the CPU has no bf16 engine");
+    // SAFETY: the engine is this process's; `out` as the caller promised.
+    unsafe { matmul_on(engine, a, b, out) }
+}
+
+/// # Safety
+/// `engine` must be present in this process (AMX only as [`engine`]'s answer, since it
+/// needs the tile state granted); `out` must be valid for writes of `a.rows × b.cols` f32.
+unsafe fn matmul_on(engine: Engine, a: &PackedA, b: &PackedB, out: *mut f32) {
     check_shapes(a, b, a.rows * b.cols);
-    assert!(available(), "AMX matmul called where AMX is not available");
     let (mp, np) = (round_up(a.rows, BLOCK), b.np);
     if a.rows == 0 || b.cols == 0 {
         return;
@@ -367,15 +405,15 @@ unsafe fn matmul_raw(a: &PackedA, b: &PackedB, out: *mut f32) {
             let half = blocks / 2;
             // Raw pointers are not Send; the two halves are disjoint rows of C.
             let (top, bottom) = (c as usize, c.wrapping_add(half * BLOCK * np) as usize);
-            // SAFETY: AMX is available (asserted); each half of C holds its row blocks'
-            // 32 × np f32; the packed operands are padded by their packers.
+            // SAFETY: the engine is present (the caller's contract); each half of C holds its row
+            // blocks' 32 × np f32; the packed operands are padded by their packers.
             rayon::join(
-                || unsafe { kernel(a, b, 0..half, top as *mut f32) },
-                || unsafe { kernel(a, b, half..blocks, bottom as *mut f32) },
+                || unsafe { kernel(engine, a, b, 0..half, top as *mut f32) },
+                || unsafe { kernel(engine, a, b, half..blocks, bottom as *mut f32) },
             );
         } else {
             // SAFETY: as above, with all of C.
-            unsafe { kernel(a, b, 0..blocks, c) };
+            unsafe { kernel(engine, a, b, 0..blocks, c) };
         }
         if !direct {
             for (i, src) in padded.chunks_exact(np).take(a.rows).enumerate() {
@@ -394,8 +432,9 @@ thread_local! {
 /// Products below this many flops stay on one thread (splitting costs more than it saves).
 const PARALLEL_FLOPS: usize = 1 << 24;
 
-/// [`matmul`] where AMX is available, else [`matmul_emulated`]: the same numbers (within
-/// the hardware's summation rounding) on every machine, fast only on AMX ones.
+/// [`matmul`] where there is an [`engine`], else [`matmul_emulated`]: the same numbers
+/// (within the hardware's summation rounding) on every machine, fast only on ones with a
+/// bf16 engine.
 pub fn product(a: &PackedA, b: &PackedB, out: &mut [f32]) {
     if available() { matmul(a, b, out) } else { matmul_emulated(a, b, out) }
 }
@@ -405,128 +444,43 @@ fn check_shapes(a: &PackedA, b: &PackedB, out_len: usize) {
     assert_eq!(out_len, a.rows * b.cols, "matmul: output of {out_len} for {}×{}", a.rows, b.cols);
 }
 
-/// The tile configuration `ldtilecfg` loads (palette 1): eight 16-row tiles of 64 bytes.
-#[repr(C, align(64))]
-struct TileConfig {
-    palette: u8,
-    start_row: u8,
-    reserved: [u8; 14],
-    colsb: [u16; 16],
-    rows: [u8; 16],
-}
-
-const TILE_CONFIG: TileConfig = TileConfig {
-    palette: 1,
-    start_row: 0,
-    reserved: [0; 14],
-    colsb: [64, 64, 64, 64, 64, 64, 64, 64, 0, 0, 0, 0, 0, 0, 0, 0],
-    rows: [16, 16, 16, 16, 16, 16, 16, 16, 0, 0, 0, 0, 0, 0, 0, 0],
-};
-
-/// The tile loop over the 32-row blocks `row_blocks` of C, written to `c` (those blocks'
-/// rows, `b.np` f32 each).
+/// The engine's kernel over the 32-row blocks `row_blocks` of C, written to `c` (those
+/// blocks' rows, `b.np` f32 each).
 ///
 /// # Safety
-/// AMX must be [`available`]; `c` must be valid for writes of `row_blocks.len() × 32 ×
-/// b.np` f32; `a` and `b` must be as their packers made them.
-#[cfg(target_arch = "x86_64")]
-unsafe fn kernel(a: &PackedA, b: &PackedB, row_blocks: std::ops::Range<usize>, c: *mut f32) {
-    use std::arch::asm;
-    let (kp, np) = (a.kp, b.np);
-    assert!(row_blocks.end * BLOCK * a.stride <= a.data.len() && kp / 2 * b.stride <= b.data.len());
-    let a_stride = a.stride * 2; // bytes per row of A
-    let b_stride = b.stride * 4; // bytes per row of B (pairs of bf16)
-    let c_stride = np * 4; // bytes per row of C
-    let (ap, bp, cp) = (a.data.as_ptr(), b.data.as_ptr(), c);
-    // SAFETY (every block below): the tiles are configured by `ldtilecfg` first and
-    // released at the end; each `tileloadd` reads 16 rows of 64 bytes at the given stride,
-    // inside the padded operands (the offsets stay under their lengths, asserted); each
-    // `tilestored` writes 16 rows of 16 f32 inside `c` (the caller's contract). The compiler never
-    // uses the tile registers itself, so naming them in the templates clobbers nothing it
-    // relies on.
-    unsafe {
-        asm!("ldtilecfg [{}]", in(reg) &TILE_CONFIG as *const TileConfig, options(nostack, readonly));
-        for (i, mb) in row_blocks.map(|blk| blk * BLOCK).enumerate() {
-            for nb in (0..np).step_by(BLOCK) {
-                asm!(
-                    "tilezero tmm0",
-                    "tilezero tmm1",
-                    "tilezero tmm2",
-                    "tilezero tmm3",
-                    options(nostack, nomem)
-                );
-                for kb in (0..kp).step_by(BLOCK) {
-                    let a0 = ap.add(mb * a.stride + kb);
-                    let a1 = a0.add(16 * a.stride);
-                    let b0 = bp.add((kb / 2) * b.stride + nb);
-                    let b1 = b0.add(16);
-                    asm!(
-                        "tileloadd tmm4, [{a0} + {sa}*1]",
-                        "tileloadd tmm5, [{a1} + {sa}*1]",
-                        "tileloadd tmm6, [{b0} + {sb}*1]",
-                        "tileloadd tmm7, [{b1} + {sb}*1]",
-                        "tdpbf16ps tmm0, tmm4, tmm6",
-                        "tdpbf16ps tmm1, tmm4, tmm7",
-                        "tdpbf16ps tmm2, tmm5, tmm6",
-                        "tdpbf16ps tmm3, tmm5, tmm7",
-                        a0 = in(reg) a0, a1 = in(reg) a1, b0 = in(reg) b0, b1 = in(reg) b1,
-                        sa = in(reg) a_stride, sb = in(reg) b_stride,
-                        options(nostack, readonly),
-                    );
-                }
-                let c0 = cp.add(i * BLOCK * np + nb);
-                let c2 = c0.add(16 * np);
-                asm!(
-                    "tilestored [{c0} + {sc}*1], tmm0",
-                    "tilestored [{c1} + {sc}*1], tmm1",
-                    "tilestored [{c2} + {sc}*1], tmm2",
-                    "tilestored [{c3} + {sc}*1], tmm3",
-                    c0 = in(reg) c0, c1 = in(reg) c0.add(16), c2 = in(reg) c2, c3 = in(reg) c2.add(16),
-                    sc = in(reg) c_stride,
-                    options(nostack),
-                );
-            }
-        }
-        asm!("tilerelease", options(nostack, nomem));
-    }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn kernel(_: &PackedA, _: &PackedB, _: std::ops::Range<usize>, _: *mut f32) {
-    unreachable!("AMX is x86_64 only; `available` is false elsewhere")
-}
-
-/// GFLOP/s of `TDPBF16PS` alone on this core: `iters` rounds of four products on tiles
-/// already in registers (no loads), the ceiling the kernel can approach. None where AMX is
-/// not [`available`].
-pub fn peak_gflops(iters: usize) -> Option<f64> {
-    if !available() {
-        return None;
-    }
-    let t = std::time::Instant::now();
-    // SAFETY: AMX is available; the tiles are configured before use and released after;
-    // nothing is read or written in memory except the tile configuration.
+/// `engine` must be present in this process (as for `matmul_on`); `c` must be valid for writes of
+/// `row_blocks.len() × 32 × b.np` f32; `a` and `b` must be as their packers made them.
+unsafe fn kernel(engine: Engine, a: &PackedA, b: &PackedB, row_blocks: std::ops::Range<usize>, c: *mut f32) {
     #[cfg(target_arch = "x86_64")]
+    // SAFETY: the engine was detected in this process (the caller's contract), the rest is
+    // passed on as each kernel requires it.
     unsafe {
-        use std::arch::asm;
-        asm!("ldtilecfg [{}]", in(reg) &TILE_CONFIG as *const TileConfig, options(nostack, readonly));
-        asm!("tilezero tmm4", "tilezero tmm5", "tilezero tmm6", "tilezero tmm7", options(nostack, nomem));
-        for _ in 0..iters {
-            asm!(
-                "tdpbf16ps tmm0, tmm4, tmm6",
-                "tdpbf16ps tmm1, tmm4, tmm7",
-                "tdpbf16ps tmm2, tmm5, tmm6",
-                "tdpbf16ps tmm3, tmm5, tmm7",
-                options(nostack, nomem),
-            );
+        match engine {
+            Engine::Amx => amx::kernel(a, b, row_blocks, c),
+            Engine::Avx512Bf16 => avx512::kernel(a, b, row_blocks, c),
         }
-        asm!("tilerelease", options(nostack, nomem));
     }
-    let flops = iters as f64 * 4.0 * (16 * 16 * 32 * 2) as f64;
-    Some(flops / t.elapsed().as_secs_f64() / 1e9)
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("no bf16 engine off x86_64 ({engine:?}, {}, {}, {row_blocks:?}, {c:?})", a.rows, b.cols)
 }
 
-/// The AMX product's reference in plain f32: the same rounded inputs, summed over K in the
+/// GFLOP/s of the [`engine`]'s instruction alone on this core (operands in registers), the
+/// ceiling its kernel can approach. None where there is no engine.
+pub fn peak_gflops(iters: usize) -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    match engine()? {
+        // SAFETY: `engine` answered Amx, so the tile state was granted.
+        Engine::Amx => Some(unsafe { amx::peak_gflops(iters) }),
+        Engine::Avx512Bf16 => avx512::peak_gflops(iters),
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = iters;
+        None
+    }
+}
+
+/// The engines' reference in plain f32: the same rounded inputs, summed over K in the
 /// kernel's order (pairs of K in order, each pair `a₀b₀ + a₁b₁` added to the running f32
 /// sum). Runs on every machine.
 pub fn matmul_emulated(a: &PackedA, b: &PackedB, out: &mut [f32]) {
@@ -636,26 +590,48 @@ mod tests {
     }
 
     #[test]
-    fn amx_matches_the_emulation_where_the_cpu_has_it() {
-        if !available() {
-            eprintln!("no AMX here: the kernel's comparison is skipped (the emulation is tested above)");
-            return;
+    fn each_engine_the_cpu_has_matches_the_emulation() {
+        let mut engines = Vec::new();
+        if engine() == Some(Engine::Amx) {
+            engines.push(Engine::Amx);
+        }
+        #[cfg(target_arch = "x86_64")]
+        if avx512::detected() {
+            engines.push(Engine::Avx512Bf16);
+        }
+        if engines.is_empty() {
+            eprintln!(
+                "no bf16 engine here: the kernels' comparison is skipped (the emulation is tested above)"
+            );
         }
         let mut rng = ChaCha8Rng::seed_from_u64(2);
-        for &(m, k, n) in
-            &[(1, 1, 1), (32, 32, 32), (33, 65, 31), (256, 512, 512), (7, 300, 96), (64, 512, 1)]
-        {
+        for &(m, k, n) in &[
+            (1, 1, 1),
+            (32, 32, 32),
+            (33, 65, 31),
+            (256, 512, 512),
+            (7, 300, 96),
+            (64, 512, 1),
+            (96, 64, 200),
+        ] {
             let (a, b) = (random(&mut rng, m * k), random(&mut rng, k * n));
             let (pa, pb) = (pack_a(&a, m, k, false), pack_b(&b, k, n, false));
-            let (mut amx, mut emu) = (vec![f32::NAN; m * n], vec![0.0f32; m * n]);
-            matmul(&pa, &pb, &mut amx);
+            let mut emu = vec![0.0f32; m * n];
             matmul_emulated(&pa, &pb, &mut emu);
-            assert_eq!(product_vec(&pa, &pb), amx, "{m}×{k}×{n}: product_vec");
-            let scale: f32 = (k as f32) * 4.0;
-            for (x, y) in amx.iter().zip(&emu) {
-                // Same inputs and order; the hardware may round the pair sum once instead
-                // of twice, so allow a few f32 ulps of the sum's scale.
-                assert!((x - y).abs() <= scale * 4.0 * f32::EPSILON, "{m}×{k}×{n}: {x} vs {y}");
+            for &e in &engines {
+                let mut got = vec![f32::NAN; m * n];
+                // SAFETY: `e` is present here (AMX only as `engine`'s answer); `got` holds m × n.
+                unsafe { matmul_on(e, &pa, &pb, got.as_mut_ptr()) };
+                if Some(e) == engine() {
+                    assert_eq!(product_vec(&pa, &pb), got, "{e:?} {m}×{k}×{n}: product_vec");
+                }
+                let scale: f32 = (k as f32) * 4.0;
+                for (x, y) in got.iter().zip(&emu) {
+                    // Same inputs; the hardware may add a pair's two products in the other
+                    // order, or round their sum once, so allow a few f32 ulps of the sum's
+                    // scale.
+                    assert!((x - y).abs() <= scale * 4.0 * f32::EPSILON, "{e:?} {m}×{k}×{n}: {x} vs {y}");
+                }
             }
         }
     }
