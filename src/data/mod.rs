@@ -177,8 +177,9 @@ impl Dataset {
         Ok(ds)
     }
 
-    /// A dataset file's metadata alone, read from its header (the tensors stay on disk).
-    pub fn read_meta(path: &Path) -> Result<DatasetMeta> {
+    /// A safetensors file's header: the open file, the header's length and its JSON (the
+    /// tensors stay on disk).
+    fn read_header(path: &Path) -> Result<(std::fs::File, u64, serde_json::Value)> {
         use std::io::Read;
         let at = || format!("invalid dataset {}", path.display());
         let mut f =
@@ -189,7 +190,13 @@ impl Dataset {
         anyhow::ensure!(len < 100 << 20, "{}: header of {len} bytes", at());
         let mut header = vec![0u8; len as usize];
         f.read_exact(&mut header).with_context(at)?;
-        let header: serde_json::Value = serde_json::from_slice(&header).with_context(at)?;
+        Ok((f, len, serde_json::from_slice(&header).with_context(at)?))
+    }
+
+    /// A dataset file's metadata alone, read from its header (the tensors stay on disk).
+    pub fn read_meta(path: &Path) -> Result<DatasetMeta> {
+        let at = || format!("invalid dataset {}", path.display());
+        let (_, _, header) = Self::read_header(path)?;
         let raw = header["__metadata__"][META_KEY].as_str().with_context(|| {
             format!("{}: header has no \"{META_KEY}\" metadata (not a macflow dataset)", at())
         })?;
@@ -204,16 +211,8 @@ impl Dataset {
         use sha2::{Digest, Sha256};
         use std::io::{Read, Seek, SeekFrom};
         let at = || format!("invalid dataset {}", path.display());
-        let mut f =
-            std::fs::File::open(path).with_context(|| format!("cannot read dataset {}", path.display()))?;
-        let mut len = [0u8; 8];
-        f.read_exact(&mut len).with_context(at)?;
-        let len = u64::from_le_bytes(len);
-        anyhow::ensure!(len < 100 << 20, "{}: header of {len} bytes", at());
-        let mut header = vec![0u8; len as usize];
-        f.read_exact(&mut header).with_context(at)?;
-        let header: serde_json::Map<String, serde_json::Value> =
-            serde_json::from_slice(&header).with_context(at)?;
+        let (mut f, len, header) = Self::read_header(path)?;
+        let header = header.as_object().with_context(|| format!("{}: header is not an object", at()))?;
         let mut tensors: Vec<(&String, &serde_json::Value)> =
             header.iter().filter(|(name, _)| name.as_str() != "__metadata__").collect();
         tensors.sort_by(|a, b| a.0.cmp(b.0));
