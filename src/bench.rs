@@ -378,7 +378,9 @@ pub fn bench_train(
     let mut env = crate::env::make_env(env_id, &crate::env::EnvOptions::default())?;
     let ds = crate::data::collect::collect(env.as_mut(), &mut RandomPolicy, 1, 0, 1, |_, _| {})?;
     let sampler = DatasetSampler::new(&ds)?;
-    let spec = env.spec().clone();
+    // An env with other action boxes (MPE's [0, 1]) is learned in [-1, 1] units, as
+    // `algo::make` wraps it; the timed update is the same whatever the actions' values.
+    let spec = crate::algo::unit_box::unit_spec(env.spec()).unwrap_or_else(|| env.spec().clone());
     let cfg = MacFlowConfig { hidden: hidden.to_vec(), ..MacFlowConfig::default() };
     let mut paper = MacFlow::new(&spec, cfg.clone(), DeviceKind::Flex, 0)?;
     let mut one_step = MacFlow::new(
