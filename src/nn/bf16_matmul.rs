@@ -222,7 +222,7 @@ pub fn pack_b_into(dst: &mut PackedB, src: &[f32], k: usize, cols: usize, transp
                             *d = p[0] as u32 | (p[1] as u32) << 16;
                         }
                     }
-                    transpose_into(pairs, cols, half, data, stride);
+                    transpose_u32_into(pairs, cols, half, data, stride);
                 })
             });
         } else {
@@ -263,6 +263,41 @@ fn interleave_into(even: &[f32], odd: &[f32], dst: &mut [u32]) {
     }
 }
 
+/// [`transpose_into`] for the pairs of the transposed right operand (`dY·Wᵀ`'s `Wᵀ`, a
+/// Dense layer's largest repacking), whole 16×16 blocks in registers where the CPU has
+/// AVX-512.
+fn transpose_u32_into(src: &[u32], rows: usize, cols: usize, dst: &mut [u32], dst_stride: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx512f") {
+        assert!(src.len() >= rows * cols && (cols == 0 || dst.len() >= (cols - 1) * dst_stride + rows));
+        let (full_r, full_c) = (rows / 16 * 16, cols / 16 * 16);
+        for r0 in (0..full_r).step_by(16) {
+            for c0 in (0..full_c).step_by(16) {
+                // SAFETY: AVX-512F was detected; the block's rows r0..r0+16 of `src` hold
+                // columns c0..c0+16 (r0 + 16 <= rows, c0 + 16 <= cols), and `dst` holds
+                // rows c0..c0+16 up to column r0 + 16 <= rows (asserted above).
+                unsafe {
+                    simd::transpose16(
+                        src.as_ptr().add(r0 * cols + c0),
+                        cols,
+                        dst.as_mut_ptr().add(c0 * dst_stride + r0),
+                        dst_stride,
+                    )
+                };
+            }
+        }
+        // The ragged right and bottom edges.
+        for r in 0..rows {
+            let from = if r < full_r { full_c } else { 0 };
+            for c in from..cols {
+                dst[c * dst_stride + r] = src[r * cols + c];
+            }
+        }
+        return;
+    }
+    transpose_into(src, rows, cols, dst, dst_stride)
+}
+
 /// `dst[c * dst_stride + r] = src[r * cols + c]` for the `[rows × cols]` matrix `src`, in
 /// 16×16 blocks so that both sides stay in cache.
 fn transpose_into<T: Copy>(src: &[T], rows: usize, cols: usize, dst: &mut [T], dst_stride: usize) {
@@ -298,6 +333,51 @@ mod simd {
             _mm512_srli_epi32::<16>(_mm512_add_epi32(bits, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7fff))));
         let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
         _mm512_mask_or_epi32(rounded, nan, top, _mm512_set1_epi32(0x40))
+    }
+
+    /// The 16×16 block of u32 at `src` (rows `src_stride` apart) transposed into `dst`
+    /// (rows `dst_stride` apart): interleave 32-bit then 64-bit neighbours within each
+    /// 128-bit lane, which leaves 4×4 sub-blocks, then transpose those across lanes.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F; `src` must be valid for reads of 16 rows of 16 u32 and
+    /// `dst` for writes of 16 rows of 16 u32, at their strides.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn transpose16(src: *const u32, src_stride: usize, dst: *mut u32, dst_stride: usize) {
+        // SAFETY: the reads and writes stay in the 16 rows of 16 the caller promises.
+        unsafe {
+            let r: [__m512i; 16] =
+                std::array::from_fn(|i| _mm512_loadu_si512(src.add(i * src_stride) as *const __m512i));
+            // a[2k] lane L: (r[2k]₀, r[2k+1]₀, r[2k]₁, r[2k+1]₁) of columns 4L..; a[2k+1]: ₂, ₃.
+            let a: [__m512i; 16] = std::array::from_fn(|i| {
+                let (x, y) = (r[i & !1], r[i | 1]);
+                if i % 2 == 0 { _mm512_unpacklo_epi32(x, y) } else { _mm512_unpackhi_epi32(x, y) }
+            });
+            // b[4k + c] lane L: rows 4k..4k+4 of column 4L + c.
+            let b: [__m512i; 16] = std::array::from_fn(|i| {
+                let (k, c) = (i / 4, i % 4);
+                let (x, y) = (a[4 * k + c / 2], a[4 * k + 2 + c / 2]);
+                if c % 2 == 0 { _mm512_unpacklo_epi64(x, y) } else { _mm512_unpackhi_epi64(x, y) }
+            });
+            // Column 4L + c is lane L of b[c], b[4 + c], b[8 + c], b[12 + c]: a 4×4
+            // transpose of 128-bit lanes.
+            for c in 0..4 {
+                let (x0, x1, x2, x3) = (b[c], b[4 + c], b[8 + c], b[12 + c]);
+                let s0 = _mm512_shuffle_i32x4::<0x44>(x0, x1);
+                let s1 = _mm512_shuffle_i32x4::<0xee>(x0, x1);
+                let s2 = _mm512_shuffle_i32x4::<0x44>(x2, x3);
+                let s3 = _mm512_shuffle_i32x4::<0xee>(x2, x3);
+                let out = [
+                    _mm512_shuffle_i32x4::<0x88>(s0, s2),
+                    _mm512_shuffle_i32x4::<0xdd>(s0, s2),
+                    _mm512_shuffle_i32x4::<0x88>(s1, s3),
+                    _mm512_shuffle_i32x4::<0xdd>(s1, s3),
+                ];
+                for (l, o) in out.into_iter().enumerate() {
+                    _mm512_storeu_si512(dst.add((4 * l + c) * dst_stride) as *mut __m512i, o);
+                }
+            }
+        }
     }
 
     #[target_feature(enable = "avx512f,avx512bw")]
@@ -572,6 +652,21 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn the_vector_transpose_is_the_scalar_transpose() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for &(rows, cols, stride) in
+            &[(16usize, 16usize, 16usize), (48, 32, 56), (37, 70, 41), (5, 19, 8), (16, 3, 20), (0, 4, 1)]
+        {
+            let src: Vec<u32> = (0..rows * cols).map(|_| rng.random()).collect();
+            let len = cols.saturating_sub(1) * stride + rows;
+            let (mut want, mut got) = (vec![0u32; len], vec![0u32; len]);
+            transpose_into(&src, rows, cols, &mut want, stride);
+            transpose_u32_into(&src, rows, cols, &mut got, stride);
+            assert_eq!(got, want, "{rows}×{cols}, stride {stride}");
         }
     }
 
