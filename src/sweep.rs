@@ -177,6 +177,15 @@ pub struct AlgoCell {
     pub overrides: serde_json::Value,
 }
 
+impl AlgoCell {
+    /// Whether the column asks for bf16 products (`matmul` or `critic_matmul`).
+    pub fn asks_bf16(&self) -> bool {
+        ["matmul", "critic_matmul"]
+            .iter()
+            .any(|k| self.overrides.get(*k).and_then(|v| v.as_str()) == Some("bf16"))
+    }
+}
+
 impl Grid {
     /// Reads and checks a sweep file: unknown keys, algorithms, datasets and override keys,
     /// and an empty seed list are errors naming the file and key, before anything runs.
@@ -268,12 +277,7 @@ impl Grid {
         if crate::nn::bf16_matmul::available() {
             return vec![];
         }
-        let bf16 = |a: &AlgoCell, key: &str| a.overrides.get(key).and_then(|v| v.as_str()) == Some("bf16");
-        self.algos
-            .iter()
-            .filter(|a| bf16(a, "matmul") || bf16(a, "critic_matmul"))
-            .map(|a| a.name.as_str())
-            .collect()
+        self.algos.iter().filter(|a| a.asks_bf16()).map(|a| a.name.as_str()).collect()
     }
 
     /// The process graph of an offline-to-online cell (its `graph.toml`): the cell's env,
@@ -602,11 +606,11 @@ fn die_with_parent(cmd: &mut std::process::Command) {
     }
 }
 
-/// The machine a finished cell trained on, as its `report.json` records it ("unrecorded" for
-/// reports written before the field existed). A report that names other data (another
+/// The machine a finished cell trained on and its bf16 engine, as its `report.json` records
+/// them ("unrecorded" and None for reports written before the fields existed). A report that names other data (another
 /// [`crate::data::Dataset::data_sha256`]) than the grid's is an error: its number belongs to
 /// another table.
-fn cell_machine(dir: &Path, dataset: &DatasetCell) -> Result<String> {
+fn cell_machine(dir: &Path, dataset: &DatasetCell) -> Result<(String, Option<String>)> {
     let path = dir.join("report.json");
     let text = std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
     let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
@@ -619,10 +623,12 @@ fn cell_machine(dir: &Path, dataset: &DatasetCell) -> Result<String> {
             dataset.data_sha256
         );
     }
-    Ok(match (v["machine"].as_str(), v["bf16_engine"].as_str()) {
+    let engine = v["bf16_engine"].as_str().map(String::from);
+    let machine = match (v["machine"].as_str(), &engine) {
         (Some(m), Some(engine)) => format!("{m}, bf16 engine {engine}"),
         _ => "unrecorded".into(),
-    })
+    };
+    Ok((machine, engine))
 }
 
 /// One table entry: an algorithm on a dataset over its seeds.
@@ -641,6 +647,9 @@ pub struct Entry {
     pub two_std: Option<f64>,
     pub mean_last3: Option<f64>,
     pub two_std_last3: Option<f64>,
+    /// In a column that asks for bf16 products: the finished seeds that trained where the
+    /// CPU had no bf16 engine, so with f32 products (marked † in `results.md`).
+    pub f32_fallback_seeds: usize,
     /// With `[report] normalize`: each seed's final score normalized by the dataset's
     /// [`Reference`], with their mean and two standard deviations.
     pub normalized: Option<Scores>,
@@ -725,6 +734,7 @@ pub fn report(out: &Path) -> Result<Results> {
             let (mut scores, mut last3, mut status) = (BTreeMap::new(), BTreeMap::new(), BTreeMap::new());
             let mut ends: BTreeMap<u64, Option<PhaseEnds>> = BTreeMap::new();
             let mut runs: Vec<Vec<EvalRow>> = Vec::new();
+            let mut f32_fallback_seeds = 0;
             for c in &mine {
                 let st = c.status();
                 let rows = if c.dir.join("evals.csv").exists() {
@@ -743,7 +753,11 @@ pub fn report(out: &Path) -> Result<Results> {
                 status.insert(c.seed, st);
                 if done {
                     runs.push(rows);
-                    machines.insert(cell_machine(&c.dir, ds)?);
+                    let (machine, engine) = cell_machine(&c.dir, ds)?;
+                    machines.insert(machine);
+                    if algo.asks_bf16() && engine.as_deref() == Some("none") {
+                        f32_fallback_seeds += 1;
+                    }
                 }
             }
             let final_scores = Scores::of(scores.clone());
@@ -770,6 +784,7 @@ pub fn report(out: &Path) -> Result<Results> {
                 Scores::of(scores.iter().map(|(&k, s)| (k, s.map(|s| reference.normalize(s)))).collect())
             });
             entries.push(Entry {
+                f32_fallback_seeds,
                 normalized,
                 dataset: ds.name.clone(),
                 algo: algo.name.clone(),
@@ -928,7 +943,8 @@ fn score_cell(e: &Entry, scores: (Option<f64>, Option<f64>), among: &[Option<f64
     ranked.sort_by(|x, y| y.total_cmp(x));
     match scores {
         (Some(m), Some(t)) => {
-            let text = format!("{m:.1} ± {t:.1}");
+            let dagger = if e.f32_fallback_seeds > 0 { " †" } else { "" };
+            let text = format!("{m:.1} ± {t:.1}{dagger}");
             if ranked.first() == Some(&m) {
                 format!("**{text}**")
             } else if ranked.get(1) == Some(&m) {
@@ -950,7 +966,18 @@ fn score_cell(e: &Entry, scores: (Option<f64>, Option<f64>), among: &[Option<f64
 }
 
 fn machines_line(r: &Results) -> String {
-    if r.machines.is_empty() { String::new() } else { format!("\nTrained on: {}.\n", r.machines.join("; ")) }
+    let mut s = if r.machines.is_empty() {
+        String::new()
+    } else {
+        format!("\nTrained on: {}.\n", r.machines.join("; "))
+    };
+    if r.entries.iter().any(|e| e.f32_fallback_seeds > 0) {
+        s.push_str(
+            "\n† Some seeds of this bf16 column trained where the CPU had no bf16 engine, so with f32 products \
+             (`f32_fallback_seeds` in results.json).\n",
+        );
+    }
+    s
 }
 
 /// The table: a row per dataset, a column per algorithm, `mean ± 2std` of the final
@@ -1062,6 +1089,7 @@ mod tests {
             let scores: BTreeMap<u64, Option<f64>> = [(0, Some(finals[0])), (1, Some(finals[1]))].into();
             let s = Scores::of(scores.clone());
             Entry {
+                f32_fallback_seeds: usize::from(algo == "c"),
                 dataset: ds.name.clone(),
                 algo: algo.into(),
                 scores_last3: scores.clone(),
@@ -1097,14 +1125,17 @@ mod tests {
         // a: -14 ± 2 → 60 ± 20; b: -12 ± 0 → 80 ± 0 (best); c: -18 ± 2 → 20 ± 20.
         assert!(
             md.contains(
-                "| mpe-spread/medium | -20.0 | -10.0 | <u>60.0 ± 20.0</u> | **80.0 ± 0.0** | 20.0 ± 20.0 |"
+                "| mpe-spread/medium | -20.0 | -10.0 | <u>60.0 ± 20.0</u> | **80.0 ± 0.0** | 20.0 ± 20.0 † |"
             ),
             "{md}"
         );
         assert!(
-            md.contains("| mpe-spread/medium | -21.0 | <u>-14.0 ± 2.0</u> | **-12.0 ± 0.0** | -18.0 ± 2.0 |"),
+            md.contains(
+                "| mpe-spread/medium | -21.0 | <u>-14.0 ± 2.0</u> | **-12.0 ± 0.0** | -18.0 ± 2.0 † |"
+            ),
             "{md}"
         );
+        assert!(md.contains("† Some seeds of this bf16 column"), "{md}");
         let csv = results_csv(&r).unwrap();
         assert!(csv.lines().nth(2).unwrap().ends_with(",80,0"), "{csv}");
     }
