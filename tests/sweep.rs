@@ -91,6 +91,42 @@ fn a_killed_training_run_resumes_to_the_uninterrupted_result() {
     assert!(!ok && err.contains("finished"), "{err}");
 }
 
+/// `macflow sweep --jobs N` gives each of its N cells 1/N of the cores
+/// (`RAYON_NUM_THREADS`), which is sound only if a run's numbers do not depend on its
+/// thread count: here at a size where the matrix products and the critic heads do split
+/// across threads, in f32 and in bf16.
+#[test]
+fn a_training_run_gives_the_same_numbers_on_one_thread_and_on_two() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, _, err) = macflow(
+        &["collect", "--env", "hopper-3x1", "--episodes", "30", "--out", "d.safetensors"],
+        dir.path(),
+    );
+    assert!(ok, "{err}");
+    for matmul in ["f32", "bf16"] {
+        let run = |threads: &str| {
+            let out = format!("{matmul}-{threads}");
+            let config = format!(r#"{{"matmul":"{matmul}"}}"#);
+            let o = Command::new(env!("CARGO_BIN_EXE_macflow"))
+                .args(["train", "--algo", "macflow", "--env", "hopper-3x1", "--dataset", "d.safetensors"])
+                .args(["--steps", "6", "--eval-every", "3", "--eval-episodes", "1", "--log-every", "1"])
+                .args(["--hidden", "512,512", "--batch-size", "256", "--config", &config, "--out", &out])
+                .env("RAYON_NUM_THREADS", threads)
+                .current_dir(dir.path())
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+            let run = dir.path().join(out);
+            (
+                read(&run.join("metrics.csv")),
+                read(&run.join("evals.csv")),
+                tensors(&run.join("checkpoint.safetensors")),
+            )
+        };
+        assert!(run("1") == run("2"), "{matmul}: one thread and two threads trained differently");
+    }
+}
+
 const SWEEP: &str = r#"
 out = "OUT"
 seeds = [0, 1]
@@ -179,7 +215,8 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
     kill_when_written(&["sweep", "cut.toml"], dir.path(), &first);
     let done_then = std::fs::metadata(&first).unwrap().modified().unwrap();
     assert!(!dir.path().join("cut/d/flow-bc/seed1/report.json").exists(), "killed mid-sweep");
-    let (ok, out, err) = macflow(&["sweep", "cut.toml"], dir.path());
+    // Resumed two cells at a time, each on its share of the cores.
+    let (ok, out, err) = macflow(&["sweep", "cut.toml", "--jobs", "2"], dir.path());
     assert!(!ok && err.contains("2 cell(s) failed"), "{err}");
     assert!(!out.contains("done   d.safetensors bc seed0"), "the finished cell ran again: {out}");
     assert_eq!(std::fs::metadata(&first).unwrap().modified().unwrap(), done_then);

@@ -1,0 +1,536 @@
+//! `macflow sweep report`: the cells' evaluations aggregated into the paper's kind of
+//! table (`results.md`, `results.csv`, `results.json`) and figures (learning curves per
+//! dataset, `[report] metrics` over training).
+use super::{Budget, Cell, CellStatus, DatasetCell, Grid, folder};
+use crate::eval::{EvalLog, EvalRow, PhaseEnds};
+use crate::fsutil::atomic_write;
+use anyhow::{Context, Result, ensure};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// The machine a finished cell trained on and its bf16 engine, as its `report.json` records
+/// them ("unrecorded" and None for reports written before the fields existed). A report that names other data (another
+/// [`crate::data::Dataset::data_sha256`]) than the grid's is an error: its number belongs to
+/// another table.
+fn cell_machine(dir: &Path, dataset: &DatasetCell) -> Result<(String, Option<String>)> {
+    let path = dir.join("report.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
+    if let (Some(trained_on), false) = (v["data_sha256"].as_str(), dataset.data_sha256.is_empty()) {
+        ensure!(
+            trained_on == dataset.data_sha256,
+            "{}: trained on data sha256 {trained_on}, but the sweep's {} is {}",
+            path.display(),
+            dataset.name,
+            dataset.data_sha256
+        );
+    }
+    let engine = v["bf16_engine"].as_str().map(String::from);
+    let machine = match (v["machine"].as_str(), &engine) {
+        (Some(m), Some(engine)) => format!("{m}, bf16 engine {engine}"),
+        _ => "unrecorded".into(),
+    };
+    Ok((machine, engine))
+}
+
+/// One table entry: an algorithm on a dataset over its seeds.
+#[derive(Clone, Debug, Serialize)]
+pub struct Entry {
+    pub dataset: String,
+    pub algo: String,
+    /// Per seed: the final evaluation's mean return (None while not done).
+    pub scores: BTreeMap<u64, Option<f64>>,
+    /// Per seed: the mean of the last three evaluations.
+    pub scores_last3: BTreeMap<u64, Option<f64>>,
+    pub status: BTreeMap<u64, CellStatus>,
+    /// Over the finished seeds (all of them, or None): mean and two standard deviations
+    /// (the population standard deviation, numpy's default).
+    pub mean: Option<f64>,
+    pub two_std: Option<f64>,
+    pub mean_last3: Option<f64>,
+    pub two_std_last3: Option<f64>,
+    /// In a column that asks for bf16 products: the finished seeds that trained where the
+    /// CPU had no bf16 engine, so with f32 products (marked † in `results.md`).
+    pub f32_fallback_seeds: usize,
+    /// With `[report] normalize`: each seed's final score normalized by the dataset's
+    /// [`Reference`], with their mean and two standard deviations.
+    pub normalized: Option<Scores>,
+    /// Offline-to-online sweeps only: each seed's return at the end of the offline phase,
+    /// at the end of the online phase, and the online one minus the offline one.
+    pub o2o: Option<O2oEntry>,
+}
+
+/// An entry's returns either side of the offline/online switch (the paper's RQ3).
+#[derive(Clone, Debug, Serialize)]
+pub struct O2oEntry {
+    pub offline_end: Scores,
+    pub online_end: Scores,
+    pub improvement: Scores,
+}
+
+/// One figure of each seed (None while the seed is not done), with the mean and two
+/// standard deviations once every seed is done.
+#[derive(Clone, Debug, Serialize)]
+pub struct Scores {
+    pub seeds: BTreeMap<u64, Option<f64>>,
+    pub mean: Option<f64>,
+    pub two_std: Option<f64>,
+}
+
+impl Scores {
+    fn of(seeds: BTreeMap<u64, Option<f64>>) -> Scores {
+        let all: Option<Vec<f64>> = seeds.values().cloned().collect();
+        let (mean, two_std) = all.map(|v| mean_two_std(&v)).unzip();
+        Scores { seeds, mean, two_std }
+    }
+}
+
+/// Seeds' runs of `(x, value)` points as one curve: at each point they all have (the
+/// shortest run's), the first run's x, the mean and the standard deviation over seeds.
+fn seed_band(runs: &[Vec<(f64, f64)>]) -> Vec<(f64, f64, f64)> {
+    let len = runs.iter().map(Vec::len).min().unwrap_or(0);
+    (0..len)
+        .map(|i| {
+            let (m, two) = mean_two_std(&runs.iter().map(|r| r[i].1).collect::<Vec<_>>());
+            (runs[0][i].0, m, two / 2.0)
+        })
+        .collect()
+}
+
+/// `mean` and `2·std` (population) of `xs`.
+pub fn mean_two_std(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+    (mean, 2.0 * var.sqrt())
+}
+
+/// The aggregated sweep: `results.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct Results {
+    pub budget: Budget,
+    pub seeds: Vec<u64>,
+    pub datasets: Vec<DatasetCell>,
+    pub algos: Vec<String>,
+    pub entries: Vec<Entry>,
+    /// The machines the finished cells trained on (from their `report.json`), each with
+    /// its bf16 engine: a sweep resumed on another machine mixes them, and a
+    /// `matmul = "bf16"` column trained where the engine is `none` ran f32 products.
+    pub machines: Vec<String>,
+}
+
+/// `macflow sweep report <out>`: writes `results.md`, `results.csv`, `results.json` and
+/// `curves-<dataset>.png` into `out`, from whatever the cells hold now.
+pub fn report(out: &Path) -> Result<Results> {
+    let grid_path = out.join("sweep.json");
+    let text = std::fs::read_to_string(&grid_path)
+        .with_context(|| format!("{} is not a sweep (no sweep.json)", out.display()))?;
+    let grid: Grid = serde_json::from_str(&text).with_context(|| format!("{}", grid_path.display()))?;
+    let cells = grid.cells(out);
+    let mut entries = Vec::new();
+    let mut machines = std::collections::BTreeSet::new();
+    let mut curves: BTreeMap<usize, Vec<crate::plot::Curve>> = BTreeMap::new();
+    for (d, ds) in grid.datasets.iter().enumerate() {
+        for (a, algo) in grid.algos.iter().enumerate() {
+            let mine: Vec<&Cell> = cells.iter().filter(|c| c.dataset == d && c.algo == a).collect();
+            let (mut scores, mut last3, mut status) = (BTreeMap::new(), BTreeMap::new(), BTreeMap::new());
+            let mut ends: BTreeMap<u64, Option<PhaseEnds>> = BTreeMap::new();
+            let mut runs: Vec<Vec<EvalRow>> = Vec::new();
+            let mut f32_fallback_seeds = 0;
+            for c in &mine {
+                let st = c.status();
+                let rows = if c.dir.join("evals.csv").exists() {
+                    EvalLog::open(&c.dir)?.rows().to_vec()
+                } else {
+                    vec![]
+                };
+                let done = st == CellStatus::Done;
+                scores.insert(c.seed, done.then(|| rows.last().map(|r| r.mean_return)).flatten());
+                let tail: Vec<f64> = rows.iter().rev().take(3).map(|r| r.mean_return).collect();
+                last3.insert(
+                    c.seed,
+                    (done && !tail.is_empty()).then(|| tail.iter().sum::<f64>() / tail.len() as f64),
+                );
+                ends.insert(c.seed, done.then(|| PhaseEnds::of(&rows)));
+                status.insert(c.seed, st);
+                if done {
+                    runs.push(rows);
+                    let (machine, engine) = cell_machine(&c.dir, ds)?;
+                    machines.insert(machine);
+                    if algo.asks_bf16() && engine.as_deref() == Some("none") {
+                        f32_fallback_seeds += 1;
+                    }
+                }
+            }
+            let final_scores = Scores::of(scores.clone());
+            let last3_scores = Scores::of(last3.clone());
+            let o2o = grid.budget.online.is_some().then(|| {
+                let per_seed = |f: fn(&PhaseEnds) -> Option<f64>| -> Scores {
+                    Scores::of(ends.iter().map(|(&k, e)| (k, e.as_ref().and_then(f))).collect())
+                };
+                O2oEntry {
+                    offline_end: per_seed(|e| e.offline_end),
+                    online_end: per_seed(|e| e.online_end),
+                    improvement: per_seed(|e| Some(e.online_end? - e.offline_end?)),
+                }
+            });
+            if !runs.is_empty() {
+                let runs: Vec<Vec<(f64, f64)>> = runs
+                    .iter()
+                    .map(|rows| rows.iter().map(|r| (r.updates as f64, r.mean_return)).collect())
+                    .collect();
+                curves.entry(d).or_default().push((algo.name.clone(), seed_band(&runs)));
+            }
+            let normalized = grid.report.normalize.then(|| {
+                let reference = ds.reference.expect("checked when the grid was loaded");
+                Scores::of(scores.iter().map(|(&k, s)| (k, s.map(|s| reference.normalize(s)))).collect())
+            });
+            entries.push(Entry {
+                f32_fallback_seeds,
+                normalized,
+                dataset: ds.name.clone(),
+                algo: algo.name.clone(),
+                scores,
+                scores_last3: last3,
+                status,
+                mean: final_scores.mean,
+                two_std: final_scores.two_std,
+                mean_last3: last3_scores.mean,
+                two_std_last3: last3_scores.two_std,
+                o2o,
+            });
+        }
+    }
+    let results = Results {
+        budget: grid.budget.clone(),
+        seeds: grid.seeds.clone(),
+        datasets: grid.datasets.clone(),
+        algos: grid.algos.iter().map(|a| a.name.clone()).collect(),
+        entries,
+        machines: machines.into_iter().collect(),
+    };
+    atomic_write(&out.join("results.json"), serde_json::to_string_pretty(&results)?.as_bytes())?;
+    atomic_write(&out.join("results.csv"), results_csv(&results)?.as_bytes())?;
+    let md = if results.budget.online.is_some() { o2o_md(&results) } else { results_md(&results) };
+    atomic_write(&out.join("results.md"), md.as_bytes())?;
+    let switch =
+        grid.budget.online.is_some().then_some((grid.budget.steps as f64, "online fine-tuning starts"));
+    for (d, series) in curves {
+        let name = folder(&grid.datasets[d].name).display().to_string().replace('/', "-");
+        let x_label = if switch.is_some() { "gradient step (offline, then online)" } else { "gradient step" };
+        crate::plot::curves(
+            &out.join(format!("curves-{name}.png")),
+            &format!("{} (mean ± std over seeds)", grid.datasets[d].name),
+            [x_label, "evaluation return"],
+            &series,
+            switch,
+        )?;
+    }
+    for metric in &grid.report.metrics {
+        metric_figures(&grid, &cells, out, metric)?;
+    }
+    Ok(results)
+}
+
+/// Per dataset, `metric` of the cells' `metrics.csv` over updates: each algorithm's mean
+/// over its finished seeds (at the steps they share) with a band of ± one standard
+/// deviation, in `metric-<dataset>-<metric>.png`.
+fn metric_figures(grid: &Grid, cells: &[Cell], out: &Path, metric: &str) -> Result<()> {
+    for (d, ds) in grid.datasets.iter().enumerate() {
+        let mut series = Vec::new();
+        for (a, algo) in grid.algos.iter().enumerate() {
+            let runs: Vec<Vec<(f64, f64)>> = cells
+                .iter()
+                .filter(|c| c.dataset == d && c.algo == a && c.status() == CellStatus::Done)
+                .filter_map(|c| crate::train::metric_series(&c.dir, metric).transpose())
+                .collect::<Result<_>>()?;
+            let points = seed_band(&runs);
+            if !points.is_empty() {
+                series.push((algo.name.clone(), points));
+            }
+        }
+        if !series.is_empty() {
+            let name = folder(&ds.name).display().to_string().replace('/', "-");
+            crate::plot::curves(
+                &out.join(format!("metric-{name}-{metric}.png")),
+                &format!("{} on {} (mean ± std over seeds)", metric, ds.name),
+                ["gradient step", metric],
+                &series,
+                None,
+            )?;
+        }
+    }
+    Ok(())
+}
+
+fn results_csv(r: &Results) -> Result<String> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    w.write_record([
+        "dataset",
+        "algo",
+        "seeds_done",
+        "seeds",
+        "mean",
+        "two_std",
+        "mean_last3",
+        "two_std_last3",
+        "dataset_return",
+        "offline_end_mean",
+        "offline_end_two_std",
+        "online_end_mean",
+        "online_end_two_std",
+        "improvement_mean",
+        "improvement_two_std",
+        "normalized_mean",
+        "normalized_two_std",
+    ])?;
+    let f = |x: Option<f64>| x.map(|v| format!("{v}")).unwrap_or_default();
+    for e in &r.entries {
+        let done = e.status.values().filter(|s| **s == CellStatus::Done).count();
+        let ds = r.datasets.iter().find(|d| d.name == e.dataset).map(|d| d.mean_return);
+        let o2o = |pick: fn(&O2oEntry) -> &Scores| -> [String; 2] {
+            let s = e.o2o.as_ref().map(pick);
+            [f(s.and_then(|s| s.mean)), f(s.and_then(|s| s.two_std))]
+        };
+        let [off_m, off_s] = o2o(|o| &o.offline_end);
+        let [on_m, on_s] = o2o(|o| &o.online_end);
+        let [d_m, d_s] = o2o(|o| &o.improvement);
+        w.write_record([
+            e.dataset.clone(),
+            e.algo.clone(),
+            done.to_string(),
+            e.status.len().to_string(),
+            f(e.mean),
+            f(e.two_std),
+            f(e.mean_last3),
+            f(e.two_std_last3),
+            f(ds),
+            off_m,
+            off_s,
+            on_m,
+            on_s,
+            d_m,
+            d_s,
+            f(e.normalized.as_ref().and_then(|n| n.mean)),
+            f(e.normalized.as_ref().and_then(|n| n.two_std)),
+        ])?;
+    }
+    Ok(String::from_utf8(w.into_inner()?)?)
+}
+
+/// The budget line above a table.
+fn budget_line(r: &Results) -> String {
+    let b = &r.budget;
+    format!(
+        "batch {}, hidden {}, {} episodes every {} updates",
+        b.batch_size,
+        b.hidden.as_ref().map(|h| format!("{h:?}")).unwrap_or_else(|| "each algorithm's default".into()),
+        b.eval_episodes,
+        b.eval_every
+    )
+}
+
+/// The entries of dataset `ds`, in the columns' order.
+fn row<'a>(r: &'a Results, ds: &DatasetCell) -> Vec<&'a Entry> {
+    r.algos
+        .iter()
+        .map(|a| r.entries.iter().find(|e| e.dataset == ds.name && &e.algo == a).expect("entry"))
+        .collect()
+}
+
+/// `mean ± 2std` of `scores`, in bold if it is the best of `among` and underlined if the
+/// second; an unfinished entry says how far its seeds are.
+fn score_cell(e: &Entry, scores: (Option<f64>, Option<f64>), among: &[Option<f64>]) -> String {
+    let mut ranked: Vec<f64> = among.iter().flatten().copied().collect();
+    ranked.sort_by(|x, y| y.total_cmp(x));
+    match scores {
+        (Some(m), Some(t)) => {
+            let dagger = if e.f32_fallback_seeds > 0 { " †" } else { "" };
+            let text = format!("{m:.1} ± {t:.1}{dagger}");
+            if ranked.first() == Some(&m) {
+                format!("**{text}**")
+            } else if ranked.get(1) == Some(&m) {
+                format!("<u>{text}</u>")
+            } else {
+                text
+            }
+        }
+        _ => {
+            let failed = e.status.values().filter(|s| matches!(s, CellStatus::Failed { .. })).count();
+            let done = e.status.values().filter(|s| **s == CellStatus::Done).count();
+            if failed > 0 {
+                format!("failed ({failed} of {})", e.status.len())
+            } else {
+                format!("running ({done} of {} done)", e.status.len())
+            }
+        }
+    }
+}
+
+fn machines_line(r: &Results) -> String {
+    let mut s = if r.machines.is_empty() {
+        String::new()
+    } else {
+        format!("\nTrained on: {}.\n", r.machines.join("; "))
+    };
+    if r.entries.iter().any(|e| e.f32_fallback_seeds > 0) {
+        s.push_str(
+            "\n† Some seeds of this bf16 column trained where the CPU had no bf16 engine, so with f32 products \
+             (`f32_fallback_seeds` in results.json).\n",
+        );
+    }
+    s
+}
+
+/// The table: a row per dataset, a column per algorithm, `mean ± 2std` of the final
+/// evaluations, best in bold and second underlined; unfinished entries say so.
+fn results_md(r: &Results) -> String {
+    let mut s = format!(
+        "Final evaluation return, mean ± two standard deviations over seeds {:?}; {} updates, {}.\n\n",
+        r.seeds,
+        r.budget.steps,
+        budget_line(r)
+    );
+    s.push_str(&format!("| dataset | dataset return | {} |\n", r.algos.join(" | ")));
+    s.push_str(&format!("| --- | --- |{}\n", " --- |".repeat(r.algos.len())));
+    for ds in &r.datasets {
+        let row = row(r, ds);
+        let means: Vec<Option<f64>> = row.iter().map(|e| e.mean).collect();
+        let cells: Vec<String> = row.iter().map(|e| score_cell(e, (e.mean, e.two_std), &means)).collect();
+        s.push_str(&format!("| {} | {:.1} | {} |\n", ds.name, ds.mean_return, cells.join(" | ")));
+    }
+    if r.entries.iter().any(|e| e.normalized.is_some()) {
+        s.push_str(
+            "\nNormalized score 100 × (S − S_random) / (S_expert − S_random), mean ± two standard deviations \
+             over seeds; S_random is the uniform random policy's evaluation return and S_expert the Expert \
+             checkpoint's (datasets.json).\n\n",
+        );
+        s.push_str(&format!("| dataset | S_random | S_expert | {} |\n", r.algos.join(" | ")));
+        s.push_str(&format!("| --- | --- | --- |{}\n", " --- |".repeat(r.algos.len())));
+        for ds in &r.datasets {
+            let row = row(r, ds);
+            let pick = |e: &Entry| e.normalized.as_ref().map_or((None, None), |n| (n.mean, n.two_std));
+            let means: Vec<Option<f64>> = row.iter().map(|e| pick(e).0).collect();
+            let cells: Vec<String> = row.iter().map(|e| score_cell(e, pick(e), &means)).collect();
+            let reference = ds.reference.expect("normalized entries have references");
+            s.push_str(&format!(
+                "| {} | {:.1} | {:.1} | {} |\n",
+                ds.name,
+                reference.random,
+                reference.expert,
+                cells.join(" | ")
+            ));
+        }
+    }
+    s + &machines_line(r)
+}
+
+/// The offline-to-online table: a row per dataset and algorithm, with the return at the
+/// end of the offline phase, at the end of the online phase and their difference; in
+/// each dataset the best online end and the best difference in bold, the second
+/// underlined.
+fn o2o_md(r: &Results) -> String {
+    let online = r.budget.online.as_ref().expect("an offline-to-online sweep");
+    let mut s = format!(
+        "Evaluation return at the end of the offline phase ({} updates) and of the online phase ({} env \
+         steps), mean ± two standard deviations over seeds {:?}; {}.\n\n",
+        r.budget.steps,
+        online.steps,
+        r.seeds,
+        budget_line(r)
+    );
+    s.push_str("| dataset | dataset return | algorithm | offline end | online end | online − offline |\n");
+    s.push_str("| --- | --- | --- | --- | --- | --- |\n");
+    for ds in &r.datasets {
+        let row = row(r, ds);
+        let scores = |e: &Entry, pick: fn(&O2oEntry) -> &Scores| {
+            e.o2o.as_ref().map(pick).map_or((None, None), |s| (s.mean, s.two_std))
+        };
+        let online_ends: Vec<Option<f64>> = row.iter().map(|e| scores(e, |o| &o.online_end).0).collect();
+        let gains: Vec<Option<f64>> = row.iter().map(|e| scores(e, |o| &o.improvement).0).collect();
+        for e in &row {
+            let offline = score_cell(e, scores(e, |o| &o.offline_end), &[]);
+            let online = score_cell(e, scores(e, |o| &o.online_end), &online_ends);
+            let gain = score_cell(e, scores(e, |o| &o.improvement), &gains);
+            s.push_str(&format!(
+                "| {} | {:.1} | {} | {offline} | {online} | {gain} |\n",
+                ds.name, ds.mean_return, e.algo
+            ));
+        }
+    }
+    s + &machines_line(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sweep::Reference;
+
+    #[test]
+    fn the_table_ranks_normalized_entries_and_names_the_references() {
+        let reference = Reference { random: -20.0, expert: -10.0 };
+        let ds = DatasetCell {
+            name: "mpe-spread/medium".into(),
+            file: "m.safetensors".into(),
+            env: "mpe-spread".into(),
+            agent_obsk: 1,
+            mean_return: -21.0,
+            data_sha256: String::new(),
+            reference: Some(reference),
+        };
+        let entry = |algo: &str, finals: [f64; 2]| {
+            let scores: BTreeMap<u64, Option<f64>> = [(0, Some(finals[0])), (1, Some(finals[1]))].into();
+            let s = Scores::of(scores.clone());
+            Entry {
+                f32_fallback_seeds: usize::from(algo == "c"),
+                dataset: ds.name.clone(),
+                algo: algo.into(),
+                scores_last3: scores.clone(),
+                status: [(0, CellStatus::Done), (1, CellStatus::Done)].into(),
+                mean: s.mean,
+                two_std: s.two_std,
+                mean_last3: s.mean,
+                two_std_last3: s.two_std,
+                normalized: Some(Scores::of(
+                    scores.iter().map(|(&k, v)| (k, v.map(|v| reference.normalize(v)))).collect(),
+                )),
+                scores,
+                o2o: None,
+            }
+        };
+        let r = Results {
+            budget: Budget {
+                steps: 10,
+                eval_every: 5,
+                eval_episodes: 1,
+                batch_size: 4,
+                hidden: None,
+                log_every: 1,
+                online: None,
+            },
+            seeds: vec![0, 1],
+            datasets: vec![ds.clone()],
+            algos: vec!["a".into(), "b".into(), "c".into()],
+            entries: vec![entry("a", [-15.0, -13.0]), entry("b", [-12.0, -12.0]), entry("c", [-19.0, -17.0])],
+            machines: vec![],
+        };
+        let md = results_md(&r);
+        // a: -14 ± 2 → 60 ± 20; b: -12 ± 0 → 80 ± 0 (best); c: -18 ± 2 → 20 ± 20.
+        assert!(
+            md.contains(
+                "| mpe-spread/medium | -20.0 | -10.0 | <u>60.0 ± 20.0</u> | **80.0 ± 0.0** | 20.0 ± 20.0 † |"
+            ),
+            "{md}"
+        );
+        assert!(
+            md.contains(
+                "| mpe-spread/medium | -21.0 | <u>-14.0 ± 2.0</u> | **-12.0 ± 0.0** | -18.0 ± 2.0 † |"
+            ),
+            "{md}"
+        );
+        assert!(md.contains("† Some seeds of this bf16 column"), "{md}");
+        let csv = results_csv(&r).unwrap();
+        assert!(csv.lines().nth(2).unwrap().ends_with(",80,0"), "{csv}");
+    }
+}

@@ -1,0 +1,175 @@
+//! Training a grid's cells: each a `macflow train` (or `macflow run`) child process,
+//! `jobs` at a time, with a progress bar over the grid and a line per finished cell.
+use super::{Cell, CellStatus, FAILED, Grid};
+use crate::eval::{EvalLog, PhaseEnds};
+use crate::fsutil::atomic_write;
+use anyhow::{Context, Result, ensure};
+use std::path::Path;
+/// The compute threads each of `jobs` concurrent cells gets on a machine of `cores`
+/// cores: an equal share, at least one, so that cells side by side do not oversubscribe
+/// the cores (a cell's threads spin-wait on each other). `None` where the user has set
+/// `RAYON_NUM_THREADS` (the cells inherit it) or where one cell has every core.
+pub fn threads_per_cell(jobs: usize, cores: usize, user_set: bool) -> Option<usize> {
+    (!user_set && jobs > 1).then(|| (cores / jobs).max(1))
+}
+
+/// Runs the grid's unfinished cells, `jobs` at a time, as child processes of `exe`
+/// (`macflow`), each on its share of the cores ([`threads_per_cell`]); the thread count
+/// does not change a cell's numbers, since no product splits its sums across threads.
+/// Returns the number of cells that failed.
+pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
+    ensure!(jobs >= 1, "--jobs must be at least 1");
+    let threads = threads_per_cell(
+        jobs,
+        std::thread::available_parallelism().map_or(1, |n| n.get()),
+        std::env::var_os("RAYON_NUM_THREADS").is_some(),
+    );
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let grid_path = out.join("sweep.json");
+    if let Ok(text) = std::fs::read_to_string(&grid_path) {
+        let before: Grid = serde_json::from_str(&text).with_context(|| format!("{}", grid_path.display()))?;
+        ensure!(
+            before.budget == grid.budget,
+            "{} was swept with another [budget]; choose another `out`",
+            out.display()
+        );
+        // Cells made on other bytes (a dataset remade on another machine, say) must not be
+        // mixed into this table.
+        for ds in &grid.datasets {
+            let Some(old) = before.datasets.iter().find(|o| o.name == ds.name) else { continue };
+            ensure!(
+                old.data_sha256.is_empty() || old.data_sha256 == ds.data_sha256,
+                "{} was swept on other data under {} ({}: data sha256 {}, the sweep's cells were trained on {}); \
+                 restore that dataset or choose another `out`",
+                out.display(),
+                ds.name,
+                ds.file.display(),
+                ds.data_sha256,
+                old.data_sha256
+            );
+        }
+    }
+    atomic_write(&grid_path, serde_json::to_string_pretty(grid)?.as_bytes())?;
+    let cells = grid.cells(out);
+    let todo: Vec<&Cell> = cells.iter().filter(|c| c.status() != CellStatus::Done).collect();
+    let bar = indicatif::ProgressBar::new(cells.len() as u64).with_style(
+        indicatif::ProgressStyle::with_template("sweep {bar:30} {pos}/{len} cells, eta {eta} {msg}")
+            .expect("template"),
+    );
+    bar.set_position((cells.len() - todo.len()) as u64);
+    // The ETA counts only the cells this call trains, not the ones found done.
+    bar.reset_eta();
+    let started = std::time::Instant::now();
+    let mut running: Vec<(&Cell, std::process::Child, std::time::Instant)> = Vec::new();
+    let (mut queue, mut failed) = (todo.into_iter(), 0usize);
+    loop {
+        while running.len() < jobs {
+            let Some(cell) = queue.next() else { break };
+            std::fs::create_dir_all(&cell.dir)?;
+            let _ = std::fs::remove_file(cell.dir.join(FAILED));
+            let log = std::fs::File::create(cell.log())?;
+            let mut cmd = std::process::Command::new(exe);
+            // The error line, not a backtrace, is what failed.json keeps.
+            cmd.args(cell.args(grid)?).env("RUST_LIB_BACKTRACE", "0").stdout(log.try_clone()?).stderr(log);
+            if let Some(t) = threads {
+                cmd.env("RAYON_NUM_THREADS", t.to_string());
+            }
+            die_with_parent(&mut cmd);
+            running.push((
+                cell,
+                cmd.spawn().with_context(|| format!("cannot start {}", exe.display()))?,
+                std::time::Instant::now(),
+            ));
+        }
+        if running.is_empty() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        let mut i = 0;
+        while i < running.len() {
+            let Some(status) = running[i].1.try_wait()? else {
+                i += 1;
+                continue;
+            };
+            let (cell, _, t0) = running.swap_remove(i);
+            let label = format!(
+                "{} {} seed{}",
+                grid.datasets[cell.dataset].name, grid.algos[cell.algo].name, cell.seed
+            );
+            let minutes = t0.elapsed().as_secs_f64() / 60.0;
+            if status.success() {
+                let rows = EvalLog::open(&cell.dir).map(|l| l.rows().to_vec()).unwrap_or_default();
+                let f = |x: Option<f64>| x.map(|s| format!("{s:.2}")).unwrap_or_else(|| "?".into());
+                let score = if cell.graph {
+                    let e = PhaseEnds::of(&rows);
+                    format!(
+                        "return {} at the end of offline, {} at the end of online",
+                        f(e.offline_end),
+                        f(e.online_end)
+                    )
+                } else {
+                    format!("final return {}", f(rows.last().map(|r| r.mean_return)))
+                };
+                say(&bar, format!("done   {label}: {score} ({minutes:.1} min)"));
+            } else {
+                failed += 1;
+                let log = std::fs::read_to_string(cell.log()).unwrap_or_default();
+                let error = log
+                    .lines()
+                    .find_map(|l| l.strip_prefix("Error: "))
+                    .or_else(|| log.lines().rev().find(|l| !l.trim().is_empty()))
+                    .unwrap_or("exited without a message")
+                    .to_string();
+                atomic_write(
+                    &cell.dir.join(FAILED),
+                    serde_json::to_string_pretty(
+                        &serde_json::json!({ "error": error, "exit": status.to_string() }),
+                    )?
+                    .as_bytes(),
+                )?;
+                say(&bar, format!("failed {label}: {error}"));
+            }
+            bar.inc(1);
+            bar.set_message(format!("{:.0} min so far", started.elapsed().as_secs_f64() / 60.0));
+        }
+    }
+    bar.finish_and_clear();
+    Ok(failed)
+}
+
+/// A line above the bar, or on stdout when there is no terminal (and so no bar).
+fn say(bar: &indicatif::ProgressBar, line: String) {
+    if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
+}
+
+/// The child dies with the sweep (kill -9 included), so a rerun never finds a cell still
+/// being trained by an orphan.
+fn die_with_parent(cmd: &mut std::process::Command) {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::process::CommandExt;
+        // SAFETY: prctl is async-signal-safe and touches only the child's own state.
+        unsafe {
+            cmd.pre_exec(|| {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn concurrent_cells_share_the_cores() {
+        assert_eq!(threads_per_cell(1, 2, false), None, "one cell has every core");
+        assert_eq!(threads_per_cell(2, 2, false), Some(1));
+        assert_eq!(threads_per_cell(2, 16, false), Some(8));
+        assert_eq!(threads_per_cell(3, 2, false), Some(1), "at least one thread");
+        assert_eq!(threads_per_cell(2, 2, true), None, "the user's RAYON_NUM_THREADS stands");
+    }
+}
