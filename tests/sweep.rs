@@ -366,6 +366,20 @@ fn bad_sweep_files_are_refused_before_anything_runs() {
             good.replace("[report]", "[report]\nnormalize = true"),
             "report.normalize: dataset \"d.safetensors\" has no reference returns",
         ),
+        (
+            "a paper figure of a dataset the sweep does not have",
+            format!(
+                "{good}\n[report.paper]\nsource = \"x\"\nscores = {{ \"e.safetensors\" = {{ bc = [1.0, 0.1] }} }}\n"
+            ),
+            "report.paper.scores.\"e.safetensors\": not one of the sweep's datasets",
+        ),
+        (
+            "a paper figure of a column the sweep does not have",
+            format!(
+                "{good}\n[report.paper]\nsource = \"x\"\nscores = {{ \"d.safetensors\" = {{ omar = [1.0, 0.1] }} }}\n"
+            ),
+            "report.paper.scores.\"d.safetensors\".omar: not one of the sweep's columns",
+        ),
     ] {
         std::fs::write(dir.path().join("bad.toml"), text).unwrap();
         let (ok, _, err) = macflow(&["sweep", "bad.toml"], dir.path());
@@ -394,6 +408,17 @@ fn every_shipped_sweep_file_parses() {
             phases.insert("online_steps".into(), (online.steps as i64).into());
             let parsed: Result<macflow::runtime::graph::Phases, _> = toml::Value::Table(phases).try_into();
             parsed.unwrap_or_else(|err| panic!("{}: budget.online.phases: {err}", path.display()));
+        }
+        // What Grid::load checks of `[report.paper]` once the datasets exist.
+        if let Some(paper) = &file.report.paper {
+            let columns: Vec<String> =
+                file.algos.iter().map(|a| a.name.clone().unwrap_or_else(|| a.algo.clone())).collect();
+            for (ds, scores) in &paper.scores {
+                assert!(file.datasets.contains(ds), "{}: report.paper.scores.{ds:?}", path.display());
+                for c in scores.keys() {
+                    assert!(columns.contains(c), "{}: report.paper.scores.{ds:?}.{c}", path.display());
+                }
+            }
         }
         checked += 1;
     }

@@ -26,6 +26,7 @@ pub use run::{run, threads_per_cell};
 use crate::fsutil::atomic_write;
 use anyhow::{Context, Result, bail, ensure};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// A sweep file (`configs/sweeps/*.toml`); every key is documented in docs/sweeps.md.
@@ -62,6 +63,22 @@ pub struct ReportOptions {
     /// each dataset's reference returns from its `datasets.json` ([`Reference`]).
     #[serde(default)]
     pub normalize: bool,
+    /// A published table's figures for the same datasets and columns, shown beside the
+    /// sweep's own (`[report.paper]`).
+    #[serde(default)]
+    pub paper: Option<PaperTable>,
+}
+
+/// Figures a paper reports for some of a sweep's datasets and columns: `results.md` shows
+/// them as a table of their own, laid out as the sweep's, since the paper's datasets and
+/// budget differ and only the ordering of the algorithms compares.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperTable {
+    /// Where the figures come from and what they are (table, score, seeds, budget).
+    pub source: String,
+    /// Per dataset (as in `datasets`), per column name: `[mean, two standard deviations]`.
+    pub scores: BTreeMap<String, BTreeMap<String, [f64; 2]>>,
 }
 
 fn default_data_dir() -> PathBuf {
@@ -244,6 +261,17 @@ impl Grid {
                  dataset whose datasets.json has `random_return` and an Expert checkpoint has them)",
                 ds.name
             );
+        }
+        if let Some(paper) = &file.report.paper {
+            for (ds, columns) in &paper.scores {
+                ensure!(
+                    file.datasets.contains(ds),
+                    "{at}: report.paper.scores.{ds:?}: not one of the sweep's datasets"
+                );
+                if let Some(c) = columns.keys().find(|c| !algos.iter().any(|a: &AlgoCell| &a.name == *c)) {
+                    bail!("{at}: report.paper.scores.{ds:?}.{c}: not one of the sweep's columns");
+                }
+            }
         }
         ensure!(
             b.online.is_none() || file.report.metrics.is_empty(),

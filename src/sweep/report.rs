@@ -1,7 +1,7 @@
 //! `macflow sweep report`: the cells' evaluations aggregated into the paper's kind of
 //! table (`results.md`, `results.csv`, `results.json`) and figures (learning curves per
 //! dataset, `[report] metrics` over training).
-use super::{Budget, Cell, CellStatus, DatasetCell, Grid, folder};
+use super::{Budget, Cell, CellStatus, DatasetCell, Grid, PaperTable, folder};
 use crate::eval::{EvalLog, EvalRow, PhaseEnds};
 use crate::fsutil::atomic_write;
 use anyhow::{Context, Result, ensure};
@@ -118,6 +118,8 @@ pub struct Results {
     /// its bf16 engine: a sweep resumed on another machine mixes them, and a
     /// `matmul = "bf16"` column trained where the engine is `none` ran f32 products.
     pub machines: Vec<String>,
+    /// The sweep file's `[report.paper]`, if any.
+    pub paper: Option<PaperTable>,
 }
 
 /// `macflow sweep report <out>`: writes `results.md`, `results.csv`, `results.json` and
@@ -209,6 +211,7 @@ pub fn report(out: &Path) -> Result<Results> {
         algos: grid.algos.iter().map(|a| a.name.clone()).collect(),
         entries,
         machines: machines.into_iter().collect(),
+        paper: grid.report.paper.clone(),
     };
     atomic_write(&out.join("results.json"), serde_json::to_string_pretty(&results)?.as_bytes())?;
     atomic_write(&out.join("results.csv"), results_csv(&results)?.as_bytes())?;
@@ -342,19 +345,10 @@ fn row<'a>(r: &'a Results, ds: &DatasetCell) -> Vec<&'a Entry> {
 /// `mean ± 2std` of `scores`, in bold if it is the best of `among` and underlined if the
 /// second; an unfinished entry says how far its seeds are.
 fn score_cell(e: &Entry, scores: (Option<f64>, Option<f64>), among: &[Option<f64>]) -> String {
-    let mut ranked: Vec<f64> = among.iter().flatten().copied().collect();
-    ranked.sort_by(|x, y| y.total_cmp(x));
     match scores {
         (Some(m), Some(t)) => {
             let dagger = if e.f32_fallback_seeds > 0 { " †" } else { "" };
-            let text = format!("{m:.1} ± {t:.1}{dagger}");
-            if ranked.first() == Some(&m) {
-                format!("**{text}**")
-            } else if ranked.get(1) == Some(&m) {
-                format!("<u>{text}</u>")
-            } else {
-                text
-            }
+            emphasize(format!("{m:.1} ± {t:.1}{dagger}"), m, among)
         }
         _ => {
             let failed = e.status.values().filter(|s| matches!(s, CellStatus::Failed { .. })).count();
@@ -365,6 +359,19 @@ fn score_cell(e: &Entry, scores: (Option<f64>, Option<f64>), among: &[Option<f64
                 format!("running ({done} of {} done)", e.status.len())
             }
         }
+    }
+}
+
+/// `text` in bold if `m` is the best of `among`, underlined if the second.
+fn emphasize(text: String, m: f64, among: &[Option<f64>]) -> String {
+    let mut ranked: Vec<f64> = among.iter().flatten().copied().collect();
+    ranked.sort_by(|x, y| y.total_cmp(x));
+    if ranked.first() == Some(&m) {
+        format!("**{text}**")
+    } else if ranked.get(1) == Some(&m) {
+        format!("<u>{text}</u>")
+    } else {
+        text
     }
 }
 
@@ -423,7 +430,37 @@ fn results_md(r: &Results) -> String {
             ));
         }
     }
+    if let Some(paper) = &r.paper {
+        s.push_str(&paper_md(r, paper));
+    }
     s + &machines_line(r)
+}
+
+/// `[report.paper]` as a table laid out as the sweep's (– where the paper has no figure),
+/// its best in bold and second underlined.
+fn paper_md(r: &Results, paper: &PaperTable) -> String {
+    let mut s = format!(
+        "
+For reference, {}. The datasets and the budget differ from this sweep's, so only the \
+         ordering of the algorithms compares.\n\n",
+        paper.source
+    );
+    s.push_str(&format!("| dataset | {} |\n", r.algos.join(" | ")));
+    s.push_str(&format!("| --- |{}\n", " --- |".repeat(r.algos.len())));
+    for ds in &r.datasets {
+        let Some(row) = paper.scores.get(&ds.name) else { continue };
+        let figures: Vec<Option<[f64; 2]>> = r.algos.iter().map(|a| row.get(a).copied()).collect();
+        let means: Vec<Option<f64>> = figures.iter().map(|f| f.map(|[m, _]| m)).collect();
+        let cells: Vec<String> = figures
+            .iter()
+            .map(|f| match f {
+                None => "–".into(),
+                Some([m, two]) => emphasize(format!("{m:.1} ± {two:.1}"), *m, &means),
+            })
+            .collect();
+        s.push_str(&format!("| {} | {} |\n", ds.name, cells.join(" | ")));
+    }
+    s
 }
 
 /// The offline-to-online table: a row per dataset and algorithm, with the return at the
@@ -514,8 +551,18 @@ mod tests {
             algos: vec!["a".into(), "b".into(), "c".into()],
             entries: vec![entry("a", [-15.0, -13.0]), entry("b", [-12.0, -12.0]), entry("c", [-19.0, -17.0])],
             machines: vec![],
+            paper: Some(PaperTable {
+                source: "Table 9 of a paper".into(),
+                scores: [(
+                    "mpe-spread/medium".into(),
+                    [("a".into(), [29.3, 4.8]), ("c".into(), [80.1, 20.6])].into(),
+                )]
+                .into(),
+            }),
         };
         let md = results_md(&r);
+        assert!(md.contains("For reference, Table 9 of a paper."), "{md}");
+        assert!(md.contains("| mpe-spread/medium | <u>29.3 ± 4.8</u> | – | **80.1 ± 20.6** |"), "{md}");
         // a: -14 ± 2 → 60 ± 20; b: -12 ± 0 → 80 ± 0 (best); c: -18 ± 2 → 20 ± 20.
         assert!(
             md.contains(
