@@ -623,6 +623,14 @@ fn config_errors_name_the_file_and_field_before_any_process_starts() {
         (text.replace("algo = \"macflow\"", "algo = \"macflow-typo\""), "unknown algorithm"),
         (text.replace("hidden = [32, 32]", "hiden = [32, 32]"), "hiden"),
         (text.replace("hc.safetensors", "missing.safetensors"), "does not exist"),
+        // A graded dataset of a shipped recipe that has not been made: say how to make it.
+        (
+            text.replace(
+                &dataset(dir.path()).display().to_string(),
+                "data/halfcheetah-6x1/never-made.safetensors",
+            ),
+            "make it with `scripts/datasets halfcheetah-6x1`",
+        ),
         (text.replace("env = \"halfcheetah-6x1\"", "env = \"hopper-3x1\""), "dataset"),
     ];
     for (i, (bad, expect)) in cases.iter().enumerate() {

@@ -306,8 +306,15 @@ impl Graph {
             }
             Some(ds) => {
                 let Some(c) = &ds.collect else {
+                    // `<dir>/<scenario>/<kind>.safetensors` with a recipe of that scenario
+                    // is a graded dataset not made yet.
+                    let scenario = ds.path.parent().and_then(Path::file_name).and_then(|s| s.to_str());
+                    let hint = scenario
+                        .filter(|s| Path::new("configs/datasets").join(format!("{s}.toml")).is_file())
+                        .map(|s| format!(" (a graded dataset: make it with `scripts/datasets {s}`)"))
+                        .unwrap_or_default();
                     bail!(
-                        "{f}: dataset.path {} does not exist and [dataset.collect] is absent",
+                        "{f}: dataset.path {} does not exist and [dataset.collect] is absent{hint}",
                         ds.path.display()
                     )
                 };
