@@ -54,7 +54,7 @@ pub struct Entry {
     /// CPU had no bf16 engine, so with f32 products (marked † in `results.md`).
     pub f32_fallback_seeds: usize,
     /// With `[report] normalize`: each seed's final score normalized by the dataset's
-    /// [`Reference`], with their mean and two standard deviations.
+    /// [`Reference`](super::Reference), with their mean and two standard deviations.
     pub normalized: Option<Scores>,
     /// Offline-to-online sweeps only: each seed's return at the end of the offline phase,
     /// at the end of the online phase, and the online one minus the offline one.
