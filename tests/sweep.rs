@@ -409,17 +409,8 @@ fn every_shipped_sweep_file_parses() {
             let parsed: Result<macflow::runtime::graph::Phases, _> = toml::Value::Table(phases).try_into();
             parsed.unwrap_or_else(|err| panic!("{}: budget.online.phases: {err}", path.display()));
         }
-        // What Grid::load checks of `[report.paper]` once the datasets exist.
-        if let Some(paper) = &file.report.paper {
-            let columns: Vec<String> =
-                file.algos.iter().map(|a| a.name.clone().unwrap_or_else(|| a.algo.clone())).collect();
-            for (ds, scores) in &paper.scores {
-                assert!(file.datasets.contains(ds), "{}: report.paper.scores.{ds:?}", path.display());
-                for c in scores.keys() {
-                    assert!(columns.contains(c), "{}: report.paper.scores.{ds:?}.{c}", path.display());
-                }
-            }
-        }
+        // What Grid::load checks of `[report.paper]`, which needs no dataset file.
+        file.check_paper(&path.display().to_string()).unwrap_or_else(|err| panic!("{err}"));
         checked += 1;
     }
     assert!(checked >= 5, "{checked} sweep files in {}", dir.display());

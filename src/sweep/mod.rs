@@ -142,6 +142,31 @@ pub struct AlgoEntry {
     pub config: toml::Table,
 }
 
+impl AlgoEntry {
+    /// The column's name: `name`, or the algorithm's.
+    pub fn column(&self) -> &str {
+        self.name.as_deref().unwrap_or(&self.algo)
+    }
+}
+
+impl SweepFile {
+    /// `[report.paper]` names only the sweep's datasets and columns; the error names the
+    /// key (after `at`, the file).
+    pub fn check_paper(&self, at: &str) -> Result<()> {
+        let Some(paper) = &self.report.paper else { return Ok(()) };
+        for (ds, columns) in &paper.scores {
+            ensure!(
+                self.datasets.contains(ds),
+                "{at}: report.paper.scores.{ds:?}: not one of the sweep's datasets"
+            );
+            if let Some(c) = columns.keys().find(|c| !self.algos.iter().any(|a| a.column() == c.as_str())) {
+                bail!("{at}: report.paper.scores.{ds:?}.{c}: not one of the sweep's columns");
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The grid as resolved: `<out>/sweep.json`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Grid {
@@ -240,7 +265,7 @@ impl Grid {
         )?;
         let mut algos = Vec::new();
         for (i, a) in file.algos.iter().enumerate() {
-            let name = a.name.clone().unwrap_or_else(|| a.algo.clone());
+            let name = a.column().to_string();
             ensure!(
                 !name.is_empty() && !name.contains('/') && algos.iter().all(|c: &AlgoCell| c.name != name),
                 "{at}: algos[{i}].name {name:?} is empty, has a '/' or is used twice"
@@ -262,17 +287,7 @@ impl Grid {
                 ds.name
             );
         }
-        if let Some(paper) = &file.report.paper {
-            for (ds, columns) in &paper.scores {
-                ensure!(
-                    file.datasets.contains(ds),
-                    "{at}: report.paper.scores.{ds:?}: not one of the sweep's datasets"
-                );
-                if let Some(c) = columns.keys().find(|c| !algos.iter().any(|a: &AlgoCell| &a.name == *c)) {
-                    bail!("{at}: report.paper.scores.{ds:?}.{c}: not one of the sweep's columns");
-                }
-            }
-        }
+        file.check_paper(&at.to_string())?;
         ensure!(
             b.online.is_none() || file.report.metrics.is_empty(),
             "{at}: report.metrics: the cells of an offline-to-online sweep write no metrics.csv"

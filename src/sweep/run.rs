@@ -5,9 +5,10 @@ use crate::eval::{EvalLog, PhaseEnds};
 use crate::fsutil::atomic_write;
 use anyhow::{Context, Result, ensure};
 use std::path::Path;
+
 /// The compute threads each of `jobs` concurrent cells gets on a machine of `cores`
 /// cores: an equal share, at least one, so that cells side by side do not oversubscribe
-/// the cores (a cell's threads spin-wait on each other). `None` where the user has set
+/// the cores. `None` where the user has set
 /// `RAYON_NUM_THREADS` (the cells inherit it) or where one cell has every core.
 pub fn threads_per_cell(jobs: usize, cores: usize, user_set: bool) -> Option<usize> {
     (!user_set && jobs > 1).then(|| (cores / jobs).max(1))
