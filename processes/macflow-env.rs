@@ -1,4 +1,4 @@
-//! `macflow-env --run-dir <dir> [--resume]`: the env process of a run (see
+//! `macflow-env --run-dir <dir> [--instance <j>] [--resume]`: an env process of a run (see
 //! `macflow::runtime::env_node`).
 use clap::Parser;
 use std::path::PathBuf;
@@ -9,7 +9,10 @@ struct Args {
     /// Run directory written by `macflow run` (holds run.json).
     #[arg(long)]
     run_dir: PathBuf,
-    /// Restarted after a crash: continue the rollouts from the run's journal.
+    /// Which of the graph's `env_instances` this process is.
+    #[arg(long, default_value_t = 0)]
+    instance: usize,
+    /// Restarted after a crash: continue the rollouts from the instance's journal.
     #[arg(long)]
     resume: bool,
 }
@@ -17,10 +20,10 @@ struct Args {
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     macflow::nn::flush_subnormals();
-    let report = macflow::runtime::env_node::run(&args.run_dir, args.resume)?;
+    let report = macflow::runtime::env_node::run(&args.run_dir, args.resume, args.instance)?;
     eprintln!(
-        "env: {} steps, {} episodes, fallbacks {:?}",
-        report.env_steps, report.episodes, report.fallback_actions
+        "env {}: {} steps, {} episodes, fallbacks {:?}",
+        report.instance, report.env_steps, report.episodes, report.fallback_actions
     );
     Ok(())
 }

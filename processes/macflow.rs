@@ -728,6 +728,7 @@ fn print_run_summary(r: &macflow::runtime::supervisor::RunReport) {
         latency: r.latency.clone(),
         learner: r.learner_latency.clone(),
         bridge: r.bridge_latency.clone(),
+        env_throughput: r.env_throughput.clone(),
         ..Default::default()
     };
     println!("{}", macflow::runtime::latency::table(&prof));

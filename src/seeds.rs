@@ -12,7 +12,7 @@ use rand_chacha::ChaCha8Rng;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[repr(u64)]
 pub enum Stream {
-    /// The env process's reset seed of online episode `index`.
+    /// The env process's reset seed of online episode `index` (see [`env_reset`]).
     EnvReset = 1,
     /// Actor `agent`'s policy noise at env step `seq`: index `seq`, see [`actor_noise`].
     ActorNoise = 2,
@@ -42,7 +42,16 @@ pub fn rng(seed: u64, stream: Stream, index: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed_of(seed, stream, index))
 }
 
-/// Agent `agent`'s noise generator for env step `seq`.
+/// The reset seed of env instance `instance`'s online episode `episode`. Instance 0 draws
+/// what a run's one env always drew; the others are seeded apart by the instance.
+pub fn env_reset(seed: u64, instance: usize, episode: u64) -> u64 {
+    use rand::Rng;
+    let seed = if instance == 0 { seed } else { mix(seed ^ mix(instance as u64).rotate_left(17)) };
+    rng(seed, Stream::EnvReset, episode).random::<u64>()
+}
+
+/// Agent `agent`'s noise generator for env step `seq` (the run's step number, unique over
+/// env instances).
 pub fn actor_noise(seed: u64, agent: usize, seq: u64) -> ChaCha8Rng {
     // The agent goes into the seed, the step into the index, so that no two (agent, step)
     // pairs share a stream.
@@ -127,6 +136,10 @@ mod tests {
                     assert!(seen.insert(seed_of(seed, stream, index)), "{seed} {stream:?} {index}");
                 }
             }
+            let resets: std::collections::HashSet<u64> =
+                (0..4).flat_map(|j| (0..50).map(move |e| env_reset(seed, j, e))).collect();
+            assert_eq!(resets.len(), 200, "env instances reset apart");
+            assert_eq!(env_reset(seed, 0, 5), draw(rng(seed, Stream::EnvReset, 5)), "instance 0 as before");
             for agent in 0..6 {
                 for seq in 0..50 {
                     assert!(seen.insert(draw(actor_noise(seed, agent, seq))), "{seed} {agent} {seq}");

@@ -494,6 +494,88 @@ fn a_killed_env_resumes_from_its_journal_and_loses_no_rollout() {
     assert!(pids(&[&run.display().to_string()]).is_empty());
 }
 
+/// `env_instances = 3`: three env processes share the online steps (each its own
+/// episodes, seeds, journal and rollouts), the six actors serve all three, and every
+/// transition reaches the learner once.
+#[test]
+fn three_env_instances_share_the_online_steps_and_each_actor_serves_them_all() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    // MPE Spread: 25-step episodes, so each instance ends two of its own in 50 steps.
+    let text = format!(
+        r#"name = "instances"
+env = "mpe-spread"
+env_instances = 3
+algo = "macflow"
+seed = 3
+out = "{out}"
+[algo_config]
+hidden = [32, 32]
+flow_steps = 2
+[phases]
+offline_steps = 0
+online_steps = 150
+batch_size = 16
+learning_starts = 16
+publish_every = 25
+eval_episodes = 1
+checkpoint_every = 50
+[runtime]
+action_deadline_ms = 60000
+"#,
+        out = dir.path().join("runs").display()
+    );
+    let g = dir.path().join("instances.toml");
+    std::fs::write(&g, text).unwrap();
+    let out = finish(launch(&g));
+    let run = run_dir(dir.path());
+    let learner = json(&run.join("learner_report.json"));
+    assert_eq!(learner["transitions_received"], 150, "{learner}");
+    assert_eq!(learner["duplicate_transitions"], 0, "{learner}");
+    assert_eq!(learner["online_updates"], 150 - 16, "the ratio holds over all instances");
+    let mut first_returns = Vec::new();
+    for j in 0..3 {
+        let f = macflow::runtime::env_node::EnvFiles::of(&run, j);
+        let env = json(&f.report);
+        assert_eq!(env["instance"], j, "{env}");
+        assert_eq!(env["transitions_published"], 50, "{env}");
+        assert_eq!(
+            env["fallback_actions"],
+            serde_json::json!([0, 0, 0]),
+            "every actor answered instance {j}"
+        );
+        let rollouts = Dataset::load(&f.rollouts).unwrap();
+        assert_eq!(rollouts.meta.transitions, 50);
+        assert!(
+            rollouts.meta.behaviour_policy.contains(&format!("env instance {j} of 3")),
+            "{}",
+            rollouts.meta.behaviour_policy
+        );
+        let episodes = std::fs::read_to_string(&f.online_episodes).unwrap();
+        let rows: Vec<&str> = episodes.lines().skip(1).collect();
+        assert_eq!(rows.len(), 2, "instance {j}'s own two episodes:\n{episodes}");
+        first_returns.push(rows[0].split(',').nth(3).unwrap().to_string());
+        assert!(!f.journal.exists(), "the journals go once the rollouts are written");
+    }
+    first_returns.dedup();
+    assert_eq!(first_returns.len(), 3, "the instances are seeded apart: {first_returns:?}");
+    for i in 0..3 {
+        let actor = json(&run.join(format!("actor_{i}_report.json")));
+        assert_eq!(actor["decisions"], 150, "agent {i} answered every instance's rounds: {actor}");
+        let passes = actor["passes"].as_u64().unwrap();
+        assert!((50..=150).contains(&passes), "one pass answers one to three instances: {actor}");
+    }
+    let report = json(&run.join("report.json"));
+    assert_eq!(report["env_reports"].as_array().unwrap().len(), 3, "{report}");
+    assert_eq!(report["latency"]["agent_0"]["decisions"], 150, "round trips of all instances");
+    let profile = json(&run.join("profile.json"));
+    let throughput = profile["env_throughput"].as_array().unwrap();
+    assert_eq!(throughput.len(), 3, "{profile}");
+    assert!(throughput.iter().all(|t| t["steps_per_second"].as_f64().unwrap() > 0.0));
+    assert!(out.contains("env instance 2: 50 steps"), "{out}");
+    assert!(pids(&[&run.display().to_string()]).is_empty(), "no process outlives the run");
+}
+
 #[test]
 fn ctrl_c_stops_the_graph_cleanly() {
     let _g = serial();
@@ -632,6 +714,12 @@ fn config_errors_name_the_file_and_field_before_any_process_starts() {
             "make it with `scripts/datasets halfcheetah-6x1`",
         ),
         (text.replace("env = \"halfcheetah-6x1\"", "env = \"hopper-3x1\""), "dataset"),
+        (text.replace("seed = 3", "seed = 3\nenv_instances = 0"), "env_instances must be 1 to"),
+        (
+            text.replace("seed = 3", "seed = 3\nenv_instances = 2")
+                .replace("[phases]", "[phases]\nlockstep = true"),
+            "lockstep orders one env's steps",
+        ),
     ];
     for (i, (bad, expect)) in cases.iter().enumerate() {
         let path = dir.path().join(format!("bad{i}.toml"));

@@ -94,7 +94,10 @@ pub struct AgentPolicy {
     /// Whether `net` holds weights ([`load_weights`](Self::load_weights) was called).
     loaded: bool,
     agent: usize,
+    /// One input row with the id one-hot set (the template of every row).
     input: Vec<f32>,
+    /// The rows of the last pass.
+    inputs: Vec<f32>,
     action_dim: usize,
     /// This agent's continuous action box `(low, high)`.
     action_box: (f32, f32),
@@ -129,6 +132,7 @@ impl AgentPolicy {
             loaded: false,
             agent,
             input,
+            inputs: Vec::new(),
             action_dim: env.agents[agent].action.width(),
             action_box: match env.agents[agent].action {
                 crate::env::ActionSpace::Continuous { low, high, .. } => (low as f32, high as f32),
@@ -217,65 +221,172 @@ impl AgentPolicy {
         legal: Option<&[bool]>,
         rng: &mut ChaCha8Rng,
     ) -> Result<Action> {
+        let mut one = [Decision { obs, legal, rng }];
+        Ok(self.act_batch(all_nets, &mut one)?.pop().expect("one decision, one action"))
+    }
+
+    /// This agent's actions for several decisions at once (an actor serving several env
+    /// instances), in one batched forward pass ([`InferenceMlp::forward_batch_with`]).
+    /// Each decision draws from its own `rng` in the order [`act`](Self::act) does, and
+    /// the batched pass gives each row what a pass of it alone does, so every action is
+    /// bit for bit the one `act` returns for that decision alone.
+    pub fn act_batch(&mut self, all_nets: &[f32], decisions: &mut [Decision<'_>]) -> Result<Vec<Action>> {
         let net = self.net_range(all_nets)?;
         let s = &self.spec;
-        ensure!(obs.len() <= s.obs_width, "observation of {} values, expected ≤ {}", obs.len(), s.obs_width);
-        let (o, z) = (s.obs_width, s.noise_width);
-        self.input[..obs.len()].copy_from_slice(obs);
-        self.input[obs.len()..o].fill(0.0);
-        for v in &mut self.input[o..o + z] {
-            *v = rng.sample(StandardNormal);
+        let (o, z, rows) = (s.obs_width, s.noise_width, decisions.len());
+        ensure!(rows > 0, "act_batch needs at least one decision");
+        let width = self.input.len();
+        self.inputs.resize(rows * width, 0.0);
+        for (d, row) in decisions.iter_mut().zip(self.inputs.chunks_exact_mut(width)) {
+            ensure!(d.obs.len() <= o, "observation of {} values, expected ≤ {o}", d.obs.len());
+            row.copy_from_slice(&self.input); // the id one-hot, if any
+            row[..d.obs.len()].copy_from_slice(d.obs);
+            row[d.obs.len()..o].fill(0.0);
+            for v in &mut row[o..o + z] {
+                *v = d.rng.sample(StandardNormal);
+            }
         }
-        let out = match self.precision {
-            Precision::F32 => self.net.forward_with(&all_nets[net], &self.input),
+        let outs = match self.precision {
+            Precision::F32 => self.net.forward_batch_with(&all_nets[net], &self.inputs, rows),
             _ => {
                 ensure!(self.loaded, "a {:?} policy needs load_weights before act", self.precision);
-                self.net.forward(&self.input)
+                self.net.forward_batch(&self.inputs, rows)
             }
         };
-        Ok(if s.discrete {
-            let legal_ok = |k: usize| legal.is_none_or(|m| m.get(k).copied().unwrap_or(false));
-            let best = if s.temperature > 0.0 {
-                let t = s.temperature;
-                let max = (0..out.len()).filter(|&k| legal_ok(k)).map(|k| out[k]).fold(f32::MIN, f32::max);
-                let w: Vec<f32> = (0..out.len())
-                    .map(|k| if legal_ok(k) { ((out[k] - max) / t).exp() } else { 0.0 })
-                    .collect();
-                let mut u = rng.random::<f32>() * w.iter().sum::<f32>();
-                (0..out.len()).find(|&k| {
-                    u -= w[k];
-                    u <= 0.0 && w[k] > 0.0
-                })
-            } else {
-                None
-            };
-            let best = match best {
-                Some(b) => b,
-                None => (0..out.len())
-                    .filter(|&k| legal_ok(k))
-                    .max_by(|&i, &j| out[i].total_cmp(&out[j]))
-                    .context("no legal action")?,
-            };
-            Action::Discrete(best)
+        let per_row = outs.len() / rows;
+        let (action_dim, action_box) = (self.action_dim, self.action_box);
+        decisions
+            .iter_mut()
+            .zip(outs.chunks_exact(per_row))
+            .map(|(d, out)| action_of(s, action_dim, action_box, out, d.legal, d.rng))
+            .collect()
+    }
+}
+
+/// One decision of [`AgentPolicy::act_batch`]: the agent's observation, its legal
+/// actions (discrete) and the random stream of this decision.
+pub struct Decision<'a> {
+    pub obs: &'a [f32],
+    pub legal: Option<&'a [bool]>,
+    pub rng: &'a mut ChaCha8Rng,
+}
+
+/// The action from a network output `out`: the legal argmax (or a sample at the
+/// temperature) of discrete logits, or the continuous output squashed or clipped to
+/// [-1, 1], with exploration noise, mapped onto the action box.
+fn action_of(
+    s: &DeploySpec,
+    action_dim: usize,
+    (lo, hi): (f32, f32),
+    out: &[f32],
+    legal: Option<&[bool]>,
+    rng: &mut ChaCha8Rng,
+) -> Result<Action> {
+    Ok(if s.discrete {
+        let legal_ok = |k: usize| legal.is_none_or(|m| m.get(k).copied().unwrap_or(false));
+        let best = if s.temperature > 0.0 {
+            let t = s.temperature;
+            let max = (0..out.len()).filter(|&k| legal_ok(k)).map(|k| out[k]).fold(f32::MIN, f32::max);
+            let w: Vec<f32> =
+                (0..out.len()).map(|k| if legal_ok(k) { ((out[k] - max) / t).exp() } else { 0.0 }).collect();
+            let mut u = rng.random::<f32>() * w.iter().sum::<f32>();
+            (0..out.len()).find(|&k| {
+                u -= w[k];
+                u <= 0.0 && w[k] > 0.0
+            })
         } else {
-            let std = s.additive_noise_std;
-            let (lo, hi) = self.action_box;
-            let act = out[..self.action_dim]
-                .iter()
-                .map(|&x| {
-                    let e = if std > 0.0 { std * rng.sample::<f32, _>(StandardNormal) } else { 0.0 };
-                    // Every policy acts in [-1, 1] (a tanh policy through its tanh, any
-                    // other clipped there), mapped onto the box: the identity on [-1, 1]
-                    // (see `unit_box`).
-                    let u = if s.output_tanh {
-                        (x.tanh() + e).clamp(-1.0, 1.0)
-                    } else {
-                        (x + e).clamp(-1.0, 1.0)
-                    };
-                    ((hi + lo) / 2.0 + (hi - lo) / 2.0 * u) as f64
+            None
+        };
+        let best = match best {
+            Some(b) => b,
+            None => (0..out.len())
+                .filter(|&k| legal_ok(k))
+                .max_by(|&i, &j| out[i].total_cmp(&out[j]))
+                .context("no legal action")?,
+        };
+        Action::Discrete(best)
+    } else {
+        let std = s.additive_noise_std;
+        let act = out[..action_dim]
+            .iter()
+            .map(|&x| {
+                let e = if std > 0.0 { std * rng.sample::<f32, _>(StandardNormal) } else { 0.0 };
+                // Every policy acts in [-1, 1] (a tanh policy through its tanh, any other
+                // clipped there), mapped onto the box: the identity on [-1, 1] (see
+                // `unit_box`).
+                let u =
+                    if s.output_tanh { (x.tanh() + e).clamp(-1.0, 1.0) } else { (x + e).clamp(-1.0, 1.0) };
+                ((hi + lo) / 2.0 + (hi - lo) / 2.0 * u) as f64
+            })
+            .collect();
+        Action::Continuous(act)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::{EnvOptions, make_env};
+    use crate::nn::{DeviceKind, MlpConfig};
+    use rand::SeedableRng;
+
+    /// Agent 1's policy of `env` with shared weights (so the id one-hot is in the rows),
+    /// noise inputs, and the output head `head` configures.
+    fn policy(env: &str, head: impl Fn(&mut DeploySpec)) -> (AgentPolicy, DeployedWeights, EnvSpec) {
+        let spec = make_env(env, &EnvOptions::default()).unwrap().spec().clone();
+        let (n, o, a) = (spec.n_agents(), spec.max_obs_dim(), spec.max_action_width());
+        let cfg = MlpConfig::new(o + 3 + n, &[37, 19], a, true);
+        let net = cfg.init(5, &DeviceKind::Flex.device()).unwrap();
+        let mut ds = DeploySpec::for_inputs(o, 3, n, a);
+        head(&mut ds);
+        let w = DeployedWeights::from_mlps(&[net], ds).unwrap();
+        (AgentPolicy::new(&w.spec, &spec, 1).unwrap(), w, spec)
+    }
+
+    #[test]
+    fn a_batch_of_decisions_gets_the_actions_each_decision_gets_alone() {
+        let continuous = |d: &mut DeploySpec| {
+            d.output_tanh = true;
+            d.additive_noise_std = 0.2;
+        };
+        let discrete = |d: &mut DeploySpec| {
+            d.discrete = true;
+            d.temperature = 0.7;
+        };
+        for (env, head) in
+            [("mpe-spread", &continuous as &dyn Fn(&mut DeploySpec)), ("mpe-spread-discrete", &discrete)]
+        {
+            let (mut p, w, spec) = policy(env, head);
+            let o = spec.agents[1].obs_dim;
+            let k = spec.max_action_width();
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            // Rows of different observation lengths would leave stale values in the
+            // padding; the third row's legal mask allows only its last two actions.
+            let obs: Vec<Vec<f32>> =
+                (0..3).map(|r| (0..o - r % 2).map(|_| rng.random_range(-2.0..2.0)).collect()).collect();
+            let masks: Vec<Vec<bool>> =
+                (0..3).map(|r| (0..k).map(|c| r != 2 || c + 2 >= k).collect()).collect();
+            let legal = |r: usize| spec.is_discrete().then_some(&masks[r][..]);
+            let alone: Vec<Action> = (0..3)
+                .map(|r| {
+                    p.act(&w.flat, &obs[r], legal(r), &mut ChaCha8Rng::seed_from_u64(10 + r as u64)).unwrap()
                 })
                 .collect();
-            Action::Continuous(act)
-        })
+            let mut rngs: Vec<ChaCha8Rng> =
+                (0..3).map(|r| ChaCha8Rng::seed_from_u64(10 + r as u64)).collect();
+            let mut decisions: Vec<Decision> = rngs
+                .iter_mut()
+                .enumerate()
+                .map(|(r, rng)| Decision { obs: &obs[r], legal: legal(r), rng })
+                .collect();
+            let batched = p.act_batch(&w.flat, &mut decisions).unwrap();
+            assert_eq!(batched, alone, "{env}");
+            // The rows differ (a broken batch that repeated one row would pass the above
+            // only if all rows were equal).
+            assert!(alone[0] != alone[1] || alone[1] != alone[2], "{env}: degenerate test {alone:?}");
+            if let Action::Discrete(c) = batched[2] {
+                assert!(c + 2 >= k, "the mask is respected");
+            }
+        }
     }
 }

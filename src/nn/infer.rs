@@ -1,5 +1,7 @@
 //! Lean batch-1 inference for deployment: an [`Mlp`]'s weights in plain `Vec<f32>`s,
-//! preallocated activations, no allocation or dispatch per call.
+//! preallocated activations, no allocation or dispatch per call. A batched pass (an actor
+//! serving several env instances) runs the same one-row kernels layer by layer, so each
+//! row's output is bit for bit that of a pass of the row alone.
 //!
 //! Same arithmetic as the burn model ([`Mlp::forward`]): `Dense -> GELU -> LayerNorm` per
 //! hidden layer with the config's GELU form and LayerNorm epsilon. GELU and LayerNorm are
@@ -149,7 +151,7 @@ struct Layer {
     norm: Option<(usize, usize)>,
 }
 
-/// A batch-1 MLP evaluator built from an [`Mlp`]'s exported weights.
+/// A batch-1 (or layer-by-layer batched) MLP evaluator built from an [`Mlp`]'s exported weights.
 #[derive(Clone, Debug)]
 pub struct InferenceMlp {
     layers: Vec<Layer>,
@@ -162,8 +164,15 @@ pub struct InferenceMlp {
     vnni: bool,
     gelu: GeluKind,
     eps: f32,
+    /// Activations, ping-ponged between layers: `rows` rows of `widest` values each.
     a: Vec<f32>,
     b: Vec<f32>,
+    /// Widest layer input or output: the row stride of `a` and `b`.
+    widest: usize,
+    /// Rows of the last pass.
+    rows: usize,
+    /// The last batched pass's outputs, row after row.
+    batch_out: Vec<f32>,
     /// Bias, gamma and beta of one layer converted from f16.
     params: Vec<f32>,
     kernel: MatVec,
@@ -268,6 +277,9 @@ impl InferenceMlp {
             eps: layer_norm_eps as f32,
             a: vec![0.0; widest],
             b: vec![0.0; widest],
+            widest,
+            rows: 1,
+            batch_out: Vec::new(),
             params: vec![0.0; 3 * widest],
             kernel: MatVec::Loop,
             isa: Isa::detect(),
@@ -364,28 +376,66 @@ impl InferenceMlp {
         if self.flat16.is_empty() {
             let flat = std::mem::take(&mut self.flat);
             let mut int8 = std::mem::take(&mut self.int8);
-            self.run(Flat::F32(&flat), &mut int8, x);
+            self.run(Flat::F32(&flat), &mut int8, x, 1);
             (self.flat, self.int8) = (flat, int8);
         } else {
             let flat = std::mem::take(&mut self.flat16);
-            self.run(Flat::F16(&flat), &mut [], x);
+            self.run(Flat::F16(&flat), &mut [], x, 1);
             self.flat16 = flat;
         }
         self.output()
+    }
+
+    /// Evaluates the network on `rows` input vectors laid end to end in `xs`, layer by
+    /// layer (each layer's weights are read once for all rows while they sit in cache);
+    /// returns the `rows` outputs end to end. Each row's result is bit for bit what
+    /// [`forward`](Self::forward) gives for it alone: every row goes through the same
+    /// per-row kernels in the same order.
+    pub fn forward_batch(&mut self, xs: &[f32], rows: usize) -> &[f32] {
+        if self.flat16.is_empty() {
+            let flat = std::mem::take(&mut self.flat);
+            let mut int8 = std::mem::take(&mut self.int8);
+            self.run(Flat::F32(&flat), &mut int8, xs, rows);
+            (self.flat, self.int8) = (flat, int8);
+        } else {
+            let flat = std::mem::take(&mut self.flat16);
+            self.run(Flat::F16(&flat), &mut [], xs, rows);
+            self.flat16 = flat;
+        }
+        self.batch_output()
+    }
+
+    /// [`forward_batch`](Self::forward_batch) with the parameters `flat` read where they
+    /// are, as [`forward_with`](Self::forward_with).
+    pub fn forward_batch_with(&mut self, flat: &[f32], xs: &[f32], rows: usize) -> &[f32] {
+        assert_eq!(flat.len(), self.layout.len(), "InferenceMlp parameter count");
+        self.run(Flat::F32(flat), &mut [], xs, rows);
+        self.batch_output()
+    }
+
+    /// The last pass's rows, compacted from the activation stride.
+    fn batch_output(&mut self) -> &[f32] {
+        let (n_out, w) = (self.output_len(), self.widest);
+        let src = if self.out_in_a { &self.a } else { &self.b };
+        self.batch_out.clear();
+        for r in 0..self.rows {
+            self.batch_out.extend_from_slice(&src[r * w..r * w + n_out]);
+        }
+        &self.batch_out
     }
 
     /// Evaluates the network with the parameters `flat` (in this network's
     /// [`MlpLayout`]) instead of its own, reading them where they are.
     pub fn forward_with(&mut self, flat: &[f32], x: &[f32]) -> &[f32] {
         assert_eq!(flat.len(), self.layout.len(), "InferenceMlp parameter count");
-        self.run(Flat::F32(flat), &mut [], x);
+        self.run(Flat::F32(flat), &mut [], x, 1);
         self.output()
     }
 
     /// [`forward_with`](Self::forward_with) for half-float parameters ([`to_f16_bits`]).
     pub fn forward_with_f16(&mut self, flat: &[u16], x: &[f32]) -> &[f32] {
         assert_eq!(flat.len(), self.layout.len(), "InferenceMlp parameter count");
-        self.run(Flat::F16(flat), &mut [], x);
+        self.run(Flat::F16(flat), &mut [], x, 1);
         self.output()
     }
 
@@ -394,13 +444,19 @@ impl InferenceMlp {
         if self.out_in_a { &self.a[..n_out] } else { &self.b[..n_out] }
     }
 
-    /// One pass; `int8` holds the layers evaluated in int8 (empty: none).
-    fn run(&mut self, flat: Flat<'_>, int8: &mut [Option<Int8Layer>], x: &[f32]) {
-        assert_eq!(x.len(), self.input_len(), "InferenceMlp input length");
+    /// One pass over `rows` inputs; `int8` holds the layers evaluated in int8 (empty: none).
+    fn run(&mut self, flat: Flat<'_>, int8: &mut [Option<Int8Layer>], x: &[f32], rows: usize) {
+        assert!(rows > 0, "InferenceMlp pass of no rows");
+        assert_eq!(x.len(), rows * self.input_len(), "InferenceMlp input length");
         debug_assert_eq!(flat.len(), self.layout.len());
-        let Self { layers, gelu, eps, a, b, params, kernel, isa, vnni, .. } = self;
-        let (gelu, eps, kernel, isa, vnni) = (*gelu, *eps, *kernel, *isa, *vnni);
-        let args = Args { layers, flat, int8, vnni, gelu, eps, kernel, isa, x, a, b, params };
+        if self.a.len() < rows * self.widest {
+            self.a.resize(rows * self.widest, 0.0);
+            self.b.resize(rows * self.widest, 0.0);
+        }
+        self.rows = rows;
+        let Self { layers, gelu, eps, a, b, params, kernel, isa, vnni, widest, .. } = self;
+        let (gelu, eps, kernel, isa, vnni, stride) = (*gelu, *eps, *kernel, *isa, *vnni, *widest);
+        let args = Args { layers, flat, int8, vnni, gelu, eps, kernel, isa, x, rows, stride, a, b, params };
         let in_a = match isa {
             // SAFETY: the features these functions are compiled for were detected at run time.
             #[cfg(target_arch = "x86_64")]
@@ -428,6 +484,9 @@ struct Args<'a> {
     kernel: MatVec,
     isa: Isa,
     x: &'a [f32],
+    rows: usize,
+    /// Row stride of `a` and `b`.
+    stride: usize,
     a: &'a mut [f32],
     b: &'a mut [f32],
     params: &'a mut [f32],
@@ -445,41 +504,48 @@ fn forward_avx2(args: Args<'_>) -> bool {
     forward_body::<true>(args)
 }
 
-/// Runs every layer, ping-ponging between `a` and `b`; returns whether the output is in `a`.
+/// Runs every layer over every row, ping-ponging between `a` and `b` (row r of a layer's
+/// activations at `r * stride`); returns whether the output is in `a`. A layer's
+/// parameters are converted once and then applied to the rows one by one with the
+/// one-row kernels, so a row's result does not depend on the others.
 #[inline(always)]
 fn forward_body<const FMA: bool>(args: Args<'_>) -> bool {
-    let Args { layers, flat, int8, vnni, gelu, eps, kernel, isa, x, a, b, params } = args;
+    let Args { layers, flat, int8, vnni, gelu, eps, kernel, isa, x, rows, stride, a, b, params } = args;
     let last = layers.len() - 1;
     let mut in_a = false; // where the current input lives (initially `x`)
     for (i, layer) in layers.iter().enumerate() {
-        let (src, dst): (&[f32], &mut [f32]) = if i == 0 {
-            (x, &mut a[..layer.output])
-        } else if in_a {
-            (&a[..layer.input], &mut b[..layer.output])
-        } else {
-            (&b[..layer.input], &mut a[..layer.output])
-        };
         let (bias_buf, rest) = params.split_at_mut(layer.output);
         let (gamma_buf, beta_buf) = rest.split_at_mut(layer.output);
         let bias = flat.f32s(layer.bias, layer.output, bias_buf);
+        let norm = layer
+            .norm
+            .map(|(g, be)| (flat.f32s(g, layer.output, gamma_buf), flat.f32s(be, layer.output, beta_buf)));
         let (w_at, w_len) = (layer.weight, layer.input * layer.output);
-        match (flat, kernel) {
-            _ if int8.get(i).is_some_and(Option::is_some) => {
-                int8[i].as_mut().expect("checked").matvec(vnni, src, bias, dst)
+        for r in 0..rows {
+            let at = r * stride;
+            let (src, dst): (&[f32], &mut [f32]) = if i == 0 {
+                (&x[r * layer.input..(r + 1) * layer.input], &mut a[at..at + layer.output])
+            } else if in_a {
+                (&a[at..at + layer.input], &mut b[at..at + layer.output])
+            } else {
+                (&b[at..at + layer.input], &mut a[at..at + layer.output])
+            };
+            match (flat, kernel) {
+                _ if int8.get(i).is_some_and(Option::is_some) => {
+                    int8[i].as_mut().expect("checked").matvec(vnni, src, bias, dst)
+                }
+                (Flat::F32(f), MatVec::Loop) => matvec::<FMA>(src, &f[w_at..w_at + w_len], bias, dst),
+                (Flat::F32(f), MatVec::Gemm) => matvec_gemm(src, &f[w_at..w_at + w_len], bias, dst),
+                (Flat::F16(f), _) => matvec_f16(isa, src, &f[w_at..w_at + w_len], bias, dst),
             }
-            (Flat::F32(f), MatVec::Loop) => matvec::<FMA>(src, &f[w_at..w_at + w_len], bias, dst),
-            (Flat::F32(f), MatVec::Gemm) => matvec_gemm(src, &f[w_at..w_at + w_len], bias, dst),
-            (Flat::F16(f), _) => matvec_f16(isa, src, &f[w_at..w_at + w_len], bias, dst),
-        }
-        if i < last {
-            match gelu {
-                GeluKind::Tanh => dst.iter_mut().for_each(|v| *v = gelu_tanh::<FMA>(*v)),
-                GeluKind::Erf => dst.iter_mut().for_each(|v| *v = gelu_erf::<FMA>(*v)),
-            }
-            if let Some((g, be)) = layer.norm {
-                let gamma = flat.f32s(g, layer.output, gamma_buf);
-                let beta = flat.f32s(be, layer.output, beta_buf);
-                layer_norm::<FMA>(dst, gamma, beta, eps);
+            if i < last {
+                match gelu {
+                    GeluKind::Tanh => dst.iter_mut().for_each(|v| *v = gelu_tanh::<FMA>(*v)),
+                    GeluKind::Erf => dst.iter_mut().for_each(|v| *v = gelu_erf::<FMA>(*v)),
+                }
+                if let Some((gamma, beta)) = norm {
+                    layer_norm::<FMA>(dst, gamma, beta, eps);
+                }
             }
         }
         in_a = if i == 0 { true } else { !in_a };
@@ -807,6 +873,39 @@ mod tests {
             let flat = exact.flat_weights().to_vec();
             let x: Vec<f32> = (0..cfg.input).map(|_| rng.random_range(-3.0..3.0)).collect();
             assert_eq!(quant.forward_with(&flat, &x), exact.forward(&x));
+        }
+    }
+
+    #[test]
+    fn a_batched_pass_gives_each_row_what_a_pass_of_that_row_alone_does() {
+        // Odd widths (the SIMD rows' scalar ends), the paper's policy size, and no hidden
+        // layer; every precision and both f32 kernels; one pass of a batch after a pass of
+        // another size, so stale activations of a longer batch cannot leak in.
+        for (cfg, seed) in [
+            (MlpConfig::new(7, &[37, 19], 3, true), 11),
+            (MlpConfig::new(20, &[512, 512, 512, 512], 6, true), 12),
+            (MlpConfig::new(5, &[], 2, false), 13),
+        ] {
+            let mlp = perturbed(&cfg, seed);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
+            let nets = [
+                InferenceMlp::from_mlp(&mlp),
+                InferenceMlp::from_mlp(&mlp).with_kernel(MatVec::Gemm),
+                InferenceMlp::from_mlp(&mlp).with_precision(Precision::F16),
+                InferenceMlp::from_mlp(&mlp).with_precision(Precision::Int8),
+            ];
+            for mut net in nets {
+                let (flat, precision) = (net.flat_weights().to_vec(), net.precision());
+                for rows in [5, 3, 1] {
+                    let xs: Vec<f32> = (0..rows * cfg.input).map(|_| rng.random_range(-3.0..3.0)).collect();
+                    let alone: Vec<f32> =
+                        xs.chunks(cfg.input).flat_map(|x| net.forward(x).to_vec()).collect();
+                    assert_eq!(net.forward_batch(&xs, rows), &alone[..], "{cfg:?} {precision:?}");
+                    let alone_with: Vec<f32> =
+                        xs.chunks(cfg.input).flat_map(|x| net.forward_with(&flat, x).to_vec()).collect();
+                    assert_eq!(net.forward_batch_with(&flat, &xs, rows), &alone_with[..], "{cfg:?} in place");
+                }
+            }
         }
     }
 

@@ -1,6 +1,8 @@
 //! Actor process of agent i: subscribes only to agent i's observations and to the
 //! weights topic, acts with μ_wi(o_i, z_i) alone (it never sees another agent's
-//! observation: decentralized execution), and publishes the action.
+//! observation: decentralized execution), and publishes the action. With several env
+//! instances it answers every instance whose observation is waiting in one batched
+//! forward pass ([`AgentPolicy::act_batch`]), so the process count stays one per agent.
 //!
 //! Weights are evaluated in place in the shared-memory sample (or, with
 //! `runtime.actor_precision` f16 or int8, in a reduced copy made when a version is taken);
@@ -11,7 +13,7 @@ use super::messages::{ActionMsg, MAX_ACTION, Observation, Stamp, Topics, now_ns}
 use super::ports::{self, ix};
 use super::wait::{Waiter, Waker};
 use super::weights::{WeightsSubscriber, spec_of};
-use crate::algo::deploy::AgentPolicy;
+use crate::algo::deploy::{AgentPolicy, Decision};
 use crate::env::Action;
 use anyhow::{Context, Result, ensure};
 use std::path::Path;
@@ -22,6 +24,9 @@ use std::time::{Duration, Instant};
 pub struct ActorReport {
     pub agent: usize,
     pub decisions: u64,
+    /// Forward passes: one per round, answering every env instance whose observation was
+    /// waiting (decisions / passes is the mean batch).
+    pub passes: u64,
     pub weights_versions_used: u64,
     pub last_weights_version: u64,
     /// How this actor held the weights (`runtime.actor_precision`).
@@ -35,14 +40,22 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
     ensure!(agent < spec.n_agents(), "--agent {agent}: {} has {} agents", g.env, spec.n_agents());
     let topics = Topics::of(&info);
     let node = ports::node(&ports::node_name(&info, &format!("actor-{agent}")))?;
-    let obs_sub = ix(
-        ports::observation(&node, &topics, agent)?.subscriber_builder().create(),
-        "observation subscriber",
-    )?;
+    // Per env instance: agent i's observations in, its actions out, the instance's wake-up.
+    let instances = g.env_instances;
+    let mut obs_subs = Vec::with_capacity(instances);
+    let mut act_pubs = Vec::with_capacity(instances);
+    let mut wakers = Vec::with_capacity(instances);
+    for j in 0..instances {
+        let sub = ports::observation(&node, &topics, j, agent)?.subscriber_builder().create();
+        obs_subs.push(ix(sub, "observation subscriber")?);
+        act_pubs.push(ix(
+            ports::action(&node, &topics, j, agent)?.publisher_builder().create(),
+            "action publisher",
+        )?);
+        wakers.push(Waker::new(&node, g.runtime.wait, &topics.action_ready(j))?);
+    }
     // Actors never spin (`hybrid` spins on the env's side only).
     let waiter = Waiter::new(&node, g.runtime.wait, Duration::ZERO, &topics.observations_ready())?;
-    let act_pub = ix(ports::action(&node, &topics, agent)?.publisher_builder().create(), "action publisher")?;
-    let waker = Waker::new(&node, g.runtime.wait, &topics.action_ready())?;
     let mut weights = WeightsSubscriber::new(&node, &topics, info.run_id, spec.n_agents())?;
     let process = format!("actor_{agent}");
     let mut lat = Latency::open(run_dir, &process)?;
@@ -50,32 +63,47 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
     let mut report = ActorReport {
         agent,
         decisions: 0,
+        passes: 0,
         weights_versions_used: 0,
         last_weights_version: 0,
         precision: g.runtime.actor_precision,
     };
-    let mut last_seq = None;
+    // Per instance, the round last answered, and the newest observation not answered yet
+    // (kept until there are weights to answer it with).
+    let mut last_seq: Vec<Option<u64>> = vec![None; instances];
+    let mut unanswered: Vec<Option<Observation>> = vec![None; instances];
     'rounds: loop {
         if ports::stop_requested(&node, Duration::ZERO) {
             break;
         }
         let got = waiter.wait_until(Instant::now() + Duration::from_millis(50), || {
-            let mut newest: Option<Observation> = None;
-            while let Some(s) = ix(obs_sub.receive(), "receive observation")? {
-                newest = Some(*s);
+            for (j, sub) in obs_subs.iter().enumerate() {
+                while let Some(s) = ix(sub.receive(), "receive observation")? {
+                    // A repeat is the history sample of a round already answered.
+                    if last_seq[j] != Some(s.stamp.seq) {
+                        unanswered[j] = Some(*s);
+                    }
+                }
             }
-            Ok(newest)
+            Ok(unanswered.iter().any(Option::is_some).then_some(()))
         })?;
-        let Some(obs) = got else { continue };
-        let taken = now_ns();
-        obs.stamp.check(info.run_id).context("observation")?;
-        if last_seq == Some(obs.stamp.seq) {
-            continue; // the history sample of a round this process already answered
+        if got.is_none() {
+            continue;
         }
-        // Between decisions: switch to the newest weights, if any. In lockstep, wait for
-        // the weights this step acts with (the env sent it once they were published, so
-        // this wait ends at once unless the learner restarted).
-        let needed = g.phases.lockstep.then(|| g.phases.lockstep_weights(obs.stamp.seq));
+        let pending: Vec<(usize, Observation)> =
+            unanswered.iter().enumerate().filter_map(|(j, o)| o.map(|o| (j, o))).collect();
+        let taken = now_ns();
+        for (_, obs) in &pending {
+            obs.stamp.check(info.run_id).context("observation")?;
+        }
+        // Between decisions: switch to the newest weights, if any. In lockstep (one env
+        // instance), wait for the weights this step acts with (the env sent it once they
+        // were published, so this wait ends at once unless the learner restarted).
+        let needed = g
+            .phases
+            .lockstep
+            .then(|| pending.iter().map(|(_, o)| g.phases.lockstep_weights(o.stamp.seq)).max());
+        let needed = needed.flatten();
         let mut started = taken;
         loop {
             if weights.refresh()? {
@@ -100,42 +128,56 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
             }
         }
         let (Some(p), Some((_, flat))) = (policy.as_mut(), weights.current()) else {
-            // No weights yet: leave the round to the env's deadline policy.
+            // No weights yet (the learner's first publish is still connecting): the rounds
+            // wait, until the env's deadline, for weights to answer them with.
+            ports::stop_requested(&node, Duration::from_millis(1));
             continue;
         };
-        let legal = obs.legal();
-        // The noise of a decision is a function of the agent and the step alone, so a
-        // restarted actor, or a resumed run, draws what the uninterrupted one did.
-        let mut rng = crate::seeds::actor_noise(g.seed, agent, obs.stamp.seq);
-        let action = p.act(flat, obs.obs(), legal.as_deref(), &mut rng)?;
+        // The noise of a decision is a function of the agent and the run's step number
+        // alone, so a restarted actor, or a resumed run, draws what the uninterrupted one
+        // did, and the batched pass acts as one pass per instance would.
+        let legal: Vec<Option<Vec<bool>>> = pending.iter().map(|(_, o)| o.legal()).collect();
+        let mut rngs: Vec<_> =
+            pending.iter().map(|(_, o)| crate::seeds::actor_noise(g.seed, agent, o.stamp.seq)).collect();
+        let mut decisions: Vec<Decision> = pending
+            .iter()
+            .zip(&legal)
+            .zip(&mut rngs)
+            .map(|(((_, o), l), rng)| Decision { obs: o.obs(), legal: l.as_deref(), rng })
+            .collect();
+        let actions = p.act_batch(flat, &mut decisions)?;
         let inference_ns = now_ns() - started;
-        let mut m = ActionMsg {
-            stamp: Stamp::new(info.run_id, agent, obs.stamp.episode, obs.stamp.step, obs.stamp.seq),
-            obs_received_ns: taken,
-            inference_ns,
-            weights_version: weights.version(),
-            discrete: -1,
-            len: 0,
-            action: [0.0; MAX_ACTION],
-        };
-        match action {
-            Action::Discrete(c) => m.discrete = c as i32,
-            Action::Continuous(v) => {
-                m.len = v.len() as u32;
-                for (d, x) in m.action.iter_mut().zip(v) {
-                    *d = x as f32;
+        for ((j, obs), action) in pending.iter().zip(actions) {
+            let mut m = ActionMsg {
+                stamp: Stamp::new(info.run_id, agent, obs.stamp.episode, obs.stamp.step, obs.stamp.seq),
+                obs_received_ns: taken,
+                inference_ns,
+                weights_version: weights.version(),
+                discrete: -1,
+                len: 0,
+                action: [0.0; MAX_ACTION],
+            };
+            match action {
+                Action::Discrete(c) => m.discrete = c as i32,
+                Action::Continuous(v) => {
+                    m.len = v.len() as u32;
+                    for (d, x) in m.action.iter_mut().zip(v) {
+                        *d = x as f32;
+                    }
                 }
             }
+            m.stamp.sent_ns = now_ns();
+            ix(act_pubs[*j].send_copy(m), "send action")?;
+            wakers[*j].wake()?;
+            last_seq[*j] = Some(obs.stamp.seq);
+            unanswered[*j] = None;
+            report.decisions += 1;
+            lat.record_ns("observation_hop", taken.saturating_sub(obs.stamp.sent_ns));
         }
-        m.stamp.sent_ns = now_ns();
-        ix(act_pub.send_copy(m), "send action")?;
-        waker.wake()?;
-        last_seq = Some(obs.stamp.seq);
-        report.decisions += 1;
+        report.passes += 1;
         report.last_weights_version = weights.version();
         lat.record_ns("inference", inference_ns);
-        lat.record_ns("observation_hop", taken.saturating_sub(obs.stamp.sent_ns));
-        if report.decisions.is_multiple_of(2000) {
+        if report.passes.is_multiple_of(2000) {
             lat.save()?;
         }
     }

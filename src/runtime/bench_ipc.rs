@@ -293,15 +293,15 @@ impl EnvSide {
                 let mut act = vec![];
                 for i in 0..n {
                     obs.push(ix(
-                        ports::observation(&node, &topics, i)?.publisher_builder().create(),
+                        ports::observation(&node, &topics, 0, i)?.publisher_builder().create(),
                         "publisher",
                     )?);
                     act.push(ix(
-                        ports::action(&node, &topics, i)?.subscriber_builder().create(),
+                        ports::action(&node, &topics, 0, i)?.subscriber_builder().create(),
                         "subscriber",
                     )?);
                 }
-                let waiter = Waiter::new(&node, s, spin, &topics.action_ready())?;
+                let waiter = Waiter::new(&node, s, spin, &topics.action_ready(0))?;
                 EnvSide::Ice { _node: node, obs, wake: Box::new(wake), act, waiter: Box::new(waiter), run_id }
             }
             Transport::Uds => {
@@ -456,11 +456,14 @@ pub fn echo(
         Transport::Iceoryx2 => {
             let node = ports::node(&format!("macflow-{run_id:x}-bench-echo-{agent}"))?;
             let topics = Topics::new(run_id);
-            let sub =
-                ix(ports::observation(&node, &topics, agent)?.subscriber_builder().create(), "subscriber")?;
+            let sub = ix(
+                ports::observation(&node, &topics, 0, agent)?.subscriber_builder().create(),
+                "subscriber",
+            )?;
             let waiter = Waiter::new(&node, s, spin, &topics.observations_ready())?;
-            let publ = ix(ports::action(&node, &topics, agent)?.publisher_builder().create(), "publisher")?;
-            let waker = Waker::new(&node, s, &topics.action_ready())?;
+            let publ =
+                ix(ports::action(&node, &topics, 0, agent)?.publisher_builder().create(), "publisher")?;
+            let waker = Waker::new(&node, s, &topics.action_ready(0))?;
             while !ports::stop_requested(&node, Duration::ZERO) {
                 let got = waiter.wait_until(Instant::now() + Duration::from_millis(100), || {
                     Ok(ix(sub.receive(), "receive")?.map(|s| *s))

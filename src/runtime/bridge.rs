@@ -194,13 +194,13 @@ fn learner_side(
     let g = &info.graph;
     let layout = TransitionLayout::of(spec);
     let transitions = ix(
-        ports::transitions(node, &topics, g.phases.online_steps)?
+        ports::transitions(node, &topics, g.phases.online_steps, 1)?
             .publisher_builder()
             .initial_max_slice_len(layout.len())
             .create(),
         "transition publisher",
     )?;
-    let env_status = ix(ports::env_status(node, &topics)?.publisher_builder().create(), "env status")?;
+    let env_status = ix(ports::env_status(node, &topics, 0)?.publisher_builder().create(), "env status")?;
     let weights = ix(
         ports::weights(node, &topics, spec.n_agents())?.subscriber_builder().create(),
         "weights subscriber",
@@ -371,7 +371,7 @@ impl Mirror {
                 let stamp = Stamp::new(self.run_id, 0, self.episode, self.step, seq);
                 // The journal does not record which actions were the deadline's.
                 *sample.user_header_mut() =
-                    TransitionHeader::new(stamp, self.layout, row.terminal, row.truncated, 0);
+                    TransitionHeader::new(stamp, self.layout, row.terminal, row.truncated, 0, 0);
                 let data = self.layout.from_journal_row(row);
                 ix(sample.write_from_slice(&data).send(), "send transition")?;
                 self.file.write_all(bytes).context("append to the learner host's journal")?;
@@ -404,7 +404,7 @@ fn sim_side(
     let mut weights: Option<Publisher<Ipc, [f32], WeightsHeader>> = None;
     let learner_status =
         ix(ports::learner_status(node, &topics)?.publisher_builder().create(), "learner status")?;
-    let env_status = ix(ports::env_status(node, &topics)?.subscriber_builder().create(), "env status")?;
+    let env_status = ix(ports::env_status(node, &topics, 0)?.subscriber_builder().create(), "env status")?;
     let rows_out = publisher(z, link.rows())?;
     let status_out = publisher(z, link.env_status())?;
     let ack_out = publisher(z, link.ack(Side::Sim))?;

@@ -8,6 +8,11 @@
 //! update-to-data ratio is the configured one whatever the machine's speed. In lockstep
 //! (`phases.lockstep`) it also waits, at a step whose weights are due, until the learner
 //! has published them.
+//!
+//! With `env_instances = k`, k env processes run side by side, each with its own topics,
+//! episodes, seeds and files ([`EnvFiles`]); instance j steps the run's step numbers
+//! j, j + k, ... ([`Graph::run_step`](super::graph::Graph::run_step)), and paces itself on
+//! those numbers, so the update-to-data ratio holds over all instances.
 use super::graph::{Fallback, RunInfo};
 use super::latency::{Recorder as Latency, Timeline};
 use super::messages::{
@@ -18,20 +23,53 @@ use super::ports::{self, CONNECT_EVERY, Ipc, ix};
 use super::wait::{Waiter, Waker};
 use crate::data::collect::{Recorder, legal_masks};
 use crate::env::{Action, ActionSpace, EnvOptions, make_env};
-use crate::seeds::{self, Stream};
-use anyhow::{Context, Result, bail};
+use crate::seeds;
+use anyhow::{Context, Result, bail, ensure};
 use iceoryx2::node::Node;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
-use rand::Rng;
 use serde::Serialize;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-/// What the env process reports at the end (`<run>/env_report.json`).
+/// The files of env instance `instance` in a run directory: instance 0 keeps the names a
+/// run's one env always had, instance j > 0 adds `_<j>`.
+#[derive(Clone, Debug)]
+pub struct EnvFiles {
+    /// Every online step as published (see [`JOURNAL`]).
+    pub journal: std::path::PathBuf,
+    pub online_episodes: std::path::PathBuf,
+    pub report: std::path::PathBuf,
+    /// The journal as a dataset, written at the end.
+    pub rollouts: std::path::PathBuf,
+    /// The process's name in logs and latency files (`env`, `env_1`, ...).
+    pub process: String,
+}
+
+impl EnvFiles {
+    pub fn of(run_dir: &Path, instance: usize) -> Self {
+        let sfx = if instance == 0 { String::new() } else { format!("_{instance}") };
+        EnvFiles {
+            journal: run_dir.join(format!("rollouts{sfx}.journal")),
+            online_episodes: run_dir.join(format!("online_episodes{sfx}.csv")),
+            report: run_dir.join(format!("env{sfx}_report.json")),
+            rollouts: run_dir.join(format!("rollouts{sfx}.safetensors")),
+            process: format!("env{sfx}"),
+        }
+    }
+
+    /// The files of every instance of the graph in `run_dir`.
+    pub fn all(run_dir: &Path, graph: &super::graph::Graph) -> Vec<Self> {
+        (0..graph.env_instances).map(|j| Self::of(run_dir, j)).collect()
+    }
+}
+
+/// What the env process reports at the end (`<run>/env_report.json`, instance j > 0:
+/// `env_<j>_report.json`).
 #[derive(Debug, Serialize)]
 pub struct EnvReport {
+    pub instance: usize,
     pub env_steps: u64,
     pub episodes: u64,
     pub episode_returns: Vec<f64>,
@@ -40,6 +78,8 @@ pub struct EnvReport {
     /// Actions that arrived for a round already decided (late or duplicate); dropped.
     pub stale_actions: u64,
     pub transitions_published: u64,
+    /// Env steps per second of wall time over this run of the process's online phase.
+    pub steps_per_second: f64,
     pub interrupted: bool,
 }
 
@@ -61,34 +101,37 @@ struct EnvPorts {
 }
 
 impl EnvPorts {
-    fn open(info: &RunInfo, n: usize, layout: TransitionLayout) -> Result<Self> {
+    fn open(info: &RunInfo, n: usize, layout: TransitionLayout, instance: usize) -> Result<Self> {
         let (g, topics) = (&info.graph, Topics::of(info));
-        let node = ports::node(&ports::node_name(info, "env"))?;
+        let node = ports::node(&ports::node_name(info, &EnvFiles::of(Path::new(""), instance).process))?;
         let mut observations = Vec::with_capacity(n);
         let mut actions = Vec::with_capacity(n);
         for i in 0..n {
-            let obs = ports::observation(&node, &topics, i)?.publisher_builder().create();
+            let obs = ports::observation(&node, &topics, instance, i)?.publisher_builder().create();
             observations.push(ix(obs, "observation publisher")?);
             actions.push(ix(
-                ports::action(&node, &topics, i)?.subscriber_builder().create(),
+                ports::action(&node, &topics, instance, i)?.subscriber_builder().create(),
                 "action subscriber",
             )?);
         }
         let strategy = g.runtime.wait;
         let spin = Duration::from_micros(g.runtime.spin_us);
-        let transitions = ports::transitions(&node, &topics, g.phases.online_steps)?
+        let transitions = ports::transitions(&node, &topics, g.phases.online_steps, g.env_instances)?
             .publisher_builder()
             .initial_max_slice_len(layout.len())
             .create();
         Ok(EnvPorts {
             observations_ready: Waker::new(&node, strategy, &topics.observations_ready())?,
-            action_ready: Waiter::new(&node, strategy, spin, &topics.action_ready())?,
+            action_ready: Waiter::new(&node, strategy, spin, &topics.action_ready(instance))?,
             transitions: ix(transitions, "transition publisher")?,
             learner_status: ix(
                 ports::learner_status(&node, &topics)?.subscriber_builder().create(),
                 "learner status",
             )?,
-            env_status: ix(ports::env_status(&node, &topics)?.publisher_builder().create(), "env status")?,
+            env_status: ix(
+                ports::env_status(&node, &topics, instance)?.publisher_builder().create(),
+                "env status",
+            )?,
             observations,
             actions,
             node,
@@ -213,13 +256,17 @@ struct RoundLatency {
 }
 
 impl RoundLatency {
-    fn open(run_dir: &Path, n: usize) -> Result<Self> {
+    fn open(run_dir: &Path, n: usize, process: &str) -> Result<Self> {
         let names = (0..n)
             .map(|i| {
                 [format!("agent_{i}_round_trip"), format!("agent_{i}_ipc"), format!("agent_{i}_action_hop")]
             })
             .collect();
-        Ok(RoundLatency { lat: Latency::open(run_dir, "env")?, timeline: Timeline::open(run_dir)?, names })
+        Ok(RoundLatency {
+            lat: Latency::open(run_dir, process)?,
+            timeline: Timeline::open_for(run_dir, process)?,
+            names,
+        })
     }
 
     fn record(&mut self, agent: usize, now: u64, sent_ns: u64, m: &ActionMsg) {
@@ -237,46 +284,57 @@ impl RoundLatency {
     }
 }
 
-/// The env of the run in `run_dir`; `resume`: a restart after a crash, which continues
-/// the rollouts from the journal ([`Recorder::journaled`]) with the next step number.
-pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
+/// Env instance `instance` of the run in `run_dir`; `resume`: a restart after a crash,
+/// which continues the rollouts from the journal ([`Recorder::journaled`]) with the next
+/// step number.
+pub fn run(run_dir: &Path, resume: bool, instance: usize) -> Result<EnvReport> {
     let info = RunInfo::load(run_dir)?;
     let g = &info.graph;
+    ensure!(
+        instance < g.env_instances,
+        "--instance {instance}: the graph runs {} env instance(s)",
+        g.env_instances
+    );
+    let files = EnvFiles::of(run_dir, instance);
     let mut env = make_env(&g.env, &EnvOptions { agent_obsk: g.agent_obsk })?;
     let spec = env.spec().clone();
     let n = spec.n_agents();
     let layout = TransitionLayout::of(&spec);
-    let ports = EnvPorts::open(&info, n, layout)?;
-    let mut rec = RoundLatency::open(run_dir, n)?;
+    let ports = EnvPorts::open(&info, n, layout, instance)?;
+    let mut rec = RoundLatency::open(run_dir, n, &files.process)?;
 
     let mut learner = LearnerStatus::default();
     if !ports.wait_for_online(&mut learner)? {
         let stopped = learner.phase != phase::DONE;
-        return finish(run_dir, &mut rec, Recorder::new(&spec), EnvTally::new(n), stopped, &info);
+        let tally = EnvTally::new(n);
+        return finish(&files, &mut rec, Recorder::new(&spec), tally, stopped, &info, instance, 0.0);
     }
 
     // Every recorded step is journaled; a restarted env picks the rollouts up from the
     // journal (the episode in flight is cut there) and goes on with the next step number,
     // so the learner sees each number once.
-    let journal = run_dir.join(JOURNAL);
+    let journal = &files.journal;
     if !resume && journal.exists() {
         bail!("{} exists: this run's env already ran (restart it with --resume)", journal.display());
     }
-    let mut record = Recorder::journaled(&spec, &journal)?;
-    let mut episodes_log = OnlineEpisodes::open(run_dir, record.len() as u64)?;
+    let mut record = Recorder::journaled(&spec, journal)?;
+    let mut episodes_log = OnlineEpisodes::open(&files.online_episodes, record.returns().len() as u64)?;
     let mut tally = EnvTally::new(n);
-    let (mut episode, mut step, mut seq) = (record.returns().len() as u64, 0u64, record.len() as u64);
-    tally.published = seq;
+    // `local`: this instance's steps so far; `seq`: the run's step number of the next.
+    let (mut episode, mut step, mut local) = (record.returns().len() as u64, 0u64, record.len() as u64);
+    let started = (Instant::now(), local);
+    tally.published = local;
     let zeros = || -> Vec<Action> { spec.agents.iter().map(|ag| zero_action(&ag.action)).collect() };
     let mut last_actions = zeros();
     // Episode e resets with the seed of its number, so a resumed env starts the episode
     // an uninterrupted one would, and a restarted one never replays an earlier episode.
-    let reset_seed = |episode: u64| seeds::rng(g.seed, Stream::EnvReset, episode).random::<u64>();
+    let reset_seed = |episode: u64| seeds::env_reset(g.seed, instance, episode);
     let mut obs = env.reset(reset_seed(episode));
     let deadline = Duration::from_millis(g.runtime.action_deadline_ms);
     let p = &g.phases;
     let mut interrupted = false;
-    while (seq as usize) < p.online_steps {
+    while (local as usize) < g.instance_steps(instance) {
+        let seq = g.run_step(instance, local);
         // Pacing: the learner catches up with the updates this step is owed (`max_lead`
         // steps ago); in lockstep, also with the weights this step acts with.
         let mut owed = p.updates_owed(seq.saturating_sub(p.max_lead as u64));
@@ -308,7 +366,7 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
             })
             .collect();
         let result = env.step(&joint).with_context(|| format!("env step {seq}"))?;
-        let round = Round { episode, step, seq, fallback_agents };
+        let round = Round { episode, step, seq, fallback_agents, instance };
         publish_transition(
             &ports.transitions,
             layout,
@@ -324,11 +382,11 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
         // this step number again (the learner drops the repeat), never skip one.
         record.push(&obs, &state, &legal, &joint, &result, &legal_masks(env.as_ref()))?;
         tally.published += 1;
-        seq += 1;
+        local += 1;
         step += 1;
         last_actions = joint;
         if result.terminated || result.truncated {
-            episodes_log.push(episode, seq, step, *record.returns().last().unwrap_or(&0.0))?;
+            episodes_log.push(episode, seq + 1, step, *record.returns().last().unwrap_or(&0.0))?;
             episode += 1;
             step = 0;
             obs = env.reset(reset_seed(episode));
@@ -337,30 +395,38 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<EnvReport> {
         } else {
             obs = result.obs;
         }
-        if seq.is_multiple_of(50) || step == 0 {
-            ix(ports.env_status.send_copy(tally.status(info.run_id, seq, episode, false)), "env status")?;
+        if local.is_multiple_of(50) || step == 0 {
+            let status = tally.status(info.run_id, local, episode, false, instance);
+            ix(ports.env_status.send_copy(status), "env status")?;
         }
-        if seq.is_multiple_of(2000) {
+        if local.is_multiple_of(2000) {
             rec.save()?;
         }
     }
-    ix(ports.env_status.send_copy(tally.status(info.run_id, seq, episode, !interrupted)), "env status")?;
-    finish(run_dir, &mut rec, record, tally, interrupted, &info)
+    let status = tally.status(info.run_id, local, episode, !interrupted, instance);
+    ix(ports.env_status.send_copy(status), "env status")?;
+    let seconds = started.0.elapsed().as_secs_f64().max(1e-9);
+    let steps_per_second = (local - started.1) as f64 / seconds;
+    finish(&files, &mut rec, record, tally, interrupted, &info, instance, steps_per_second)
 }
 
-/// Which decision round a transition closes, and which agents' actions were fallbacks.
+/// Which decision round a transition closes (of which env instance), and which agents'
+/// actions were fallbacks.
 struct Round {
     episode: u64,
     step: u64,
     seq: u64,
     fallback_agents: u32,
+    instance: usize,
 }
 
-/// One finished online episode: a row of `<run>/online_episodes.csv`.
+/// One finished online episode: a row of `<run>/online_episodes.csv` (of env instance j > 0:
+/// `online_episodes_<j>.csv`).
 #[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct OnlineEpisode {
     pub episode: u64,
-    /// Env steps of the run when it ended (its last step is `end_step - 1`).
+    /// The run's step number after its last step (its last step is `end_step - 1`; with
+    /// several env instances the numbers interleave, see `Graph::run_step`).
     pub end_step: u64,
     pub length: u64,
     /// With the actors' exploration noise; sum over steps of the mean reward over agents.
@@ -378,18 +444,15 @@ struct OnlineEpisodes {
 }
 
 impl OnlineEpisodes {
-    fn path(run_dir: &Path) -> std::path::PathBuf {
-        run_dir.join("online_episodes.csv")
-    }
-
-    fn open(run_dir: &Path, journaled: u64) -> Result<Self> {
-        let path = Self::path(run_dir);
+    /// `episodes`: the episodes the instance's journal holds whole (rows of later ones, cut
+    /// from the journal, are dropped).
+    fn open(path: &Path, episodes: u64) -> Result<Self> {
         let kept: Vec<OnlineEpisode> = if path.exists() {
-            csv::Reader::from_path(&path)
+            csv::Reader::from_path(path)
                 .with_context(|| format!("read {}", path.display()))?
                 .deserialize::<OnlineEpisode>()
                 .filter_map(|r| r.ok())
-                .filter(|r| r.end_step <= journaled)
+                .filter(|r| r.episode < episodes)
                 .collect()
         } else {
             vec![]
@@ -399,8 +462,8 @@ impl OnlineEpisodes {
         for r in &kept {
             w.serialize(r)?;
         }
-        crate::fsutil::atomic_write(&path, &w.into_inner().map_err(|e| anyhow::anyhow!("{e}"))?)?;
-        let file = std::fs::OpenOptions::new().append(true).open(&path)?;
+        crate::fsutil::atomic_write(path, &w.into_inner().map_err(|e| anyhow::anyhow!("{e}"))?)?;
+        let file = std::fs::OpenOptions::new().append(true).open(path)?;
         Ok(OnlineEpisodes { file, started: Instant::now() })
     }
 
@@ -429,16 +492,17 @@ impl EnvTally {
         EnvTally { fallback: vec![0; n], stale: 0, published: 0, last_return: 0.0 }
     }
 
-    fn status(&self, run_id: u64, seq: u64, episodes: u64, finished: bool) -> EnvStatus {
+    /// `steps`: the instance's own steps so far.
+    fn status(&self, run_id: u64, steps: u64, episodes: u64, finished: bool, instance: usize) -> EnvStatus {
         EnvStatus {
             run_id,
-            env_steps: seq,
+            env_steps: steps,
             episodes,
             last_episode_return: self.last_return,
             fallback_actions: self.fallback.iter().sum(),
             stale_actions: self.stale,
             finished: finished as u32,
-            _pad: 0,
+            instance: instance as u32,
         }
     }
 }
@@ -482,8 +546,14 @@ fn publish_transition(
 ) -> Result<()> {
     let mut sample = ix(publisher.loan_slice_uninit(layout.len()), "loan transition")?;
     let stamp = Stamp::new(run_id, 0, round.episode, round.step, round.seq);
-    *sample.user_header_mut() =
-        TransitionHeader::new(stamp, layout, result.terminated, result.truncated, round.fallback_agents);
+    *sample.user_header_mut() = TransitionHeader::new(
+        stamp,
+        layout,
+        result.terminated,
+        result.truncated,
+        round.fallback_agents,
+        round.instance,
+    );
     let mut sample = sample.write_from_fn(|_| 0.0f32);
     let TransitionLayout { o, a, k, .. } = layout;
     let [s_obs, s_act, s_rew, s_next, s_legal, s_next_legal] = layout.split_mut(sample.payload_mut());
@@ -523,40 +593,47 @@ fn publish_transition(
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 fn finish(
-    run_dir: &Path,
+    files: &EnvFiles,
     rec: &mut RoundLatency,
     record: Recorder,
     tally: EnvTally,
     interrupted: bool,
     info: &RunInfo,
+    instance: usize,
+    steps_per_second: f64,
 ) -> Result<EnvReport> {
     rec.save()?;
     let returns = record.returns().to_vec();
     let env_steps = record.len() as u64;
     if !record.is_empty() {
         let g = &info.graph;
+        let instance_of = if g.env_instances > 1 {
+            format!(", env instance {instance} of {}", g.env_instances)
+        } else {
+            String::new()
+        };
         let ds = record.finish(
-            format!("online rollouts of macflow run {:016x} ({})", info.run_id, g.algo),
+            format!("online rollouts of macflow run {:016x} ({}{instance_of})", info.run_id, g.algo),
             g.seed,
             g.agent_obsk,
         )?;
-        ds.save(&run_dir.join("rollouts.safetensors"))?;
+        ds.save(&files.rollouts)?;
     }
     // The journal stays until the run is complete (the supervisor removes it): a resumed
     // run refills its learner's replay from it.
     let report = EnvReport {
+        instance,
         env_steps,
         episodes: returns.len() as u64,
         episode_returns: returns,
         fallback_actions: tally.fallback,
         stale_actions: tally.stale,
         transitions_published: tally.published,
+        steps_per_second,
         interrupted,
     };
-    crate::fsutil::atomic_write(
-        &run_dir.join("env_report.json"),
-        serde_json::to_string_pretty(&report)?.as_bytes(),
-    )?;
+    crate::fsutil::atomic_write(&files.report, serde_json::to_string_pretty(&report)?.as_bytes())?;
     Ok(report)
 }

@@ -10,12 +10,21 @@ use anyhow::{Context, Result, bail, ensure};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
+/// Most env instances a graph may run (`env_instances`).
+pub const MAX_ENV_INSTANCES: usize = 32;
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Graph {
     pub name: String,
     /// Environment id (`macflow env list`); the number of agents follows from it.
     pub env: String,
+    /// Env processes the online phase runs side by side (each with its own episodes,
+    /// seeds and rollout journal); each actor serves all of them in one batched forward
+    /// pass per round. They share the online steps: instance j steps the run's step
+    /// numbers j, j + k, j + 2k, ... (see [`Graph::run_step`]).
+    #[serde(default = "one")]
+    pub env_instances: usize,
     #[serde(default = "one")]
     pub agent_obsk: usize,
     /// Algorithm name (`macflow train --help`); it must deploy as one forward pass per agent.
@@ -276,6 +285,20 @@ impl Graph {
         Ok(env.spec().clone())
     }
 
+    /// Env instance `instance`'s share of the online steps: the run's step numbers
+    /// `instance + k·s` (k = `env_instances`) below `phases.online_steps`.
+    pub fn instance_steps(&self, instance: usize) -> usize {
+        let k = self.env_instances;
+        (self.phases.online_steps + k - 1 - instance) / k
+    }
+
+    /// The run's step number of env instance `instance`'s `local`-th step. The numbers
+    /// interleave the instances, so the learner's count of steps received, its pacing and
+    /// its update-to-data ratio are over all instances.
+    pub fn run_step(&self, instance: usize, local: u64) -> u64 {
+        local * self.env_instances as u64 + instance as u64
+    }
+
     /// Every check that needs no process: env, algorithm and its overrides, that the
     /// algorithm deploys to per-agent actors, phases, and the dataset (it must exist or be
     /// collectable, and fit the env). `file` names the graph in errors.
@@ -294,6 +317,21 @@ impl Graph {
             "{f}: phases: nothing to do (offline_steps = online_steps = 0)"
         );
         ensure!(self.runtime.action_deadline_ms > 0, "{f}: runtime.action_deadline_ms must be positive");
+        ensure!(
+            (1..=MAX_ENV_INSTANCES).contains(&self.env_instances),
+            "{f}: env_instances must be 1 to {MAX_ENV_INSTANCES}"
+        );
+        ensure!(
+            self.env_instances == 1 || !p.lockstep,
+            "{f}: env_instances = {} with phases.lockstep: lockstep orders one env's steps; use env_instances = 1",
+            self.env_instances
+        );
+        ensure!(
+            self.env_instances == 1 || self.hosts.is_empty(),
+            "{f}: env_instances = {} in a graph with [[hosts]]: the cross-host link relays one env's \
+             rollout journal; run several instances in a one-host graph",
+            self.env_instances
+        );
         self.check_hosts(file)?;
         let device = self.device().with_context(|| format!("{f}"))?;
         let overrides = self.algo_overrides().with_context(|| format!("{f}"))?;
@@ -477,5 +515,21 @@ mod tests {
         let w: Vec<u64> = (0..7).map(|s| p.lockstep_weights(s)).collect();
         assert_eq!(w, [0, 0, 0, 0, 4, 4, 8]);
         assert!(!p.lockstep, "lockstep is off unless asked for");
+    }
+
+    #[test]
+    fn env_instances_share_the_online_steps_in_turn() {
+        let mut g: Graph = toml::from_str(
+            "name = 'g'\nenv = 'mpe-spread'\nalgo = 'bc'\nout = 'runs'\nenv_instances = 3\n\
+             [phases]\noffline_steps = 0\nonline_steps = 10\n",
+        )
+        .unwrap();
+        // Instance 0 steps 0, 3, 6, 9; instance 1 steps 1, 4, 7; instance 2 steps 2, 5, 8.
+        let steps: Vec<Vec<u64>> =
+            (0..3).map(|j| (0..g.instance_steps(j) as u64).map(|s| g.run_step(j, s)).collect()).collect();
+        assert_eq!(steps, [vec![0, 3, 6, 9], vec![1, 4, 7], vec![2, 5, 8]]);
+        g.env_instances = 1;
+        assert_eq!(g.instance_steps(0), 10);
+        assert_eq!(g.run_step(0, 7), 7);
     }
 }

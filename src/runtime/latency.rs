@@ -180,6 +180,12 @@ impl Timeline {
         Self::open_file(run_dir.join("latency").join(TIMELINE_FILE))
     }
 
+    /// The timeline of env process `process` (`env` is [`TIMELINE_FILE`]; another env
+    /// instance `env_<j>` keeps `env_<j>.timeline.json` beside it).
+    pub fn open_for(run_dir: &Path, process: &str) -> Result<Self> {
+        Self::open_file(run_dir.join("latency").join(format!("{process}.timeline.json")))
+    }
+
     fn open_file(path: PathBuf) -> Result<Self> {
         let file: TimelineFile = read_json(&path)?.unwrap_or_default();
         let (open, hist) = match file.open {
@@ -454,7 +460,21 @@ pub struct Profile {
     /// (`rows_round_trip` on the sim host, `weights_round_trip` on the learner host).
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub bridge: BTreeMap<String, Summary>,
+    /// Per env instance that has reported: its online steps and their rate.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub env_throughput: Vec<EnvThroughput>,
+    /// Env instance 0's round trips over time, with the learner's events.
     pub timeline: RunTimeline,
+}
+
+/// One env instance's online steps (from its `env_report.json`).
+#[derive(Clone, Debug, Default, Serialize, serde::Deserialize)]
+pub struct EnvThroughput {
+    pub instance: usize,
+    pub env_steps: u64,
+    pub episodes: u64,
+    /// Over the process's last launch (a restarted env counts from its restart).
+    pub steps_per_second: f64,
 }
 
 /// Builds the profile of run `run_dir` from its histograms and timelines. Names follow
@@ -468,23 +488,38 @@ pub fn profile(run_dir: &Path) -> Result<Profile> {
     let mut latency: BTreeMap<String, AgentProfile> = BTreeMap::new();
     let mut learner = BTreeMap::new();
     let mut bridge = BTreeMap::new();
-    let mut parts: BTreeMap<String, BTreeMap<String, Summary>> = BTreeMap::new();
+    // Per agent and measure; the env instances' histograms (`env`, `env_1`, ...) of an
+    // agent are added up: its actor serves them all.
+    let mut hists: BTreeMap<String, BTreeMap<String, Histogram<u64>>> = BTreeMap::new();
+    let mut add = |agent: String, measure: String, h: Histogram<u64>| {
+        let slot = hists.entry(agent).or_default();
+        match slot.get_mut(&measure) {
+            Some(sum) => sum.add(&h).expect("histograms of one range"),
+            None => {
+                slot.insert(measure, h);
+            }
+        }
+    };
     for (process, name, h) in all {
         if process == "learner" {
             learner.insert(name, Summary::of(&h));
         } else if process == "bridge" {
             bridge.insert(name, Summary::of(&h));
-        } else if process == "env" {
+        } else if process == "env" || process.strip_prefix("env_").is_some_and(|j| j.parse::<usize>().is_ok())
+        {
             if let Some(rest) = name.strip_prefix("agent_")
                 && let Some((i, measure)) = rest.split_once('_')
             {
-                parts.entry(format!("agent_{i}")).or_default().insert(measure.to_string(), Summary::of(&h));
+                add(format!("agent_{i}"), measure.to_string(), h);
             }
         } else if let Some(i) = process.strip_prefix("actor_") {
-            parts.entry(format!("agent_{i}")).or_default().insert(name, Summary::of(&h));
+            add(format!("agent_{i}"), name, h);
         }
     }
+    let parts =
+        hists.into_iter().map(|(a, m)| (a, m.iter().map(|(k, h)| (k.clone(), Summary::of(h))).collect()));
     for (agent, p) in parts {
+        let p: BTreeMap<String, Summary> = p;
         let s = p.get("round_trip").cloned().unwrap_or_default();
         let mean = |n: &str| p.get(n).map_or(0.0, |x| x.mean_us);
         let breakdown =
@@ -502,7 +537,21 @@ pub fn profile(run_dir: &Path) -> Result<Profile> {
             },
         );
     }
-    Ok(Profile { latency, learner, bridge, timeline: RunTimeline::load(&dir)? })
+    let instances = super::graph::RunInfo::load(run_dir).map_or(1, |i| i.graph.env_instances);
+    let env_throughput = (0..instances)
+        .filter_map(|j| {
+            let f = super::env_node::EnvFiles::of(run_dir, j);
+            let text = std::fs::read_to_string(&f.report).ok()?;
+            let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+            Some(EnvThroughput {
+                instance: j,
+                env_steps: v.get("env_steps")?.as_u64()?,
+                episodes: v.get("episodes")?.as_u64()?,
+                steps_per_second: v.get("steps_per_second").and_then(|x| x.as_f64()).unwrap_or(f64::NAN),
+            })
+        })
+        .collect();
+    Ok(Profile { latency, learner, bridge, env_throughput, timeline: RunTimeline::load(&dir)? })
 }
 
 /// The table `macflow profile` and `macflow run` print.
@@ -534,6 +583,12 @@ pub fn table(p: &Profile) -> String {
     }
     for (name, l) in &p.bridge {
         s += &format!("cross-host {name}: p50 {:.0} µs, p99 {:.0} µs, n = {}\n", l.p50_us, l.p99_us, l.count);
+    }
+    for e in &p.env_throughput {
+        s += &format!(
+            "env instance {}: {} steps, {} episodes, {:.0} steps/s\n",
+            e.instance, e.env_steps, e.episodes, e.steps_per_second
+        );
     }
     let t = &p.timeline;
     if let Some(w) = t.round_trip.iter().max_by(|a, b| a.p99_us.total_cmp(&b.p99_us)) {

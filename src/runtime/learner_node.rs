@@ -16,6 +16,7 @@
 //! ended and every update owed has been made, and only once the journal holds every
 //! transition seen: a run resumed there (`macflow run --resume`) repeats the
 //! uninterrupted run exactly.
+use super::env_node::EnvFiles;
 use super::graph::{Phases, RunInfo};
 use super::latency::{LearnerEvents, Recorder as Latency};
 use super::messages::{EnvStatus, LearnerStatus, Topics, TransitionHeader, TransitionLayout, now_ns, phase};
@@ -50,9 +51,14 @@ pub struct LearnerState {
     pub online_updates: usize,
     pub weights_version: u64,
     pub eval_before: Option<EvalResult>,
-    /// Online transitions (env steps 0..transitions) the updates so far have seen.
+    /// Online transitions the updates so far have seen.
     #[serde(default)]
     pub transitions: u64,
+    /// Per env instance, how many of its transitions `transitions` counts: each instance's
+    /// are the first rows of its rollout journal. Empty in a state written before env
+    /// instances existed (one instance: `transitions`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub instance_transitions: Vec<u64>,
 }
 
 impl LearnerState {
@@ -72,6 +78,15 @@ impl LearnerState {
 
     pub fn updates(&self) -> u64 {
         (self.offline_updates + self.online_updates) as u64
+    }
+
+    /// Env instance `instance`'s transitions the checkpoint has seen.
+    pub fn transitions_of(&self, instance: usize) -> u64 {
+        match self.instance_transitions.get(instance) {
+            Some(&t) => t,
+            None if instance == 0 && self.instance_transitions.is_empty() => self.transitions,
+            None => 0,
+        }
     }
 }
 
@@ -240,20 +255,24 @@ struct LearnerPorts {
     node: Node<Ipc>,
     weights: WeightsPublisher,
     status: Publisher<Ipc, LearnerStatus, ()>,
-    env_status: Subscriber<Ipc, EnvStatus, ()>,
+    /// One per env instance.
+    env_status: Vec<Subscriber<Ipc, EnvStatus, ()>>,
 }
 
 impl LearnerPorts {
     fn open(info: &RunInfo, weights_len: usize, n_agents: usize) -> Result<Self> {
         let topics = Topics::of(info);
         let node = ports::node(&ports::node_name(info, "learner"))?;
+        let env_status = (0..info.graph.env_instances)
+            .map(|j| ix(ports::env_status(&node, &topics, j)?.subscriber_builder().create(), "env status"))
+            .collect::<Result<_>>()?;
         Ok(LearnerPorts {
             weights: WeightsPublisher::new(&node, &topics, info.run_id, weights_len, n_agents)?,
             status: ix(
                 ports::learner_status(&node, &topics)?.publisher_builder().create(),
                 "learner status",
             )?,
-            env_status: ix(ports::env_status(&node, &topics)?.subscriber_builder().create(), "env status")?,
+            env_status,
             node,
         })
     }
@@ -312,10 +331,14 @@ struct Online {
     duplicates: u64,
     /// Whether the last transition taken ended an episode (lockstep checkpoints go there).
     at_episode_end: bool,
-    env_finished: bool,
-    /// `(episode, seq)` of the last transition taken: the next one follows it when it is
-    /// the same episode's next step (its action is then the last one's next action).
-    last: Option<(u64, u64)>,
+    /// Per env instance: whether it has sent every step it was asked for.
+    env_finished: Vec<bool>,
+    /// Per env instance: `(episode, seq)` of its last transition taken. Its next one
+    /// follows it when it is the same episode's next step (`seq` + instances), whose action
+    /// is then the last one's next action.
+    last: Vec<Option<(u64, u64)>>,
+    /// Per env instance: its distinct transitions taken (a prefix of its journal).
+    instance_received: Vec<u64>,
     /// The algorithm's batches carry the data's next actions (ICQ's in-sample target).
     next_actions: bool,
 }
@@ -323,16 +346,18 @@ struct Online {
 impl Online {
     /// Takes one transition from the receiver: new ones into the replay, repeats counted.
     fn take(&mut self, (h, data): Transition) -> Result<()> {
-        let seq = h.stamp.seq as usize;
+        let (seq, j, k) = (h.stamp.seq as usize, h.instance as usize, self.last.len());
         ensure!(seq < self.seen.len(), "transition {seq} beyond online_steps {}", self.seen.len());
+        ensure!(j < k && seq % k == j, "transition {seq} from env instance {j} of {k}");
         match std::mem::replace(&mut self.seen[seq], RECEIVED) {
             0 => {
                 self.received += 1;
+                self.instance_received[j] += 1;
                 let (episode, seq) = (h.stamp.episode, h.stamp.seq);
-                let follows = self.last.is_some_and(|l| l == (episode, seq.wrapping_sub(1)));
-                self.replay.push(&data, h.terminal != 0, h.truncated != 0, follows);
+                let follows = self.last[j].is_some_and(|l| l == (episode, seq.wrapping_sub(k as u64)));
+                self.replay.push(&data, h.terminal != 0, h.truncated != 0, follows, j);
                 self.at_episode_end = h.terminal != 0 || h.truncated != 0;
-                self.last = Some((episode, seq));
+                self.last[j] = Some((episode, seq));
             }
             // The service's history repeats what the journal gave back.
             REFILLED => {}
@@ -354,6 +379,8 @@ impl Online {
 struct OnlineOutcome {
     interrupted: bool,
     received: u64,
+    /// Per env instance.
+    instance_received: Vec<u64>,
     duplicates: u64,
     refilled: u64,
     updates_per_second: f64,
@@ -406,10 +433,13 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
 
     let eval_after = if interrupted { None } else { Some(l.evaluate_and_log(EvalPhase::Online)?) };
     l.state.transitions = online.received;
+    l.state.instance_transitions = online.instance_received.clone();
     // Interrupted, a lockstep learner keeps its last (exactly resumable) checkpoint; any
-    // other keeps its progress if the journal holds what it has seen.
-    let journal = run_dir.join(super::env_node::JOURNAL);
-    if !interrupted || (!p.lockstep && journal_rows(&spec, &journal)? as u64 >= online.received) {
+    // other keeps its progress if the journals hold what it has seen.
+    let files = EnvFiles::all(run_dir, &g);
+    if !interrupted
+        || (!p.lockstep && journaled(&files, &spec, &online.instance_received, false, &ports.node)?)
+    {
         l.checkpoint()?;
     }
     l.lat.save()?;
@@ -490,27 +520,33 @@ fn online_phase(
     let layout = TransitionLayout::of(spec);
     let dims =
         crate::data::Dims { t: 0, n: layout.n, o: layout.o, a: layout.a, s: spec.state_dim, k: layout.k };
+    let g = &info.graph;
+    let k = g.env_instances;
     let mut on = Online {
-        replay: ReplayBuffer::new(layout, dims, p.replay_capacity),
+        replay: ReplayBuffer::new(layout, dims, p.replay_capacity, k),
         seen: vec![0u8; p.online_steps],
         received: 0,
         duplicates: 0,
         at_episode_end: false,
-        env_finished: false,
-        last: None,
+        env_finished: vec![false; k],
+        last: vec![None; k],
+        instance_received: vec![0; k],
         next_actions: l.algo.needs_next_actions(),
     };
-    let journal = l.run_dir.join(super::env_node::JOURNAL);
-    // A resumed learner takes back every transition the journal holds (a whole-run resume
-    // has cut it to the checkpoint's); the service's history adds any sent since.
-    let refilled =
-        if resumed { refill(&journal, spec, layout, &mut on.replay, &mut on.seen, &mut on.last)? } else { 0 };
-    ensure!(
-        refilled >= l.state.transitions,
-        "{} holds {refilled} transitions, fewer than the {} the checkpoint has seen",
-        journal.display(),
-        l.state.transitions
-    );
+    let files = EnvFiles::all(l.run_dir, g);
+    // A resumed learner takes back every transition the journals hold (a whole-run resume
+    // has cut each to the checkpoint's); the service's history adds any sent since.
+    let mut refilled = 0;
+    for (j, f) in files.iter().enumerate().filter(|_| resumed) {
+        let rows = refill(&f.journal, g, j, spec, layout, &mut on)?;
+        ensure!(
+            rows >= l.state.transitions_of(j),
+            "{} holds {rows} transitions, fewer than the {} the checkpoint has seen",
+            f.journal.display(),
+            l.state.transitions_of(j)
+        );
+        refilled += rows;
+    }
     on.received = refilled;
     on.at_episode_end = on.received == l.state.transitions;
     let stop = Arc::new(AtomicBool::new(false));
@@ -530,15 +566,17 @@ fn online_phase(
             }
             if checkpoint_due
                 && (!p.lockstep || (on.at_episode_end && !on.update_due(p, l.state.online_updates)))
-                && journaled(&journal, spec, on.received, p.lockstep, &ports.node)?
+                && journaled(&files, spec, &on.instance_received, p.lockstep, &ports.node)?
             {
                 l.state.transitions = on.received;
+                l.state.instance_transitions = on.instance_received.clone();
                 l.checkpoint()?;
                 checkpoint_due = false;
             }
             // Take every transition that has arrived; in lockstep, one, and only once the
             // updates owed to those before it are done (and a checkpoint due is written).
-            let mut wait = Duration::from_millis(if on.env_finished { 0 } else { 1 });
+            let all_finished = on.env_finished.iter().all(|&f| f);
+            let mut wait = Duration::from_millis(if all_finished { 0 } else { 1 });
             while !(p.lockstep
                 && (on.update_due(p, l.state.online_updates) || (checkpoint_due && on.at_episode_end)))
             {
@@ -549,8 +587,9 @@ fn online_phase(
                 }
                 wait = Duration::ZERO;
             }
-            on.env_finished |=
-                ports::newest(&ports.env_status, "env status")?.is_some_and(|s| s.finished != 0);
+            for (done, sub) in on.env_finished.iter_mut().zip(&ports.env_status) {
+                *done |= ports::newest(sub, "env status")?.is_some_and(|s| s.finished != 0);
+            }
             if on.update_due(p, l.state.online_updates) {
                 let offline = sampler.map(|s| (s, p.offline_fraction));
                 let batch = on.replay.sample(p.batch_size, offline, on.next_actions, &mut l.rng);
@@ -558,12 +597,13 @@ fn online_phase(
                 l.events.update(now_ns());
                 l.state.online_updates += 1;
                 l.state.transitions = on.received;
+                l.state.instance_transitions = on.instance_received.clone();
                 if l.state.online_updates.is_multiple_of(p.publish_every) {
                     ports.publish(l)?;
                 }
                 l.after_update(EvalPhase::Online)?;
                 checkpoint_due |= l.state.online_updates.is_multiple_of(p.checkpoint_every);
-            } else if on.env_finished && on.received as usize >= p.online_steps {
+            } else if on.env_finished.iter().all(|&f| f) && on.received as usize >= p.online_steps {
                 break;
             }
             if last_connect.elapsed() >= CONNECT_EVERY {
@@ -583,6 +623,7 @@ fn online_phase(
     Ok(OnlineOutcome {
         interrupted,
         received: on.received,
+        instance_received: on.instance_received,
         duplicates: on.duplicates,
         refilled,
         updates_per_second: (l.state.online_updates - updates_at_start) as f64 / seconds.max(1e-9),
@@ -614,42 +655,54 @@ fn restore(l: &mut Learner) -> Result<(bool, bool)> {
     Ok((true, restored))
 }
 
-/// Refills `replay` from the rollout journal, in order; returns the transitions taken.
+/// Refills the replay from env instance `instance`'s rollout journal, in order; returns
+/// the transitions taken. (Instances are refilled one after another, not interleaved as
+/// they arrived: the replay samples uniformly, so only which rows a full ring evicts
+/// first differs.)
 fn refill(
     journal: &Path,
+    g: &super::graph::Graph,
+    instance: usize,
     spec: &crate::env::EnvSpec,
     layout: TransitionLayout,
-    replay: &mut ReplayBuffer,
-    seen: &mut [u8],
-    last: &mut Option<(u64, u64)>,
+    on: &mut Online,
 ) -> Result<u64> {
-    // The journal's rows are consecutive steps; episodes are counted as the env counts
-    // them, so the first transition received after the refill links to the last row.
-    let (mut episode, mut follows) = (0u64, false);
-    let rows = read_journal(spec, journal, Some(seen.len()), |row| {
-        replay.push(&layout.from_journal_row(row), row.terminal, row.truncated, follows);
-        *last = Some((episode, last.map_or(0, |(_, s)| s + 1)));
+    // The journal's rows are the instance's consecutive steps; episodes are counted as
+    // the env counts them, so the first transition received after the refill links to the
+    // last row.
+    let (mut episode, mut follows, mut local) = (0u64, false, 0u64);
+    let rows = read_journal(spec, journal, Some(g.instance_steps(instance)), |row| {
+        on.replay.push(&layout.from_journal_row(row), row.terminal, row.truncated, follows, instance);
+        let seq = g.run_step(instance, local);
+        on.seen[seq as usize] = REFILLED;
+        on.last[instance] = Some((episode, seq));
+        local += 1;
         follows = !(row.terminal || row.truncated);
         if !follows {
             episode += 1;
         }
         Ok(())
     })?;
-    seen[..rows].fill(REFILLED);
+    on.instance_received[instance] = rows as u64;
     Ok(rows as u64)
 }
 
-/// Whether the rollout journal holds the first `transitions` transitions; in lockstep
-/// this waits for the env to journal them (it does so right after sending each).
+/// Whether each env instance's rollout journal holds its first `transitions[j]`
+/// transitions; with `wait` (lockstep) this waits for the env to journal them (it does so
+/// right after sending each).
 fn journaled(
-    journal: &Path,
+    files: &[EnvFiles],
     spec: &crate::env::EnvSpec,
-    transitions: u64,
+    transitions: &[u64],
     wait: bool,
     node: &Node<super::ports::Ipc>,
 ) -> Result<bool> {
     loop {
-        if journal_rows(spec, journal)? as u64 >= transitions {
+        let mut all = true;
+        for (f, &t) in files.iter().zip(transitions) {
+            all &= journal_rows(spec, &f.journal)? as u64 >= t;
+        }
+        if all {
             return Ok(true);
         }
         if !wait || ports::stop_requested(node, Duration::from_micros(200)) {
@@ -669,13 +722,14 @@ fn spawn_receiver(
 ) -> Result<(Receiver<Transition>, std::thread::JoinHandle<Result<()>>)> {
     let (tx, rx) = bounded::<Transition>(65_536);
     let (run_id, online_steps, topics) = (info.run_id, info.graph.phases.online_steps, Topics::of(info));
+    let instances = info.graph.env_instances;
     let node_name = ports::node_name(info, "learner-rx");
     let (ready_tx, ready_rx) = bounded::<Result<()>>(1);
     let handle = std::thread::spawn(move || -> Result<()> {
         let setup = (|| {
             let node = ports::node(&node_name)?;
             let sub = ix(
-                ports::transitions(&node, &topics, online_steps)?.subscriber_builder().create(),
+                ports::transitions(&node, &topics, online_steps, instances)?.subscriber_builder().create(),
                 "transition subscriber",
             )?;
             Ok::<_, anyhow::Error>((node, sub))

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 /// Bumped whenever a payload layout or a topic below changes; checked on every received
 /// header.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Widest observation a message holds (MA-MuJoCo Ant 2x4 with k = 1 has 63).
 pub const MAX_OBS: usize = 128;
@@ -146,6 +146,10 @@ pub struct TransitionHeader {
     pub _pad: [u8; 2],
     /// Bit i set: agent i's action was the deadline fallback, not the actor's.
     pub fallback_agents: u32,
+    /// The env instance that stepped it (`env_instances`); `stamp.episode` and
+    /// `stamp.step` count that instance's episodes, `stamp.seq` is the run's step number.
+    pub instance: u32,
+    pub _pad2: u32,
 }
 
 impl TransitionHeader {
@@ -156,6 +160,7 @@ impl TransitionHeader {
         terminal: bool,
         truncated: bool,
         fallback_agents: u32,
+        instance: usize,
     ) -> Self {
         stamp.sent_ns = now_ns();
         TransitionHeader {
@@ -168,6 +173,8 @@ impl TransitionHeader {
             truncated: truncated as u8,
             _pad: [0; 2],
             fallback_agents,
+            instance: instance as u32,
+            _pad2: 0,
         }
     }
 }
@@ -322,7 +329,8 @@ pub struct EnvStatus {
     pub stale_actions: u64,
     /// 1 once the env has produced every online step it was asked for.
     pub finished: u32,
-    pub _pad: u32,
+    /// The env instance this is the status of.
+    pub instance: u32,
 }
 
 /// Every service name of run `run_id`.
@@ -350,24 +358,27 @@ impl Topics {
         &self.prefix
     }
 
-    /// Agent i's observations (publish-subscribe, [`Observation`]).
-    pub fn observation(&self, agent: usize) -> String {
-        format!("{}/agent/{agent}/observation", self.prefix)
+    /// Agent i's observations from env instance `instance` (publish-subscribe,
+    /// [`Observation`]).
+    pub fn observation(&self, instance: usize, agent: usize) -> String {
+        format!("{}/instance/{instance}/agent/{agent}/observation", self.prefix)
     }
-    /// Wakes every actor once all agents' observations of a step are out (event): one
-    /// wake-up per step instead of one per agent; each actor then polls its own topic.
+    /// Wakes every actor once all agents' observations of a step of any env instance are
+    /// out (event): one wake-up per step instead of one per agent; each actor then polls
+    /// its own topics.
     pub fn observations_ready(&self) -> String {
         format!("{}/observations_ready", self.prefix)
     }
-    /// Agent i's actions (publish-subscribe, [`ActionMsg`]).
-    pub fn action(&self, agent: usize) -> String {
-        format!("{}/agent/{agent}/action", self.prefix)
+    /// Agent i's actions for env instance `instance` (publish-subscribe, [`ActionMsg`]).
+    pub fn action(&self, instance: usize, agent: usize) -> String {
+        format!("{}/instance/{instance}/agent/{agent}/action", self.prefix)
     }
-    /// Wakes the env when any action is out (event).
-    pub fn action_ready(&self) -> String {
-        format!("{}/action_ready", self.prefix)
+    /// Wakes env instance `instance` when any action for it is out (event).
+    pub fn action_ready(&self, instance: usize) -> String {
+        format!("{}/instance/{instance}/action_ready", self.prefix)
     }
-    /// Joint transitions, env → learner (publish-subscribe, `[f32]` with [`TransitionHeader`]).
+    /// Joint transitions, every env instance → learner (publish-subscribe, `[f32]` with
+    /// [`TransitionHeader`]; one publisher per instance).
     pub fn transitions(&self) -> String {
         format!("{}/transitions", self.prefix)
     }
@@ -378,8 +389,9 @@ impl Topics {
     pub fn learner_status(&self) -> String {
         format!("{}/learner_status", self.prefix)
     }
-    pub fn env_status(&self) -> String {
-        format!("{}/env_status", self.prefix)
+    /// Env instance `instance`'s progress (latest value, [`EnvStatus`]).
+    pub fn env_status(&self, instance: usize) -> String {
+        format!("{}/instance/{instance}/env_status", self.prefix)
     }
 }
 
@@ -534,8 +546,9 @@ mod tests {
     #[test]
     fn topics_are_namespaced_by_run() {
         let (a, b) = (Topics::new(1), Topics::new(2));
-        assert_ne!(a.observation(0), b.observation(0));
-        assert_eq!(a.action(3), "macflow/0000000000000001/agent/3/action");
+        assert_ne!(a.observation(0, 0), b.observation(0, 0));
+        assert_ne!(a.observation(0, 0), a.observation(1, 0), "instances stay apart");
+        assert_eq!(a.action(2, 3), "macflow/0000000000000001/instance/2/agent/3/action");
     }
 
     #[test]

@@ -98,9 +98,15 @@ pub fn live_nodes_of(info: &super::graph::RunInfo) -> usize {
     live
 }
 
-/// Agent i's observations: the newest one is kept for a (re)starting actor.
-pub fn observation(node: &Node<Ipc>, t: &Topics, agent: usize) -> Result<PortFactory<Ipc, Observation, ()>> {
-    let s = t.observation(agent);
+/// Agent i's observations from env instance `instance`: the newest one is kept for a
+/// (re)starting actor.
+pub fn observation(
+    node: &Node<Ipc>,
+    t: &Topics,
+    instance: usize,
+    agent: usize,
+) -> Result<PortFactory<Ipc, Observation, ()>> {
+    let s = t.observation(instance, agent);
     ix(
         node.service_builder(&name(&s)?)
             .publish_subscribe::<Observation>()
@@ -113,9 +119,14 @@ pub fn observation(node: &Node<Ipc>, t: &Topics, agent: usize) -> Result<PortFac
     )
 }
 
-/// Agent i's actions.
-pub fn action(node: &Node<Ipc>, t: &Topics, agent: usize) -> Result<PortFactory<Ipc, ActionMsg, ()>> {
-    let s = t.action(agent);
+/// Agent i's actions for env instance `instance`.
+pub fn action(
+    node: &Node<Ipc>,
+    t: &Topics,
+    instance: usize,
+    agent: usize,
+) -> Result<PortFactory<Ipc, ActionMsg, ()>> {
+    let s = t.action(instance, agent);
     ix(
         node.service_builder(&name(&s)?)
             .publish_subscribe::<ActionMsg>()
@@ -139,12 +150,13 @@ pub fn transition_history(online_steps: usize) -> usize {
     online_steps.clamp(1, 16_384)
 }
 
-/// Joint transitions env → learner, keeping [`transition_history`] of them for a
-/// restarted learner.
+/// Joint transitions env instances → learner, keeping [`transition_history`] of them (per
+/// instance) for a restarted learner.
 pub fn transitions(
     node: &Node<Ipc>,
     t: &Topics,
     online_steps: usize,
+    instances: usize,
 ) -> Result<PortFactory<Ipc, [f32], TransitionHeader>> {
     let history = transition_history(online_steps);
     let s = t.transitions();
@@ -154,7 +166,7 @@ pub fn transitions(
             .user_header::<TransitionHeader>()
             .history_size(history)
             .subscriber_max_buffer_size(history.max(1))
-            .max_publishers(PORTS_PER_SIDE)
+            .max_publishers(instances + PORTS_PER_SIDE)
             .max_subscribers(PORTS_PER_SIDE)
             .open_or_create(),
         format!("service {s}"),
@@ -219,6 +231,6 @@ pub fn learner_status(node: &Node<Ipc>, t: &Topics) -> Result<PortFactory<Ipc, L
     latest(node, &t.learner_status())
 }
 
-pub fn env_status(node: &Node<Ipc>, t: &Topics) -> Result<PortFactory<Ipc, EnvStatus, ()>> {
-    latest(node, &t.env_status())
+pub fn env_status(node: &Node<Ipc>, t: &Topics, instance: usize) -> Result<PortFactory<Ipc, EnvStatus, ()>> {
+    latest(node, &t.env_status(instance))
 }

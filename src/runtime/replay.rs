@@ -20,14 +20,16 @@ pub struct ReplayBuffer {
     has_next: Vec<bool>,
     /// Rows with `has_next`.
     with_next: usize,
-    /// The row of the last push, while it waits for its successor.
-    waiting: Option<usize>,
+    /// Per stream (env instance), the row of its last push, while it waits for its
+    /// successor.
+    waiting: Vec<Option<usize>>,
     pushed: usize,
     dims: Dims,
 }
 
 impl ReplayBuffer {
-    pub fn new(layout: TransitionLayout, dims: Dims, capacity: usize) -> Self {
+    /// A ring of `capacity` transitions fed by `streams` env instances.
+    pub fn new(layout: TransitionLayout, dims: Dims, capacity: usize, streams: usize) -> Self {
         assert!(capacity > 0, "replay capacity must be positive");
         ReplayBuffer {
             layout,
@@ -37,7 +39,7 @@ impl ReplayBuffer {
             next_actions: Vec::new(),
             has_next: Vec::new(),
             with_next: 0,
-            waiting: None,
+            waiting: vec![None; streams.max(1)],
             pushed: 0,
             dims,
         }
@@ -56,20 +58,27 @@ impl ReplayBuffer {
         self.with_next
     }
 
-    /// Stores one transition (`data` in [`TransitionLayout`] order), evicting the oldest
-    /// once full. `follows`: it is the successor, in the same episode, of the transition
-    /// pushed before it, whose next action it therefore gives.
-    pub fn push(&mut self, data: &[f32], terminal: bool, truncated: bool, follows: bool) {
+    /// Stores one transition (`data` in [`TransitionLayout`] order) of env instance
+    /// `stream`, evicting the oldest once full. `follows`: it is the successor, in the same
+    /// episode, of the transition that stream pushed before it, whose next action it
+    /// therefore gives.
+    pub fn push(&mut self, data: &[f32], terminal: bool, truncated: bool, follows: bool, stream: usize) {
         let (w, na) = (self.layout.len(), self.layout.n * self.layout.a);
         assert_eq!(data.len(), w, "transition width");
         let actions = &self.layout.split(data)[1];
-        if let Some(prev) = self.waiting.take()
+        if let Some(prev) = self.waiting[stream].take()
             && follows
         {
             self.next_actions[prev * na..(prev + 1) * na].copy_from_slice(actions);
             self.set_has_next(prev, true);
         }
         let i = self.pushed % self.capacity;
+        // The row evicted may be another stream's, still waiting for its successor.
+        for wait in &mut self.waiting {
+            if *wait == Some(i) {
+                *wait = None;
+            }
+        }
         if self.rows.len() < self.capacity * w {
             self.rows.extend_from_slice(data);
             self.terminal.push(0.0);
@@ -82,7 +91,7 @@ impl ReplayBuffer {
         self.terminal[i] = terminal as u8 as f32;
         // A terminal transition bootstraps from nothing: its next action is known (zeros).
         self.set_has_next(i, terminal);
-        self.waiting = (!terminal && !truncated).then_some(i);
+        self.waiting[stream] = (!terminal && !truncated).then_some(i);
         self.pushed += 1;
     }
 
@@ -193,10 +202,10 @@ mod tests {
     fn ring_evicts_oldest_and_samples_whole_transitions() {
         let layout = TransitionLayout { n: 1, o: 1, a: 1, k: 0 };
         let dims = Dims { t: 0, n: 1, o: 1, a: 1, s: 0, k: 0 };
-        let mut r = ReplayBuffer::new(layout, dims, 2);
+        let mut r = ReplayBuffer::new(layout, dims, 2, 1);
         for x in 0..3 {
             let x = x as f32;
-            r.push(&[x, 10.0 + x, 20.0 + x, 30.0 + x], x == 2.0, false, true);
+            r.push(&[x, 10.0 + x, 20.0 + x, 30.0 + x], x == 2.0, false, true, 0);
         }
         assert_eq!(r.len(), 2);
         let b = r.sample(50, None, false, &mut ChaCha8Rng::seed_from_u64(0));
@@ -213,7 +222,7 @@ mod tests {
     fn next_actions_are_the_successors_within_an_episode() {
         let layout = TransitionLayout { n: 1, o: 1, a: 1, k: 0 };
         let dims = Dims { t: 0, n: 1, o: 1, a: 1, s: 0, k: 0 };
-        let mut r = ReplayBuffer::new(layout, dims, 8);
+        let mut r = ReplayBuffer::new(layout, dims, 8, 1);
         // Episode 0: obs 0, 1, 2 (2 terminal); episode 1: 3, 4 (4 truncated); episode 2: 5.
         let row = |x: f32| [x, 10.0 + x, 0.0, 0.0];
         for (x, terminal, truncated, follows) in [
@@ -224,7 +233,7 @@ mod tests {
             (4.0, false, true, true),
             (5.0, false, false, false),
         ] {
-            r.push(&row(x), terminal, truncated, follows);
+            r.push(&row(x), terminal, truncated, follows, 0);
         }
         // 0 and 1 have their successors, 2 is terminal, 3 has 4; 4 (truncated) never
         // gets one and 5 waits.
@@ -243,9 +252,40 @@ mod tests {
         }
         assert_eq!(b.obs.len(), 200);
         // A push that does not follow (a restarted env's first step) links nothing.
-        r.push(&row(6.0), false, false, false);
+        r.push(&row(6.0), false, false, false, 0);
         assert_eq!(r.len_with_next_actions(), 4);
-        r.push(&row(7.0), false, false, true);
+        r.push(&row(7.0), false, false, true, 0);
         assert_eq!(r.len_with_next_actions(), 5);
+    }
+
+    #[test]
+    fn next_actions_link_within_each_env_instance_when_their_steps_interleave() {
+        let layout = TransitionLayout { n: 1, o: 1, a: 1, k: 0 };
+        let dims = Dims { t: 0, n: 1, o: 1, a: 1, s: 0, k: 0 };
+        let mut r = ReplayBuffer::new(layout, dims, 8, 2);
+        let row = |x: f32| [x, 10.0 + x, 0.0, 0.0];
+        // Instance 0 steps 0, 2, 4 (one episode); instance 1 steps 1, 3 (3 ends it).
+        for (x, stream, terminal, follows) in [
+            (0.0, 0, false, false),
+            (1.0, 1, false, false),
+            (2.0, 0, false, true),
+            (3.0, 1, true, true),
+            (4.0, 0, false, true),
+        ] {
+            r.push(&row(x), terminal, false, follows, stream);
+        }
+        // 0 → 2, 2 → 4, 1 → 3, 3 terminal; 4 waits.
+        assert_eq!(r.len_with_next_actions(), 4);
+        let b = r.sample(100, None, true, &mut ChaCha8Rng::seed_from_u64(2));
+        for (&obs, &next) in b.obs.iter().zip(b.next_actions.as_ref().unwrap()) {
+            let want = match obs {
+                0.0 => 12.0,
+                1.0 => 13.0,
+                2.0 => 14.0,
+                3.0 => 0.0,
+                x => panic!("row {x} has no next action"),
+            };
+            assert_eq!(next, want, "row {obs}");
+        }
     }
 }

@@ -7,6 +7,7 @@
 //!
 //! Every process is told only the run directory; `run.json` there holds the run id
 //! (which namespaces every service name) and the graph.
+use super::env_node::EnvFiles;
 use super::graph::{Graph, RunInfo, Side};
 use super::latency;
 use super::messages::{EnvStatus, LearnerStatus, Topics, phase};
@@ -48,12 +49,19 @@ pub struct RunReport {
     /// A host of a multi-host graph: the cross-host round trips its bridge measured.
     #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
     pub bridge_latency: std::collections::BTreeMap<String, latency::Summary>,
+    /// Per env instance: its online steps and their rate.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub env_throughput: Vec<latency::EnvThroughput>,
     /// A host of a multi-host graph: `bridge_report.json`.
     #[serde(default, skip_serializing_if = "serde_json::Value::is_null")]
     pub bridge_report: serde_json::Value,
     pub eval_return_before: Option<f64>,
     pub eval_return_after: Option<f64>,
+    /// Env instance 0's `env_report.json` (the run's one env, unless `env_instances` > 1).
     pub env_report: serde_json::Value,
+    /// With `env_instances` > 1: every instance's report, instance 0 first.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub env_reports: Vec<serde_json::Value>,
     pub learner_report: serde_json::Value,
     pub restarts: Vec<Restart>,
     pub dead_nodes_cleaned: usize,
@@ -292,25 +300,32 @@ pub fn resume(run_dir: &Path, progress: bool) -> Result<RunReport> {
         std::thread::sleep(POLL);
     }
     let spec = info.graph.env_spec()?;
-    let journal = run_dir.join(super::env_node::JOURNAL);
     let state = super::learner_node::LearnerState::load(run_dir)?;
     if let Some(host) = info.host.clone() {
         return resume_host(run_dir, info, &host, progress);
     }
-    match &state {
-        Some(s) if journal.exists() => {
-            crate::data::collect::truncate_journal(&spec, &journal, s.transitions as usize)
-                .context("resume: the rollout journal is behind the learner's checkpoint")?
+    let files = EnvFiles::all(run_dir, &info.graph);
+    for (j, f) in files.iter().enumerate() {
+        let journal = &f.journal;
+        match &state {
+            Some(s) if journal.exists() => {
+                crate::data::collect::truncate_journal(&spec, journal, s.transitions_of(j) as usize)
+                    .with_context(|| {
+                        format!("resume: {} is behind the learner's checkpoint", journal.display())
+                    })?
+            }
+            Some(s) if s.transitions_of(j) > 0 => bail!(
+                "resume: {} is missing, but the learner's checkpoint has seen {} of its transitions",
+                journal.display(),
+                s.transitions_of(j)
+            ),
+            // No online data behind the checkpoint: the online phase starts afresh.
+            _ => remove_if_present(journal)?,
         }
-        Some(s) if s.transitions > 0 => bail!(
-            "resume: {} is missing, but the learner's checkpoint has seen {} transitions",
-            journal.display(),
-            s.transitions
-        ),
-        // No online data behind the checkpoint: the online phase starts afresh.
-        _ => remove_if_present(&journal)?,
+        remove_if_present(&f.rollouts)?;
+        remove_if_present(&f.report)?;
     }
-    for stale in ["rollouts.safetensors", "env_report.json", "learner_report.json", "report.json"] {
+    for stale in ["learner_report.json", "report.json"] {
         remove_if_present(&run_dir.join(stale))?;
     }
     let dead_nodes_cleaned = clean_stale();
@@ -385,7 +400,10 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
 
     let node = ports::node(&ports::node_name(&info, "supervisor"))?;
     let topics = Topics::of(&info);
-    let env_status = ix(ports::env_status(&node, &topics)?.subscriber_builder().create(), "env status")?;
+    let env_files = EnvFiles::all(&run_dir, &graph);
+    let env_status = (0..graph.env_instances)
+        .map(|j| ix(ports::env_status(&node, &topics, j)?.subscriber_builder().create(), "env status"))
+        .collect::<Result<Vec<_>>>()?;
     let learner_status =
         ix(ports::learner_status(&node, &topics)?.subscriber_builder().create(), "learner status")?;
     let dir = run_dir.display().to_string();
@@ -395,7 +413,6 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
         }
         args
     };
-    let env_resumes = run_dir.join(super::env_node::JOURNAL).exists();
     let (learner_here, sim_here) = match side {
         None => (true, true),
         Some(Side::Learner) => (true, false),
@@ -407,8 +424,12 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
         procs.push(spawn(&bin_dir, &run_dir, "learner", "macflow-learner", args)?);
     }
     if sim_here {
-        let env_args = with_resume(vec!["--run-dir".into(), dir.clone()], env_resumes);
-        procs.push(spawn(&bin_dir, &run_dir, "env", "macflow-env", env_args)?);
+        for (j, f) in env_files.iter().enumerate() {
+            let args = vec!["--run-dir".into(), dir.clone(), "--instance".into(), j.to_string()];
+            // An instance whose journal exists continues it.
+            let args = with_resume(args, f.journal.exists());
+            procs.push(spawn(&bin_dir, &run_dir, &f.process, "macflow-env", args)?);
+        }
         for i in 0..n {
             let args = vec!["--run-dir".into(), dir.clone(), "--agent".into(), i.to_string()];
             procs.push(spawn(&bin_dir, &run_dir, &format!("actor_{i}"), "macflow-actor", args)?);
@@ -436,7 +457,7 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
     } else {
         indicatif::ProgressBar::hidden()
     };
-    let (mut es, mut ls) = (EnvStatus::default(), LearnerStatus::default());
+    let (mut es, mut ls) = (vec![EnvStatus::default(); env_status.len()], LearnerStatus::default());
     let mut restarts = Vec::new();
     let mut interrupted = false;
     let mut last_seen = Instant::now();
@@ -452,7 +473,9 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
             interrupted = true;
             break None;
         }
-        es = ports::newest(&env_status, "env status")?.unwrap_or(es);
+        for (e, sub) in es.iter_mut().zip(&env_status) {
+            *e = ports::newest(sub, "env status")?.unwrap_or(*e);
+        }
         ls = ports::newest(&learner_status, "learner status")?.unwrap_or(ls);
         let mut fatal = None;
         for p in procs.iter_mut().filter(|p| !p.done) {
@@ -471,14 +494,15 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
                 ));
                 break;
             }
-            // The learner resumes from its checkpoint, the env from its rollout journal.
+            // The learner resumes from its checkpoint, an env from its rollout journal.
+            let is_env = env_files.iter().any(|f| f.process == p.name);
             let mut args = p.args.clone();
-            if matches!(p.name.as_str(), "learner" | "env") && !args.contains(&"--resume".to_string()) {
+            if (p.name == "learner" || is_env) && !args.contains(&"--resume".to_string()) {
                 args.push("--resume".into());
             }
             let bin = match p.name.as_str() {
                 "learner" => "macflow-learner",
-                "env" => "macflow-env",
+                _ if is_env => "macflow-env",
                 "bridge" => "macflow-bridge",
                 _ => "macflow-actor",
             };
@@ -499,7 +523,7 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
         if finishers.iter().all(|f| procs.iter().any(|p| p.name == *f && p.done)) {
             break None; // the run (this host's share) is complete
         }
-        if let Some(msg) = rate.line(&es, &ls) {
+        if let Some(msg) = rate.line(&combined(&es), &ls) {
             // Long runs outlive terminals: the line also goes to the run's status.log.
             if last_logged.elapsed() >= STATUS_LOG_EVERY {
                 status_log
@@ -519,10 +543,25 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
     }
     let report = summarize(&run_dir, &info, restarts, dead_nodes_cleaned, interrupted, resumed, start)?;
     if !report.interrupted {
-        // Complete: the rollouts file holds every journaled row.
-        remove_if_present(&run_dir.join(super::env_node::JOURNAL))?;
+        // Complete: the rollouts files hold every journaled row.
+        for f in &env_files {
+            remove_if_present(&f.journal)?;
+        }
     }
     Ok(report)
+}
+
+/// The env instances' statuses as one: steps, episodes and fallbacks summed, the last
+/// return instance 0's.
+fn combined(statuses: &[EnvStatus]) -> EnvStatus {
+    let mut all = statuses[0];
+    for s in &statuses[1..] {
+        all.env_steps += s.env_steps;
+        all.episodes += s.episodes;
+        all.fallback_actions += s.fallback_actions;
+        all.stale_actions += s.stale_actions;
+    }
+    all
 }
 
 /// Status line state: rates over the last interval.
@@ -649,7 +688,9 @@ fn summarize(
     resumed: bool,
     start: Instant,
 ) -> Result<RunReport> {
-    let env_report = read_json(&run_dir.join("env_report.json"));
+    let env_reports: Vec<serde_json::Value> =
+        EnvFiles::all(run_dir, &info.graph).iter().map(|f| read_json(&f.report)).collect();
+    let env_report = env_reports[0].clone();
     let learner_report = read_json(&run_dir.join("learner_report.json"));
     let prof = write_profile(run_dir)?;
     let eval = |k: &str| learner_report.get(k).and_then(|e| e.get("mean_return")).and_then(|v| v.as_f64());
@@ -662,6 +703,7 @@ fn summarize(
         latency: prof.latency,
         learner_latency: prof.learner,
         bridge_latency: prof.bridge,
+        env_throughput: prof.env_throughput,
         bridge_report: read_json(&run_dir.join("bridge_report.json")),
         eval_return_before: eval("eval_before"),
         eval_return_after: eval("eval_after"),
@@ -672,6 +714,7 @@ fn summarize(
                 false => learner_report.get("interrupted").and_then(|v| v.as_bool()).unwrap_or(true),
             },
         env_report,
+        env_reports: if env_reports.len() > 1 { env_reports } else { vec![] },
         learner_report,
         restarts,
         dead_nodes_cleaned,
