@@ -5,6 +5,7 @@
 //! killed mid-run; a lockstep graph split across hosts repeats the one-machine run.
 mod common;
 use common::pids;
+use macflow::runtime::env_node::EnvFiles;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -184,6 +185,37 @@ fn a_graph_split_across_two_hosts_runs_to_the_end_over_zenoh() {
     assert_eq!(sr["restarts"].as_array().unwrap().len(), 0, "{sr}");
     assert!(out.contains("cross-host weights_round_trip"), "{out}");
     assert_eq!(json(&learner.join("run.json"))["run_id"], json(&sim.join("run.json"))["run_id"]);
+    assert!(pids(&[&dir.path().display().to_string()]).is_empty());
+}
+
+/// Two env instances on the sim host: each instance's journal crosses as its own row
+/// stream, the learner host keeps a copy of each, and every transition arrives once.
+#[test]
+fn two_env_instances_on_the_sim_host_each_cross_to_the_learner_host() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = split_graph(dir.path(), 300, "");
+    let text = std::fs::read_to_string(&graph).unwrap().replace("seed = 3", "seed = 3\nenv_instances = 2");
+    std::fs::write(&graph, text).unwrap();
+    let (learner, sim) = (dir.path().join("learner"), dir.path().join("sim"));
+    let learner_host = host(&graph, "learner", &learner);
+    let sim_host = host(&graph, "sim", &sim);
+    finish(learner_host, "learner");
+    let out = finish(sim_host, "sim");
+    let learned = json(&learner.join("learner_report.json"));
+    assert_eq!(learned["transitions_received"], 300, "{learned}");
+    assert_eq!(learned["duplicate_transitions"], 0, "{learned}");
+    assert_eq!(learned["interrupted"], false, "{learned}");
+    for j in 0..2 {
+        let (on_sim, on_learner) = (EnvFiles::of(&sim, j), EnvFiles::of(&learner, j));
+        assert_eq!(json(&on_sim.report)["transitions_published"], 150, "instance {j}");
+        let rollouts = macflow::data::Dataset::load(&on_sim.rollouts).unwrap();
+        assert_eq!(rollouts.meta.transitions, 150, "instance {j}");
+        // The learner host's copy of each journal goes once the run is complete.
+        assert!(!on_learner.journal.exists(), "instance {j}");
+    }
+    let lr = json(&learner.join("report.json"));
+    assert_eq!(lr["bridge_report"]["rows"], 300, "{lr}");
+    assert!(out.contains("env instance 1: 150 steps"), "{out}");
     assert!(pids(&[&dir.path().display().to_string()]).is_empty());
 }
 

@@ -5,7 +5,7 @@
 //!
 //! | service | from → to | on the link | if the link drops |
 //! | --- | --- | --- | --- |
-//! | transitions | env (sim host) → learner | the env's rollout journal rows ([`LinkRows`]) | resent from the journal past the learner host's ack |
+//! | transitions | envs (sim host) → learner | each env instance's rollout journal rows ([`LinkRows`]) | resent from that journal past the learner host's ack of it |
 //! | weights | learner → actors (sim host) | each version once per host ([`LinkWeights`]) | the newest version is resent; versions a reconnect skipped are counted |
 //! | learner status | learner → env, supervisor | latest value | repeated every [`LINK_ACK_EVERY`] |
 //! | env status | env → learner, supervisor | latest value | repeated every [`LINK_ACK_EVERY`] |
@@ -20,6 +20,7 @@
 //!
 //! The hop is measured as a round trip on the sender's clock (each ack echoes the send
 //! time of the last message it covers), so the hosts' clocks need not agree.
+use super::env_node::EnvFiles;
 use super::graph::{HostSpec, RunInfo, Side};
 use super::latency::Recorder as Latency;
 use super::messages::{
@@ -193,14 +194,17 @@ fn learner_side(
     let (topics, link) = (Topics::of(info), Link::new(info.run_id));
     let g = &info.graph;
     let layout = TransitionLayout::of(spec);
+    let instances = g.env_instances;
     let transitions = ix(
-        ports::transitions(node, &topics, g.phases.online_steps, 1)?
+        ports::transitions(node, &topics, g.phases.online_steps, instances)?
             .publisher_builder()
             .initial_max_slice_len(layout.len())
             .create(),
         "transition publisher",
     )?;
-    let env_status = ix(ports::env_status(node, &topics, 0)?.publisher_builder().create(), "env status")?;
+    let env_status = (0..instances)
+        .map(|j| ix(ports::env_status(node, &topics, j)?.publisher_builder().create(), "env status"))
+        .collect::<Result<Vec<_>>>()?;
     let weights = ix(
         ports::weights(node, &topics, spec.n_agents())?.subscriber_builder().create(),
         "weights subscriber",
@@ -222,7 +226,11 @@ fn learner_side(
         .wait()
         .map_err(|e| anyhow::anyhow!("declare the run-info queryable: {e}"))?;
 
-    let mut mirror = Mirror::open(run_dir, spec, layout, info.run_id)?;
+    let mut mirrors = EnvFiles::all(run_dir, g)
+        .iter()
+        .enumerate()
+        .map(|(j, f)| Mirror::open(&f.journal, spec, layout, info, j))
+        .collect::<Result<Vec<_>>>()?;
     let mut report = BridgeReport { side: "learner".into(), ..Default::default() };
     let mut last_weights: Option<LinkWeights> = None;
     let (mut acked, mut status) = (LinkAck::default(), Latest::<LearnerStatus>::default());
@@ -239,18 +247,25 @@ fn learner_side(
                 .wait()
                 .map_err(|e| anyhow::anyhow!("reply run info: {e}"))?;
         }
-        let (mut echo, out_of_order) = (0, report.rows_out_of_order);
+        let mut echo = 0;
+        let mut gaps = vec![false; instances];
         for m in drain::<LinkRows>(&rows_in, "journal rows")? {
             ensure!(
                 m.protocol == PROTOCOL_VERSION && m.run_id == info.run_id,
                 "journal rows of another run or build"
             );
-            mirror.take(&m, &transitions, &mut report)?;
+            let j = m.instance as usize;
+            ensure!(j < instances, "journal rows of env instance {j}; the graph runs {instances}");
+            let out_of_order = report.rows_out_of_order;
+            mirrors[j].take(&m, &transitions, &mut report)?;
+            gaps[j] |= report.rows_out_of_order > out_of_order;
             echo = m.sent_ns;
             busy = true;
         }
         for s in drain::<EnvStatus>(&env_status_in, "env status")? {
-            ix(env_status.send_copy(s), "env status")?;
+            let j = s.instance as usize;
+            ensure!(j < instances, "the status of env instance {j}; the graph runs {instances}");
+            ix(env_status[j].send_copy(s), "env status")?;
         }
         for a in drain::<LinkAck>(&sim_ack, "sim ack")? {
             if a.echo_ns > 0 {
@@ -285,9 +300,9 @@ fn learner_side(
             let ack = LinkAck {
                 protocol: PROTOCOL_VERSION,
                 run_id: info.run_id,
-                rows: mirror.rows,
+                rows: mirrors.iter().map(|m| m.rows).collect(),
                 echo_ns: echo,
-                gap: report.rows_out_of_order > out_of_order,
+                gaps,
                 ..Default::default()
             };
             put(&ack_out, &ack, "ack")?;
@@ -316,12 +331,17 @@ fn learner_side(
     Ok(report)
 }
 
-/// The learner host's copy of the env's journal, and the transitions it publishes from it.
+/// The learner host's copy of one env instance's journal, and the transitions it
+/// publishes from it.
 struct Mirror {
     file: std::fs::File,
     spec: EnvSpec,
     layout: TransitionLayout,
     run_id: u64,
+    instance: usize,
+    /// Env instances of the graph: row r of this journal is the run's step
+    /// `r · instances + instance`.
+    instances: usize,
     /// Rows held: the next row to take.
     rows: u64,
     episode: u64,
@@ -329,12 +349,17 @@ struct Mirror {
 }
 
 impl Mirror {
-    /// The journal in `run_dir` (a restarted bridge picks up what its predecessor took;
-    /// a torn last row is cut).
-    fn open(run_dir: &Path, spec: &EnvSpec, layout: TransitionLayout, run_id: u64) -> Result<Self> {
-        let path = run_dir.join(super::env_node::JOURNAL);
+    /// The journal at `path` (a restarted bridge picks up what its predecessor took; a
+    /// torn last row is cut).
+    fn open(
+        path: &Path,
+        spec: &EnvSpec,
+        layout: TransitionLayout,
+        info: &RunInfo,
+        instance: usize,
+    ) -> Result<Self> {
         let (mut episode, mut step) = (0, 0);
-        let rows = read_journal(spec, &path, None, |row| {
+        let rows = read_journal(spec, path, None, |row| {
             step += 1;
             if row.terminal || row.truncated {
                 (episode, step) = (episode + 1, 0);
@@ -344,11 +369,21 @@ impl Mirror {
         let file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
-            .open(&path)
+            .open(path)
             .with_context(|| format!("open {}", path.display()))?;
         file.set_len((rows * journal_row_bytes(spec)) as u64)
             .with_context(|| format!("trim {}", path.display()))?;
-        Ok(Mirror { file, spec: spec.clone(), layout, run_id, rows: rows as u64, episode, step })
+        Ok(Mirror {
+            file,
+            spec: spec.clone(),
+            layout,
+            run_id: info.run_id,
+            instance,
+            instances: info.graph.env_instances,
+            rows: rows as u64,
+            episode,
+            step,
+        })
     }
 
     /// Each row that is the next one: published to the learner, then journaled (a crash
@@ -368,10 +403,11 @@ impl Mirror {
                 report.rows_out_of_order += 1;
             } else {
                 let mut sample = ix(transitions.loan_slice_uninit(self.layout.len()), "loan transition")?;
-                let stamp = Stamp::new(self.run_id, 0, self.episode, self.step, seq);
+                let run_step = seq * self.instances as u64 + self.instance as u64;
+                let stamp = Stamp::new(self.run_id, 0, self.episode, self.step, run_step);
                 // The journal does not record which actions were the deadline's.
                 *sample.user_header_mut() =
-                    TransitionHeader::new(stamp, self.layout, row.terminal, row.truncated, 0, 0);
+                    TransitionHeader::new(stamp, self.layout, row.terminal, row.truncated, 0, self.instance);
                 let data = self.layout.from_journal_row(row);
                 ix(sample.write_from_slice(&data).send(), "send transition")?;
                 self.file.write_all(bytes).context("append to the learner host's journal")?;
@@ -404,25 +440,24 @@ fn sim_side(
     let mut weights: Option<Publisher<Ipc, [f32], WeightsHeader>> = None;
     let learner_status =
         ix(ports::learner_status(node, &topics)?.publisher_builder().create(), "learner status")?;
-    let env_status = ix(ports::env_status(node, &topics, 0)?.subscriber_builder().create(), "env status")?;
+    let instances = info.graph.env_instances;
+    let env_status = (0..instances)
+        .map(|j| ix(ports::env_status(node, &topics, j)?.subscriber_builder().create(), "env status"))
+        .collect::<Result<Vec<_>>>()?;
     let rows_out = publisher(z, link.rows())?;
     let status_out = publisher(z, link.env_status())?;
     let ack_out = publisher(z, link.ack(Side::Sim))?;
     let weights_in = subscriber(z, link.weights())?;
     let status_in = subscriber(z, link.learner_status())?;
     let learner_ack = subscriber(z, link.ack(Side::Learner))?;
-    let mut journal = Journal {
-        path: run_dir.join(super::env_node::JOURNAL),
-        file: None,
-        row_bytes: journal_row_bytes(spec),
-    };
+    let mut outboxes: Vec<Outbox> = EnvFiles::all(run_dir, &info.graph)
+        .into_iter()
+        .map(|f| Outbox::new(Journal { path: f.journal, file: None, row_bytes: journal_row_bytes(spec) }))
+        .collect();
 
     let mut report = BridgeReport { side: "sim".into(), ..Default::default() };
-    // Nothing is sent before the learner host says where it stands.
-    let (mut next, mut acked, mut acked_at) = (None::<u64>, 0u64, Instant::now());
-    let mut rewound = Instant::now() - REWIND_AT_MOST_EVERY;
-    let (mut taken, mut learner_phase, mut env) =
-        (WeightsHeader::default(), phase::STARTING, Latest::<EnvStatus>::default());
+    let (mut taken, mut learner_phase) = (WeightsHeader::default(), phase::STARTING);
+    let mut env: Vec<Latest<EnvStatus>> = (0..instances).map(|_| Latest::default()).collect();
     let mut pending = None::<LearnerStatus>;
     let (mut last_ack, mut last_connect) = (Instant::now(), Instant::now());
     let mut done_at: Option<Instant> = None;
@@ -435,30 +470,17 @@ fn sim_side(
             if a.echo_ns > 0 {
                 lat.record_ns("rows_round_trip", now_ns().saturating_sub(a.echo_ns));
             }
-            if a.rows > acked || next.is_none() {
-                acked_at = Instant::now();
-            }
-            acked = a.rows;
-            next = Some(next.map_or(a.rows, |n| n.max(a.rows)));
-            // The learner host skipped rows past a gap: send again from its ack at once
-            // (once per round trip or so; later gap reports of the same gap are stale).
-            if a.gap
-                && let Some(n) = next
-                && n > a.rows
-                && rewound.elapsed() >= REWIND_AT_MOST_EVERY
-            {
-                report.rows_resent += n - a.rows;
-                next = Some(a.rows);
-                (acked_at, rewound) = (Instant::now(), Instant::now());
+            ensure!(
+                a.rows.len() == instances,
+                "the learner host acks {} env instances, not {instances}",
+                a.rows.len()
+            );
+            for (j, o) in outboxes.iter_mut().enumerate() {
+                o.on_ack(a.rows[j], a.gaps.get(j).copied().unwrap_or(false), &mut report);
             }
         }
-        if let Some(n) = next
-            && n > acked
-            && acked_at.elapsed() >= RESEND_AFTER
-        {
-            report.rows_resent += n - acked;
-            next = Some(acked);
-            acked_at = Instant::now();
+        for o in &mut outboxes {
+            o.resend_if_stalled(&mut report);
         }
         let mut echo = 0;
         for w in drain::<LinkWeights>(&weights_in, "weights")? {
@@ -505,27 +527,11 @@ fn sim_side(
             learner_phase = s.phase;
             pending = None;
         }
-        env.offer(ports::newest(&env_status, "env status")?, &status_out, "env status")?;
-        if let Some(n) = next {
-            let have = journal.rows()?;
-            if n < have {
-                if n == acked {
-                    acked_at = Instant::now(); // rows are outstanding from now on
-                }
-                let k = (have - n).min(ROWS_PER_MESSAGE as u64);
-                let rows = journal.read(n, k)?;
-                let m = LinkRows {
-                    protocol: PROTOCOL_VERSION,
-                    run_id: info.run_id,
-                    first: n,
-                    sent_ns: now_ns(),
-                    rows,
-                };
-                put(&rows_out, &m, "journal rows")?;
-                report.rows += k;
-                next = Some(n + k);
-                busy = true;
-            }
+        for (latest, sub) in env.iter_mut().zip(&env_status) {
+            latest.offer(ports::newest(sub, "env status")?, &status_out, "env status")?;
+        }
+        for (j, o) in outboxes.iter_mut().enumerate() {
+            busy |= o.send(&rows_out, info.run_id, j, &mut report)?;
         }
         if echo > 0 || last_ack.elapsed() >= LINK_ACK_EVERY {
             let ack = LinkAck {
@@ -562,6 +568,88 @@ fn sim_side(
         }
     }
     Ok(report)
+}
+
+/// The sim host's stream of one env instance's journal rows to the learner host: where
+/// the learner host's ack stands and what has been sent past it.
+struct Outbox {
+    journal: Journal,
+    /// The next row to send; none before the learner host has said where it stands.
+    next: Option<u64>,
+    acked: u64,
+    acked_at: Instant,
+    rewound: Instant,
+}
+
+impl Outbox {
+    fn new(journal: Journal) -> Self {
+        let now = Instant::now();
+        Outbox { journal, next: None, acked: 0, acked_at: now, rewound: now - REWIND_AT_MOST_EVERY }
+    }
+
+    /// The learner host holds `rows` rows of this journal, and saw a gap past them.
+    fn on_ack(&mut self, rows: u64, gap: bool, report: &mut BridgeReport) {
+        if rows > self.acked || self.next.is_none() {
+            self.acked_at = Instant::now();
+        }
+        self.acked = rows;
+        self.next = Some(self.next.map_or(rows, |n| n.max(rows)));
+        // The learner host skipped rows past a gap: send again from its ack at once (once
+        // per round trip or so; later gap reports of the same gap are stale).
+        if gap
+            && let Some(n) = self.next
+            && n > rows
+            && self.rewound.elapsed() >= REWIND_AT_MOST_EVERY
+        {
+            report.rows_resent += n - rows;
+            self.next = Some(rows);
+            (self.acked_at, self.rewound) = (Instant::now(), Instant::now());
+        }
+    }
+
+    /// Rows are out past an ack that has not moved for [`RESEND_AFTER`]: send again.
+    fn resend_if_stalled(&mut self, report: &mut BridgeReport) {
+        if let Some(n) = self.next
+            && n > self.acked
+            && self.acked_at.elapsed() >= RESEND_AFTER
+        {
+            report.rows_resent += n - self.acked;
+            self.next = Some(self.acked);
+            self.acked_at = Instant::now();
+        }
+    }
+
+    /// Sends the next rows the env has journaled, if any; whether it sent.
+    fn send(
+        &mut self,
+        out: &zenoh::pubsub::Publisher<'_>,
+        run_id: u64,
+        instance: usize,
+        report: &mut BridgeReport,
+    ) -> Result<bool> {
+        let Some(n) = self.next else { return Ok(false) };
+        let have = self.journal.rows()?;
+        if n >= have {
+            return Ok(false);
+        }
+        if n == self.acked {
+            self.acked_at = Instant::now(); // rows are outstanding from now on
+        }
+        let k = (have - n).min(ROWS_PER_MESSAGE as u64);
+        let rows = self.journal.read(n, k)?;
+        let m = LinkRows {
+            protocol: PROTOCOL_VERSION,
+            run_id,
+            instance: instance as u32,
+            first: n,
+            sent_ns: now_ns(),
+            rows,
+        };
+        put(out, &m, "journal rows")?;
+        report.rows += k;
+        self.next = Some(n + k);
+        Ok(true)
+    }
 }
 
 /// The env's rollout journal, read by row range.

@@ -326,12 +326,6 @@ impl Graph {
             "{f}: env_instances = {} with phases.lockstep: lockstep orders one env's steps; use env_instances = 1",
             self.env_instances
         );
-        ensure!(
-            self.env_instances == 1 || self.hosts.is_empty(),
-            "{f}: env_instances = {} in a graph with [[hosts]]: the cross-host link relays one env's \
-             rollout journal; run several instances in a one-host graph",
-            self.env_instances
-        );
         self.check_hosts(file)?;
         let device = self.device().with_context(|| format!("{f}"))?;
         let overrides = self.algo_overrides().with_context(|| format!("{f}"))?;

@@ -446,6 +446,9 @@ impl Link {
 pub struct LinkRows {
     pub protocol: u32,
     pub run_id: u64,
+    /// The env instance whose journal the rows are from.
+    pub instance: u32,
+    /// The index of the first row in that journal.
     pub first: u64,
     /// [`now_ns`] of the sender, echoed in the ack (the hop is measured as a round trip).
     pub sent_ns: u64,
@@ -464,12 +467,13 @@ pub struct LinkWeights {
 
 /// What a bridge has taken from the other side, sent after each receipt and every
 /// [`LINK_ACK_EVERY`].
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct LinkAck {
     pub protocol: u32,
     pub run_id: u64,
-    /// Learner host: the journal rows it holds (every row before this one).
-    pub rows: u64,
+    /// Learner host, per env instance: the journal rows it holds (every row before this
+    /// one).
+    pub rows: Vec<u64>,
     /// Sim host: the newest weights version it has taken, and its `published_ns` (a
     /// restarted learner numbers on from its checkpoint, so versions alone can repeat).
     pub weights_version: u64,
@@ -479,9 +483,9 @@ pub struct LinkAck {
     /// The `sent_ns` of the last rows or weights message taken, for the sender's round
     /// trip; 0 if none since the last ack.
     pub echo_ns: u64,
-    /// Learner host: rows past `rows` arrived since the last ack and were not taken (a
-    /// restarted bridge, a lost message): send again from `rows`.
-    pub gap: bool,
+    /// Learner host, per env instance: rows past `rows` arrived since the last ack and
+    /// were not taken (a restarted bridge, a lost message): send again from `rows`.
+    pub gaps: Vec<bool>,
 }
 
 /// How often each bridge repeats its ack and the latest statuses (a restarted peer is
@@ -553,11 +557,17 @@ mod tests {
 
     #[test]
     fn link_messages_round_trip_and_host_topics_stay_apart() {
-        let rows =
-            LinkRows { protocol: PROTOCOL_VERSION, run_id: 9, first: 4, sent_ns: 7, rows: vec![1, 2, 255] };
+        let rows = LinkRows {
+            protocol: PROTOCOL_VERSION,
+            run_id: 9,
+            instance: 1,
+            first: 4,
+            sent_ns: 7,
+            rows: vec![1, 2, 255],
+        };
         let bytes = encode(&rows);
         // A length byte and the bytes themselves, not one entry per element.
-        assert!(bytes.len() < 4 + 1 + 8 + 8 + 1 + 3 + 4, "{} bytes", bytes.len());
+        assert!(bytes.len() < 4 + 1 + 1 + 8 + 8 + 1 + 3 + 4, "{} bytes", bytes.len());
         assert_eq!(decode::<LinkRows>(&bytes, "rows").unwrap(), rows);
         let w = LinkWeights {
             protocol: 2,

@@ -267,11 +267,17 @@ pub fn is_complete(run_dir: &Path) -> bool {
     let finished = |file: &str| {
         read_json(&run_dir.join(file)).get("interrupted").and_then(|v| v.as_bool()) == Some(false)
     };
-    let sim_host = RunInfo::load(run_dir).is_ok_and(|i| {
+    let info = RunInfo::load(run_dir).ok();
+    let sim_host = info.as_ref().is_some_and(|i| {
         i.host.as_deref().is_some_and(|h| i.graph.host(h).is_ok_and(|(_, side)| side == Side::Sim))
     });
-    finished(if sim_host { "env_report.json" } else { "learner_report.json" })
-        && run_dir.join("report.json").exists()
+    let done = match &info {
+        Some(i) if sim_host => EnvFiles::all(run_dir, &i.graph)
+            .iter()
+            .all(|f| f.report.file_name().and_then(|n| n.to_str()).is_some_and(finished)),
+        _ => finished("learner_report.json"),
+    };
+    done && run_dir.join("report.json").exists()
 }
 
 /// `macflow run --resume <run dir>`: continues a run whose processes all died (a killed
@@ -346,13 +352,11 @@ pub fn resume(run_dir: &Path, progress: bool) -> Result<RunReport> {
 /// its ack lacks.
 fn resume_host(run_dir: &Path, info: RunInfo, host: &str, progress: bool) -> Result<RunReport> {
     let (_, side) = info.graph.host(host)?;
-    for stale in [
-        "rollouts.safetensors",
-        "env_report.json",
-        "learner_report.json",
-        "bridge_report.json",
-        "report.json",
-    ] {
+    for f in EnvFiles::all(run_dir, &info.graph) {
+        remove_if_present(&f.rollouts)?;
+        remove_if_present(&f.report)?;
+    }
+    for stale in ["learner_report.json", "bridge_report.json", "report.json"] {
         remove_if_present(&run_dir.join(stale))?;
     }
     let dead_nodes_cleaned = clean_stale();
@@ -445,11 +449,11 @@ fn launch(prepared: Prepared, resumed: bool, progress: bool) -> Result<RunReport
         )?);
     }
     // The run (this host's share of it) is over once these have finished: the learner on
-    // one machine; on a host, its learner or env, and its bridge.
+    // one machine; on a host, its learner or its envs, and its bridge.
     let finishers: Vec<&str> = match side {
         None => vec!["learner"],
         Some(Side::Learner) => vec!["learner", "bridge"],
-        Some(Side::Sim) => vec!["env", "bridge"],
+        Some(Side::Sim) => env_files.iter().map(|f| f.process.as_str()).chain(["bridge"]).collect(),
     };
     let bar = if progress {
         indicatif::ProgressBar::new_spinner()
@@ -707,10 +711,12 @@ fn summarize(
         bridge_report: read_json(&run_dir.join("bridge_report.json")),
         eval_return_before: eval("eval_before"),
         eval_return_after: eval("eval_after"),
-        // A host without the learner (a multi-host graph's sim host) judges by its env.
+        // A host without the learner (a multi-host graph's sim host) judges by its envs.
         interrupted: interrupted
             || match info.host.is_some() && learner_report.is_null() {
-                true => env_report.get("interrupted").and_then(|v| v.as_bool()).unwrap_or(true),
+                true => {
+                    env_reports.iter().any(|r| r.get("interrupted").and_then(|v| v.as_bool()).unwrap_or(true))
+                }
                 false => learner_report.get("interrupted").and_then(|v| v.as_bool()).unwrap_or(true),
             },
         env_report,
