@@ -494,18 +494,12 @@ fn a_killed_env_resumes_from_its_journal_and_loses_no_rollout() {
     assert!(pids(&[&run.display().to_string()]).is_empty());
 }
 
-/// `env_instances = 3`: three env processes share the online steps (each its own
-/// episodes, seeds, journal and rollouts), the six actors serve all three, and every
-/// transition reaches the learner once.
-#[test]
-fn three_env_instances_share_the_online_steps_and_each_actor_serves_them_all() {
-    let _g = serial();
-    let dir = tempfile::tempdir().unwrap();
-    // MPE Spread: 25-step episodes, so each instance ends two of its own in 50 steps.
+/// A graph of MAC-Flow online from scratch on MPE Spread with `instances` env instances.
+fn instances_graph(dir: &Path, instances: usize, online_steps: usize, extra: &str) -> PathBuf {
     let text = format!(
         r#"name = "instances"
 env = "mpe-spread"
-env_instances = 3
+env_instances = {instances}
 algo = "macflow"
 seed = 3
 out = "{out}"
@@ -514,7 +508,7 @@ hidden = [32, 32]
 flow_steps = 2
 [phases]
 offline_steps = 0
-online_steps = 150
+online_steps = {online_steps}
 batch_size = 16
 learning_starts = 16
 publish_every = 25
@@ -522,11 +516,57 @@ eval_episodes = 1
 checkpoint_every = 50
 [runtime]
 action_deadline_ms = 60000
+{extra}
 "#,
-        out = dir.path().join("runs").display()
+        out = dir.join("runs").display()
     );
-    let g = dir.path().join("instances.toml");
+    let g = dir.join("instances.toml");
     std::fs::write(&g, text).unwrap();
+    g
+}
+
+/// A killed env instance restarts from its own journal; the others go on, and every step
+/// number of every instance reaches the learner.
+#[test]
+fn a_killed_env_instance_resumes_from_its_own_journal() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let child = launch(&instances_graph(dir.path(), 2, 1200, ""));
+    let run = run_dir(dir.path());
+    let second = macflow::runtime::env_node::EnvFiles::of(&run, 1);
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while std::fs::metadata(&second.journal).map_or(0, |m| m.len()) == 0 {
+        assert!(Instant::now() < deadline, "instance 1 never journaled a step");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    kill_the_one(&["macflow-env", "--instance 1", &run.display().to_string()]);
+    finish(child);
+    let report = json(&run.join("report.json"));
+    assert_eq!(report["restarts"][0]["process"], "env_1", "{report}");
+    let learner = json(&run.join("learner_report.json"));
+    assert_eq!(learner["transitions_received"], 1200, "{learner}");
+    assert!(learner["duplicate_transitions"].as_u64().unwrap() <= 1, "{learner}");
+    for j in 0..2 {
+        let f = macflow::runtime::env_node::EnvFiles::of(&run, j);
+        let env = json(&f.report);
+        assert_eq!(env["transitions_published"], 600, "instance {j}");
+        // A step the restarted env sends again is answered anew (not taken for a repeat
+        // of the one answered before the kill), so no round waits for the deadline.
+        assert_eq!(env["fallback_actions"], serde_json::json!([0, 0, 0]), "instance {j}: {env}");
+        assert_eq!(Dataset::load(&f.rollouts).unwrap().meta.transitions, 600, "instance {j}");
+    }
+    assert!(pids(&[&run.display().to_string()]).is_empty());
+}
+
+/// `env_instances = 3`: three env processes share the online steps (each its own
+/// episodes, seeds, journal and rollouts), the six actors serve all three, and every
+/// transition reaches the learner once.
+#[test]
+fn three_env_instances_share_the_online_steps_and_each_actor_serves_them_all() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    // MPE Spread: 25-step episodes, so each instance ends two of its own in 50 steps.
+    let g = instances_graph(dir.path(), 3, 150, "");
     let out = finish(launch(&g));
     let run = run_dir(dir.path());
     let learner = json(&run.join("learner_report.json"));

@@ -68,9 +68,9 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
         last_weights_version: 0,
         precision: g.runtime.actor_precision,
     };
-    // Per instance, the round last answered, and the newest observation not answered yet
-    // (kept until there are weights to answer it with).
-    let mut last_seq: Vec<Option<u64>> = vec![None; instances];
+    // Per instance, the observation last answered (its step number and send time), and
+    // the newest one not answered yet (kept until there are weights to answer it with).
+    let mut answered: Vec<Option<(u64, u64)>> = vec![None; instances];
     let mut unanswered: Vec<Option<Observation>> = vec![None; instances];
     'rounds: loop {
         if ports::stop_requested(&node, Duration::ZERO) {
@@ -79,8 +79,10 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
         let got = waiter.wait_until(Instant::now() + Duration::from_millis(50), || {
             for (j, sub) in obs_subs.iter().enumerate() {
                 while let Some(s) = ix(sub.receive(), "receive observation")? {
-                    // A repeat is the history sample of a round already answered.
-                    if last_seq[j] != Some(s.stamp.seq) {
+                    // The history sample of an observation already answered is skipped; a
+                    // restarted env sending the same step again (its journal did not hold
+                    // it yet) sent it anew, and is answered.
+                    if answered[j] != Some((s.stamp.seq, s.stamp.sent_ns)) {
                         unanswered[j] = Some(*s);
                     }
                 }
@@ -169,7 +171,7 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
             m.stamp.sent_ns = now_ns();
             ix(act_pubs[*j].send_copy(m), "send action")?;
             wakers[*j].wake()?;
-            last_seq[*j] = Some(obs.stamp.seq);
+            answered[*j] = Some((obs.stamp.seq, obs.stamp.sent_ns));
             unanswered[*j] = None;
             report.decisions += 1;
             lat.record_ns("observation_hop", taken.saturating_sub(obs.stamp.sent_ns));
