@@ -10,12 +10,14 @@
 use super::graph::RunInfo;
 use super::latency::Recorder as Latency;
 use super::messages::{ActionMsg, MAX_ACTION, Observation, Stamp, Topics, now_ns};
-use super::ports::{self, ix};
+use super::ports::{self, Ipc, ix};
 use super::wait::{Waiter, Waker};
 use super::weights::{WeightsSubscriber, spec_of};
 use crate::algo::deploy::{AgentPolicy, Decision};
 use crate::env::Action;
 use anyhow::{Context, Result, ensure};
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -33,6 +35,48 @@ pub struct ActorReport {
     pub precision: crate::nn::Precision,
 }
 
+/// Agent i's services with one env instance (names and payload types in `messages` and
+/// `ports`): its observations in, its actions out, and the instance's wake-up.
+struct InstancePorts {
+    observations: Subscriber<Ipc, Observation, ()>,
+    actions: Publisher<Ipc, ActionMsg, ()>,
+    action_ready: Waker,
+}
+
+/// Per env instance, the observation last answered (its step number and send time) and
+/// the newest one not answered yet, kept until there are weights to answer it with.
+struct Inbox {
+    answered: Vec<Option<(u64, u64)>>,
+    unanswered: Vec<Option<Observation>>,
+}
+
+impl Inbox {
+    /// Takes what has arrived; whether any observation waits for an answer.
+    fn receive(&mut self, instances: &[InstancePorts]) -> Result<bool> {
+        for (j, p) in instances.iter().enumerate() {
+            while let Some(s) = ix(p.observations.receive(), "receive observation")? {
+                // The history sample of an observation already answered is skipped; a
+                // restarted env sending the same step again (its journal did not hold it
+                // yet) sent it anew, and is answered.
+                if self.answered[j] != Some((s.stamp.seq, s.stamp.sent_ns)) {
+                    self.unanswered[j] = Some(*s);
+                }
+            }
+        }
+        Ok(self.unanswered.iter().any(Option::is_some))
+    }
+
+    /// `(instance, observation)` of every observation waiting.
+    fn waiting(&self) -> Vec<(usize, Observation)> {
+        self.unanswered.iter().enumerate().filter_map(|(j, o)| o.map(|o| (j, o))).collect()
+    }
+
+    fn answer(&mut self, instance: usize, obs: &Observation) {
+        self.answered[instance] = Some((obs.stamp.seq, obs.stamp.sent_ns));
+        self.unanswered[instance] = None;
+    }
+}
+
 pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
     let info = RunInfo::load(run_dir)?;
     let g = &info.graph;
@@ -40,20 +84,17 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
     ensure!(agent < spec.n_agents(), "--agent {agent}: {} has {} agents", g.env, spec.n_agents());
     let topics = Topics::of(&info);
     let node = ports::node(&ports::node_name(&info, &format!("actor-{agent}")))?;
-    // Per env instance: agent i's observations in, its actions out, the instance's wake-up.
-    let instances = g.env_instances;
-    let mut obs_subs = Vec::with_capacity(instances);
-    let mut act_pubs = Vec::with_capacity(instances);
-    let mut wakers = Vec::with_capacity(instances);
-    for j in 0..instances {
-        let sub = ports::observation(&node, &topics, j, agent)?.subscriber_builder().create();
-        obs_subs.push(ix(sub, "observation subscriber")?);
-        act_pubs.push(ix(
-            ports::action(&node, &topics, j, agent)?.publisher_builder().create(),
-            "action publisher",
-        )?);
-        wakers.push(Waker::new(&node, g.runtime.wait, &topics.action_ready(j))?);
-    }
+    let instances = (0..g.env_instances)
+        .map(|j| {
+            let observations = ports::observation(&node, &topics, j, agent)?.subscriber_builder().create();
+            let actions = ports::action(&node, &topics, j, agent)?.publisher_builder().create();
+            Ok(InstancePorts {
+                observations: ix(observations, "observation subscriber")?,
+                actions: ix(actions, "action publisher")?,
+                action_ready: Waker::new(&node, g.runtime.wait, &topics.action_ready(j))?,
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
     // Actors never spin (`hybrid` spins on the env's side only).
     let waiter = Waiter::new(&node, g.runtime.wait, Duration::ZERO, &topics.observations_ready())?;
     let mut weights = WeightsSubscriber::new(&node, &topics, info.run_id, spec.n_agents())?;
@@ -68,32 +109,17 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
         last_weights_version: 0,
         precision: g.runtime.actor_precision,
     };
-    // Per instance, the observation last answered (its step number and send time), and
-    // the newest one not answered yet (kept until there are weights to answer it with).
-    let mut answered: Vec<Option<(u64, u64)>> = vec![None; instances];
-    let mut unanswered: Vec<Option<Observation>> = vec![None; instances];
+    let n = instances.len();
+    let mut inbox = Inbox { answered: vec![None; n], unanswered: vec![None; n] };
     'rounds: loop {
         if ports::stop_requested(&node, Duration::ZERO) {
             break;
         }
-        let got = waiter.wait_until(Instant::now() + Duration::from_millis(50), || {
-            for (j, sub) in obs_subs.iter().enumerate() {
-                while let Some(s) = ix(sub.receive(), "receive observation")? {
-                    // The history sample of an observation already answered is skipped; a
-                    // restarted env sending the same step again (its journal did not hold
-                    // it yet) sent it anew, and is answered.
-                    if answered[j] != Some((s.stamp.seq, s.stamp.sent_ns)) {
-                        unanswered[j] = Some(*s);
-                    }
-                }
-            }
-            Ok(unanswered.iter().any(Option::is_some).then_some(()))
-        })?;
-        if got.is_none() {
+        let deadline = Instant::now() + Duration::from_millis(50);
+        if waiter.wait_until(deadline, || Ok(inbox.receive(&instances)?.then_some(())))?.is_none() {
             continue;
         }
-        let pending: Vec<(usize, Observation)> =
-            unanswered.iter().enumerate().filter_map(|(j, o)| o.map(|o| (j, o))).collect();
+        let pending = inbox.waiting();
         let taken = now_ns();
         for (_, obs) in &pending {
             obs.stamp.check(info.run_id).context("observation")?;
@@ -169,10 +195,9 @@ pub fn run(run_dir: &Path, agent: usize) -> Result<ActorReport> {
                 }
             }
             m.stamp.sent_ns = now_ns();
-            ix(act_pubs[*j].send_copy(m), "send action")?;
-            wakers[*j].wake()?;
-            answered[*j] = Some((obs.stamp.seq, obs.stamp.sent_ns));
-            unanswered[*j] = None;
+            ix(instances[*j].actions.send_copy(m), "send action")?;
+            instances[*j].action_ready.wake()?;
+            inbox.answer(*j, obs);
             report.decisions += 1;
             lat.record_ns("observation_hop", taken.saturating_sub(obs.stamp.sent_ns));
         }
