@@ -37,6 +37,7 @@ use std::time::{Duration, Instant};
 /// run's one env always had, instance j > 0 adds `_<j>`.
 #[derive(Clone, Debug)]
 pub struct EnvFiles {
+    pub instance: usize,
     /// Every online step as published (see [`JOURNAL`]).
     pub journal: std::path::PathBuf,
     pub online_episodes: std::path::PathBuf,
@@ -51,6 +52,7 @@ impl EnvFiles {
     pub fn of(run_dir: &Path, instance: usize) -> Self {
         let sfx = if instance == 0 { String::new() } else { format!("_{instance}") };
         EnvFiles {
+            instance,
             journal: run_dir.join(format!("rollouts{sfx}.journal")),
             online_episodes: run_dir.join(format!("online_episodes{sfx}.csv")),
             report: run_dir.join(format!("env{sfx}_report.json")),
@@ -62,6 +64,15 @@ impl EnvFiles {
     /// The files of every instance of the graph in `run_dir`.
     pub fn all(run_dir: &Path, graph: &super::graph::Graph) -> Vec<Self> {
         (0..graph.env_instances).map(|j| Self::of(run_dir, j)).collect()
+    }
+
+    /// The instance whose process name ([`EnvFiles::process`]) `process` is, if it is an
+    /// env's.
+    pub fn instance_of_process(process: &str) -> Option<usize> {
+        match process {
+            "env" => Some(0),
+            _ => process.strip_prefix("env_")?.parse().ok().filter(|&j| j > 0),
+        }
     }
 }
 
@@ -101,9 +112,9 @@ struct EnvPorts {
 }
 
 impl EnvPorts {
-    fn open(info: &RunInfo, n: usize, layout: TransitionLayout, instance: usize) -> Result<Self> {
-        let (g, topics) = (&info.graph, Topics::of(info));
-        let node = ports::node(&ports::node_name(info, &EnvFiles::of(Path::new(""), instance).process))?;
+    fn open(info: &RunInfo, n: usize, layout: TransitionLayout, files: &EnvFiles) -> Result<Self> {
+        let (g, topics, instance) = (&info.graph, Topics::of(info), files.instance);
+        let node = ports::node(&ports::node_name(info, &files.process))?;
         let mut observations = Vec::with_capacity(n);
         let mut actions = Vec::with_capacity(n);
         for i in 0..n {
@@ -300,14 +311,13 @@ pub fn run(run_dir: &Path, resume: bool, instance: usize) -> Result<EnvReport> {
     let spec = env.spec().clone();
     let n = spec.n_agents();
     let layout = TransitionLayout::of(&spec);
-    let ports = EnvPorts::open(&info, n, layout, instance)?;
+    let ports = EnvPorts::open(&info, n, layout, &files)?;
     let mut rec = RoundLatency::open(run_dir, n, &files.process)?;
 
     let mut learner = LearnerStatus::default();
     if !ports.wait_for_online(&mut learner)? {
         let stopped = learner.phase != phase::DONE;
-        let tally = EnvTally::new(n);
-        return finish(&files, &mut rec, Recorder::new(&spec), tally, stopped, &info, instance, 0.0);
+        return finish(&files, &mut rec, Recorder::new(&spec), EnvTally::new(n, instance), stopped, &info);
     }
 
     // Every recorded step is journaled; a restarted env picks the rollouts up from the
@@ -319,7 +329,7 @@ pub fn run(run_dir: &Path, resume: bool, instance: usize) -> Result<EnvReport> {
     }
     let mut record = Recorder::journaled(&spec, journal)?;
     let mut episodes_log = OnlineEpisodes::open(&files.online_episodes, record.returns().len() as u64)?;
-    let mut tally = EnvTally::new(n);
+    let mut tally = EnvTally::new(n, instance);
     // `local`: this instance's steps so far; `seq`: the run's step number of the next.
     let (mut episode, mut step, mut local) = (record.returns().len() as u64, 0u64, record.len() as u64);
     let started = (Instant::now(), local);
@@ -396,18 +406,18 @@ pub fn run(run_dir: &Path, resume: bool, instance: usize) -> Result<EnvReport> {
             obs = result.obs;
         }
         if local.is_multiple_of(50) || step == 0 {
-            let status = tally.status(info.run_id, local, episode, false, instance);
+            let status = tally.status(info.run_id, local, episode, false);
             ix(ports.env_status.send_copy(status), "env status")?;
         }
         if local.is_multiple_of(2000) {
             rec.save()?;
         }
     }
-    let status = tally.status(info.run_id, local, episode, !interrupted, instance);
+    let status = tally.status(info.run_id, local, episode, !interrupted);
     ix(ports.env_status.send_copy(status), "env status")?;
     let seconds = started.0.elapsed().as_secs_f64().max(1e-9);
-    let steps_per_second = (local - started.1) as f64 / seconds;
-    finish(&files, &mut rec, record, tally, interrupted, &info, instance, steps_per_second)
+    tally.steps_per_second = (local - started.1) as f64 / seconds;
+    finish(&files, &mut rec, record, tally, interrupted, &info)
 }
 
 /// Which decision round a transition closes (of which env instance), and which agents'
@@ -481,19 +491,29 @@ impl OnlineEpisodes {
 pub const JOURNAL: &str = "rollouts.journal";
 
 struct EnvTally {
+    instance: usize,
     fallback: Vec<u64>,
     stale: u64,
     published: u64,
     last_return: f64,
+    /// Over this launch's online steps, set at the end.
+    steps_per_second: f64,
 }
 
 impl EnvTally {
-    fn new(n: usize) -> Self {
-        EnvTally { fallback: vec![0; n], stale: 0, published: 0, last_return: 0.0 }
+    fn new(n: usize, instance: usize) -> Self {
+        EnvTally {
+            instance,
+            fallback: vec![0; n],
+            stale: 0,
+            published: 0,
+            last_return: 0.0,
+            steps_per_second: 0.0,
+        }
     }
 
     /// `steps`: the instance's own steps so far.
-    fn status(&self, run_id: u64, steps: u64, episodes: u64, finished: bool, instance: usize) -> EnvStatus {
+    fn status(&self, run_id: u64, steps: u64, episodes: u64, finished: bool) -> EnvStatus {
         EnvStatus {
             run_id,
             env_steps: steps,
@@ -502,7 +522,7 @@ impl EnvTally {
             fallback_actions: self.fallback.iter().sum(),
             stale_actions: self.stale,
             finished: finished as u32,
-            instance: instance as u32,
+            instance: self.instance as u32,
         }
     }
 }
@@ -593,7 +613,6 @@ fn publish_transition(
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
 fn finish(
     files: &EnvFiles,
     rec: &mut RoundLatency,
@@ -601,9 +620,8 @@ fn finish(
     tally: EnvTally,
     interrupted: bool,
     info: &RunInfo,
-    instance: usize,
-    steps_per_second: f64,
 ) -> Result<EnvReport> {
+    let instance = files.instance;
     rec.save()?;
     let returns = record.returns().to_vec();
     let env_steps = record.len() as u64;
@@ -631,9 +649,27 @@ fn finish(
         fallback_actions: tally.fallback,
         stale_actions: tally.stale,
         transitions_published: tally.published,
-        steps_per_second,
+        steps_per_second: tally.steps_per_second,
         interrupted,
     };
     crate::fsutil::atomic_write(&files.report, serde_json::to_string_pretty(&report)?.as_bytes())?;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_instance_has_its_own_files_and_its_process_name_maps_back() {
+        let dir = Path::new("run");
+        assert_eq!(EnvFiles::of(dir, 0).journal, dir.join(JOURNAL), "instance 0 keeps the old names");
+        assert_eq!(EnvFiles::of(dir, 2).report, dir.join("env_2_report.json"));
+        for j in 0..4 {
+            assert_eq!(EnvFiles::instance_of_process(&EnvFiles::of(dir, j).process), Some(j));
+        }
+        for other in ["learner", "actor_1", "env_0", "env_x", "environment"] {
+            assert_eq!(EnvFiles::instance_of_process(other), None, "{other}");
+        }
+    }
 }

@@ -505,8 +505,7 @@ pub fn profile(run_dir: &Path) -> Result<Profile> {
             learner.insert(name, Summary::of(&h));
         } else if process == "bridge" {
             bridge.insert(name, Summary::of(&h));
-        } else if process == "env" || process.strip_prefix("env_").is_some_and(|j| j.parse::<usize>().is_ok())
-        {
+        } else if super::env_node::EnvFiles::instance_of_process(&process).is_some() {
             if let Some(rest) = name.strip_prefix("agent_")
                 && let Some((i, measure)) = rest.split_once('_')
             {

@@ -597,7 +597,6 @@ fn online_phase(
                 l.events.update(now_ns());
                 l.state.online_updates += 1;
                 l.state.transitions = on.received;
-                l.state.instance_transitions = on.instance_received.clone();
                 if l.state.online_updates.is_multiple_of(p.publish_every) {
                     ports.publish(l)?;
                 }
