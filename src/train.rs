@@ -65,6 +65,9 @@ struct TrainState {
     options: serde_json::Value,
     step: usize,
     update_seconds: f64,
+    /// Wall time up to this resume point, over the run's earlier segments too.
+    #[serde(default)]
+    seconds: f64,
 }
 
 const TRAIN_STATE: &str = "train_state.json";
@@ -139,6 +142,8 @@ pub struct TrainReport {
     pub final_eval: EvalResult,
     pub evals: Vec<EvalRow>,
     pub final_metrics: Metrics,
+    /// Wall time of the run, over all its segments when it was resumed (the work redone
+    /// after a kill, from the last resume point on, is not counted).
     pub seconds: f64,
     pub ms_per_update: f64,
     /// The CPU the run trained on ([`crate::bench::machine`]).
@@ -255,6 +260,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
     let mut last = Metrics::new();
     let start = std::time::Instant::now();
     let mut update_seconds = resumed.as_ref().map_or(0.0, |s| s.update_seconds);
+    let seconds_before = resumed.as_ref().map_or(0.0, |s| s.seconds);
     let mut final_eval = None;
     bar.set_position(first as u64);
     for step in first + 1..=opts.steps {
@@ -279,7 +285,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
             evals.push(EvalRow::new(EvalPhase::Offline, step as u64, 0, &r))?;
             algo.save(&opts.out.join("checkpoint.safetensors"))?;
             if step < opts.steps {
-                let state = TrainState { options: opts.identity(), step, update_seconds };
+                let seconds = seconds_before + start.elapsed().as_secs_f64();
+                let state = TrainState { options: opts.identity(), step, update_seconds, seconds };
                 save_resume_point(&opts.out, algo.as_ref(), &state)?;
                 rng = crate::seeds::rng(opts.seed, crate::seeds::Stream::Learner, step as u64);
             }
@@ -307,7 +314,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         final_eval: final_eval.expect("the last step evaluates"),
         evals: evals.rows().to_vec(),
         final_metrics: last,
-        seconds: start.elapsed().as_secs_f64(),
+        seconds: seconds_before + start.elapsed().as_secs_f64(),
         ms_per_update: update_seconds * 1e3 / opts.steps as f64,
         machine: crate::bench::machine(),
         bf16_engine: crate::nn::bf16_matmul::engine_name().into(),

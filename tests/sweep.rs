@@ -201,6 +201,14 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
         assert!((e["mean"].as_f64().unwrap() - mean).abs() < 1e-9, "{e}");
         assert!((e["two_std"].as_f64().unwrap() - two_std).abs() < 1e-9, "{e}");
     }
+    // The machine time is the finished cells' recorded wall times added up.
+    let seconds: f64 = ["bc", "flow-bc"]
+        .iter()
+        .flat_map(|a| (0..2).map(move |k| format!("d/{a}/seed{k}/report.json")))
+        .map(|f| results(&whole.join(f))["seconds"].as_f64().unwrap())
+        .sum();
+    assert_eq!(r["cells_done"], 4);
+    assert!((r["cell_seconds"].as_f64().unwrap() - seconds).abs() < 1e-9, "{}", r["cell_seconds"]);
     let failed = &r["entries"][2];
     assert!(failed["mean"].is_null() && failed["status"]["0"]["status"] == "failed", "{failed}");
     assert!(failed["status"]["0"]["error"].as_str().unwrap().contains("diverged"), "{failed}");

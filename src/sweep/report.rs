@@ -9,11 +9,12 @@ use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// The machine a finished cell trained on and its bf16 engine, as its `report.json` records
-/// them ("unrecorded" and None for reports written before the fields existed). A report that names other data (another
+/// The machine a finished cell trained on, its bf16 engine and its wall time in seconds, as
+/// its `report.json` records them ("unrecorded", None and 0 for reports written before the
+/// fields existed). A report that names other data (another
 /// [`crate::data::Dataset::data_sha256`]) than the grid's is an error: its number belongs to
 /// another table.
-fn cell_machine(dir: &Path, dataset: &DatasetCell) -> Result<(String, Option<String>)> {
+fn cell_machine(dir: &Path, dataset: &DatasetCell) -> Result<(String, Option<String>, f64)> {
     let path = dir.join("report.json");
     let text = std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
     let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
@@ -31,7 +32,7 @@ fn cell_machine(dir: &Path, dataset: &DatasetCell) -> Result<(String, Option<Str
         (Some(m), Some(engine)) => format!("{m}, bf16 engine {engine}"),
         _ => "unrecorded".into(),
     };
-    Ok((machine, engine))
+    Ok((machine, engine, v["seconds"].as_f64().unwrap_or(0.0)))
 }
 
 /// One table entry: an algorithm on a dataset over its seeds.
@@ -118,6 +119,10 @@ pub struct Results {
     /// its bf16 engine: a sweep resumed on another machine mixes them, and a
     /// `matmul = "bf16"` column trained where the engine is `none` ran f32 products.
     pub machines: Vec<String>,
+    /// The finished cells' wall times added up (`seconds` of their `report.json`): the
+    /// machine time the table cost, whatever `--jobs` ran them side by side.
+    pub cell_seconds: f64,
+    pub cells_done: usize,
     /// The sweep file's `[report.paper]`, if any.
     pub paper: Option<PaperTable>,
 }
@@ -132,6 +137,7 @@ pub fn report(out: &Path) -> Result<Results> {
     let cells = grid.cells(out);
     let mut entries = Vec::new();
     let mut machines = std::collections::BTreeSet::new();
+    let (mut cell_seconds, mut cells_done) = (0.0, 0);
     let mut curves: BTreeMap<usize, Vec<crate::plot::Curve>> = BTreeMap::new();
     for (d, ds) in grid.datasets.iter().enumerate() {
         for (a, algo) in grid.algos.iter().enumerate() {
@@ -158,8 +164,10 @@ pub fn report(out: &Path) -> Result<Results> {
                 status.insert(c.seed, st);
                 if done {
                     runs.push(rows);
-                    let (machine, engine) = cell_machine(&c.dir, ds)?;
+                    let (machine, engine, seconds) = cell_machine(&c.dir, ds)?;
                     machines.insert(machine);
+                    cell_seconds += seconds;
+                    cells_done += 1;
                     if algo.asks_bf16() && engine.as_deref() == Some("none") {
                         f32_fallback_seeds += 1;
                     }
@@ -211,6 +219,8 @@ pub fn report(out: &Path) -> Result<Results> {
         algos: grid.algos.iter().map(|a| a.name.clone()).collect(),
         entries,
         machines: machines.into_iter().collect(),
+        cell_seconds,
+        cells_done,
         paper: grid.report.paper.clone(),
     };
     atomic_write(&out.join("results.json"), serde_json::to_string_pretty(&results)?.as_bytes())?;
@@ -379,7 +389,18 @@ fn machines_line(r: &Results) -> String {
     let mut s = if r.machines.is_empty() {
         String::new()
     } else {
-        format!("\nTrained on: {}.\n", r.machines.join("; "))
+        let graphs = if r.budget.online.is_some() {
+            "; a process graph continued with `macflow run --resume` counts its last launch"
+        } else {
+            ""
+        };
+        format!(
+            "\nTrained on: {}. The {} finished cells took {:.1} h of wall time in all, added up over cells \
+             (cells that ran side by side count each{graphs}).\n",
+            r.machines.join("; "),
+            r.cells_done,
+            r.cell_seconds / 3600.0
+        )
     };
     if r.entries.iter().any(|e| e.f32_fallback_seeds > 0) {
         s.push_str(
@@ -551,6 +572,8 @@ mod tests {
             algos: vec!["a".into(), "b".into(), "c".into()],
             entries: vec![entry("a", [-15.0, -13.0]), entry("b", [-12.0, -12.0]), entry("c", [-19.0, -17.0])],
             machines: vec![],
+            cell_seconds: 0.0,
+            cells_done: 0,
             paper: Some(PaperTable {
                 source: "Table 9 of a paper".into(),
                 scores: [(
