@@ -476,6 +476,12 @@ fn main() -> Result<()> {
                 r.already_present,
                 macflow::datasets::Index::path(&r.out_dir).display()
             );
+            if let Some(refs) = r.references {
+                println!(
+                    "normalization references over {} episodes: random {:.2} ± {:.2}, expert {:.2} ± {:.2}",
+                    refs.episodes, refs.random, refs.random_std, refs.expert, refs.expert_std
+                );
+            }
             Ok(())
         }
         Some(Command::Dataset { command: DatasetCommand::Concat { a, b, out, force } }) => {

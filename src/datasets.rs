@@ -69,6 +69,9 @@ pub struct Recipe {
     /// Std of the Gaussian noise on the checkpoints' actions while collecting.
     #[serde(default = "collect_noise")]
     pub collect_noise: f64,
+    /// Episodes of each evaluation behind the normalization references ([`References`]).
+    #[serde(default = "reference_episodes")]
+    pub reference_episodes: usize,
     /// The behaviour run: a process graph's algorithm and phases (`offline_steps` is 0).
     pub behaviour: BehaviourRun,
 }
@@ -105,6 +108,9 @@ fn medium_fraction() -> f64 {
 fn collect_noise() -> f64 {
     0.1
 }
+fn reference_episodes() -> usize {
+    100
+}
 fn matd3() -> String {
     "matd3".into()
 }
@@ -139,6 +145,7 @@ impl Recipe {
             self.medium_fraction
         );
         ensure!(self.collect_noise >= 0.0, "{f}: collect_noise must be ≥ 0");
+        ensure!(self.reference_episodes > 0, "{f}: reference_episodes must be positive");
         let ph = &self.behaviour.phases;
         ensure!(
             !ph.contains_key("offline_steps"),
@@ -167,6 +174,7 @@ impl Recipe {
     pub fn tiny(mut self) -> Recipe {
         self.scenario = format!("{}-tiny", self.scenario);
         self.transitions = 2_000;
+        self.reference_episodes = 3;
         self.behaviour.algo_config.insert("hidden".into(), toml::Value::Array(vec![32.into(), 32.into()]));
         for (k, v) in [
             ("online_steps", 3_000),
@@ -244,6 +252,51 @@ pub struct CheckpointRef {
     pub eval: EvalRow,
 }
 
+/// The returns a normalized score runs between (`[report] normalize` of a sweep): the
+/// uniform random policy's and the Expert checkpoint's (exploration off), each the mean
+/// over `episodes` evaluation episodes of their own. The behaviour run's evaluations use
+/// few episodes (10), which suits picking checkpoints on the same episodes but leaves
+/// each reference a standard error of up to a third of the distance between them on MPE
+/// Spread (docs/datasets.md).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct References {
+    pub random: f64,
+    pub random_std: f64,
+    pub expert: f64,
+    pub expert_std: f64,
+    pub episodes: usize,
+    /// The episodes' seed (`seeds::seed_of(recipe seed, Evaluation, 1)`).
+    pub seed: u64,
+    /// The Expert checkpoint evaluated.
+    pub expert_checkpoint_sha256: String,
+}
+
+impl References {
+    /// Evaluates both policies over the recipe's `reference_episodes`, on the same episodes.
+    fn evaluate(recipe: &Recipe, expert: &CheckpointRef) -> Result<References> {
+        let seed = seeds::seed_of(recipe.seed, Stream::Evaluation, 1);
+        let mut env = make_env(&recipe.env, &EnvOptions { agent_obsk: recipe.agent_obsk })?;
+        let random = evaluate_policy(&mut RandomPolicy, env.as_mut(), recipe.reference_episodes, seed)?;
+        let expert_eval = crate::train::eval_checkpoint(
+            &expert.path,
+            &recipe.env,
+            recipe.reference_episodes,
+            seed,
+            crate::nn::DeviceKind::Flex,
+            recipe.agent_obsk,
+        )?;
+        Ok(References {
+            random: random.mean_return,
+            random_std: random.std_return,
+            expert: expert_eval.mean_return,
+            expert_std: expert_eval.std_return,
+            episodes: recipe.reference_episodes,
+            seed,
+            expert_checkpoint_sha256: expert.sha256.clone(),
+        })
+    }
+}
+
 /// `<data_dir>/<scenario>/datasets.json`.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct Index {
@@ -252,8 +305,13 @@ pub struct Index {
     /// The recipe as it was used.
     pub recipe: Option<Recipe>,
     pub behaviour_run: Option<PathBuf>,
-    /// The uniform random policy's return on the behaviour run's evaluation episodes.
+    /// The uniform random policy's return on the behaviour run's evaluation episodes
+    /// (what Medium's pick measures against, beside the pool's evaluations on the same
+    /// episodes).
     pub random_return: Option<f64>,
+    /// The normalization references, once the Expert exists.
+    #[serde(default)]
+    pub references: Option<References>,
     pub kinds: BTreeMap<String, DatasetEntry>,
     pub program: String,
 }
@@ -313,6 +371,8 @@ pub struct MakeReport {
     pub out_dir: PathBuf,
     pub made: Vec<String>,
     pub already_present: Vec<String>,
+    /// The normalization references, if evaluated by this call.
+    pub references: Option<References>,
 }
 
 /// `macflow dataset make`: makes the recipe's `kinds` (or `only`, a subset), skipping
@@ -343,7 +403,8 @@ pub fn make(
     index.env = recipe.env.clone();
     index.recipe = Some(recipe.clone());
     index.program = format!("macflow {}", env!("CARGO_PKG_VERSION"));
-    let mut report = MakeReport { out_dir: out.clone(), made: vec![], already_present: vec![] };
+    let mut report =
+        MakeReport { out_dir: out.clone(), made: vec![], already_present: vec![], references: None };
     // A kind's inputs are made first, in KINDS order.
     let mut wanted: Vec<&str> = KINDS.iter().copied().filter(|k| kinds.iter().any(|w| w == k)).collect();
     if wanted.contains(&"medium-expert") {
@@ -460,6 +521,23 @@ pub fn make(
             );
         }
         report.made.push(kind.to_string());
+    }
+    // The references follow the Expert checkpoint and the recipe's episode count. They
+    // need the checkpoint itself: a data folder copied without its behaviour run keeps the
+    // references it has.
+    if let Some(expert) = index.kinds.get("expert").and_then(|e| e.checkpoint.clone()) {
+        let seed = seeds::seed_of(recipe.seed, Stream::Evaluation, 1);
+        let current = index.references.as_ref().is_some_and(|r| {
+            r.episodes == recipe.reference_episodes
+                && r.seed == seed
+                && r.expert_checkpoint_sha256 == expert.sha256
+        });
+        if !current && expert.path.exists() {
+            let references = References::evaluate(recipe, &expert)?;
+            index.references = Some(references.clone());
+            index.save(&out)?;
+            report.references = Some(references);
+        }
     }
     Ok(report)
 }

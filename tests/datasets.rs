@@ -98,6 +98,26 @@ fn the_pipeline_makes_every_kind_by_the_recipe() {
     assert_eq!(ck("expert").path, macflow::runtime::learner_node::pool_checkpoint(&run, expert.updates));
     assert!(rows.windows(2).all(|w| w[1].updates == w[0].updates + 500), "an evaluation every 500 updates");
 
+    // The normalization references: the random policy and the Expert checkpoint, each
+    // evaluated over the recipe's reference episodes (3 at tiny size) on episodes of their own.
+    let refs = index.references.clone().expect("references once the Expert exists");
+    let seed = macflow::seeds::seed_of(5, macflow::seeds::Stream::Evaluation, 1);
+    assert_eq!((refs.episodes, refs.seed), (3, seed));
+    assert_eq!(refs.expert_checkpoint_sha256, ck("expert").sha256);
+    let mut env = macflow::env::make_env("hopper-3x1", &Default::default()).unwrap();
+    let random =
+        macflow::eval::evaluate_policy(&mut macflow::env::RandomPolicy, env.as_mut(), 3, seed).unwrap();
+    let expert_eval = macflow::train::eval_checkpoint(
+        &ck("expert").path,
+        "hopper-3x1",
+        3,
+        seed,
+        macflow::nn::DeviceKind::Flex,
+        1,
+    )
+    .unwrap();
+    assert_eq!((refs.random, refs.expert), (random.mean_return, expert_eval.mean_return));
+
     // Medium-Replay: exactly the behaviour run's rollouts of the episodes that ended
     // within the env steps the Medium checkpoint had seen.
     let rollouts = Dataset::load(&run.join("rollouts.safetensors")).unwrap();
@@ -127,7 +147,7 @@ fn the_pipeline_makes_every_kind_by_the_recipe() {
         .map(|k| std::fs::metadata(out.join(format!("{k}.safetensors"))).unwrap().modified().unwrap())
         .collect();
     let text = make_ok(&recipe);
-    assert!(text.contains("made []"), "{text}");
+    assert!(text.contains("made []") && !text.contains("references"), "nothing evaluated again: {text}");
     let after: Vec<_> = ["expert", "medium-expert"]
         .iter()
         .map(|k| std::fs::metadata(out.join(format!("{k}.safetensors"))).unwrap().modified().unwrap())

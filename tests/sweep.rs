@@ -153,6 +153,7 @@ config = { adam = { lr = 1e30 } }
 
 [report]
 metrics = ["bc_loss"]
+final_episodes = 3
 "#;
 
 fn write_sweep(dir: &Path, name: &str, out: &str) {
@@ -208,6 +209,32 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
         .map(|f| results(&whole.join(f))["seconds"].as_f64().unwrap())
         .sum();
     assert_eq!(r["cells_done"], 4);
+    // Every finished cell's final checkpoint, evaluated again over the same 3 episodes.
+    for (i, algo) in ["bc", "flow-bc"].iter().enumerate() {
+        let again: Vec<f64> = (0..2)
+            .map(|k| {
+                let dir = whole.join(format!("d/{algo}/seed{k}"));
+                let e = results(&dir.join("final_eval.json"));
+                let want = macflow::train::eval_checkpoint(
+                    &dir.join("checkpoint.safetensors"),
+                    "hopper-3x1",
+                    3,
+                    macflow::sweep::final_eval::episodes_seed(),
+                    macflow::nn::DeviceKind::Flex,
+                    1,
+                )
+                .unwrap();
+                assert_eq!(
+                    (e["episodes"].as_u64(), e["mean_return"].as_f64()),
+                    (Some(3), Some(want.mean_return))
+                );
+                want.mean_return
+            })
+            .collect();
+        let mean = r["entries"][i]["final_eval"]["mean"].as_f64().unwrap();
+        assert!((mean - (again[0] + again[1]) / 2.0).abs() < 1e-9, "{}", r["entries"][i]);
+    }
+    assert!(!whole.join("d/bc-diverging/seed0/final_eval.json").exists(), "a failed cell is not evaluated");
     assert!((r["cell_seconds"].as_f64().unwrap() - seconds).abs() < 1e-9, "{}", r["cell_seconds"]);
     let failed = &r["entries"][2];
     assert!(failed["mean"].is_null() && failed["status"]["0"]["status"] == "failed", "{failed}");
@@ -252,7 +279,7 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
 
 /// `sweep` made offline-to-online: its budget followed by 60 online env steps with `phases`.
 fn online(sweep: &str, phases: &str) -> String {
-    sweep.replace("\n[report]\nmetrics = [\"bc_loss\"]\n", "").replace(
+    sweep.replace("\n[report]\nmetrics = [\"bc_loss\"]\nfinal_episodes = 3\n", "").replace(
         "log_every = 10\n",
         &format!("log_every = 10\n\n[budget.online]\nsteps = 60\nphases = {{ {phases} }}\n"),
     )
@@ -369,6 +396,11 @@ fn bad_sweep_files_are_refused_before_anything_runs() {
             "budget.online.phases.batch_size is set by [budget]",
         ),
         ("an unknown phases key", online(&good, "lockstp = true"), "lockstp"),
+        (
+            "final evaluations of graph cells",
+            online(&good, "lockstep = true") + "\n[report]\nfinal_episodes = 3\n",
+            "report.final_episodes: offline-to-online cells",
+        ),
         (
             "normalized scores of a dataset without reference returns",
             good.replace("[report]", "[report]\nnormalize = true"),

@@ -17,6 +17,7 @@
 //!
 //! This file holds the sweep file and the grid it resolves to; `run.rs` trains the
 //! cells, `report.rs` aggregates them.
+pub mod final_eval;
 mod report;
 mod run;
 
@@ -63,6 +64,11 @@ pub struct ReportOptions {
     /// each dataset's reference returns from its `datasets.json` ([`Reference`]).
     #[serde(default)]
     pub normalize: bool,
+    /// With N > 0, `macflow sweep` evaluates each finished cell's final checkpoint again
+    /// over N episodes, the same N for every cell ([`final_eval`]), and the report adds
+    /// that table (training cells only).
+    #[serde(default)]
+    pub final_episodes: usize,
     /// A published table's figures for the same datasets and columns, shown beside the
     /// sweep's own (`[report.paper]`).
     #[serde(default)]
@@ -202,13 +208,17 @@ pub struct DatasetCell {
 }
 
 /// The returns a normalized score is measured between (D4RL's convention, which the paper
-/// uses for MPE): the uniform random policy's evaluation return (`random_return` in
-/// `datasets.json`) and the Expert checkpoint's evaluation return (exploration off), both
-/// on the behaviour run's evaluation episodes.
+/// uses for MPE): the uniform random policy's and the Expert checkpoint's mean evaluation
+/// returns (exploration off) over `episodes` episodes, `references` in `datasets.json`
+/// ([`crate::datasets::References`]).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Reference {
     pub random: f64,
     pub expert: f64,
+    /// 0 in a `sweep.json` written before the references had episodes of their own (they
+    /// were then the behaviour run's evaluations).
+    #[serde(default)]
+    pub episodes: usize,
 }
 
 impl Reference {
@@ -283,7 +293,8 @@ impl Grid {
         {
             bail!(
                 "{at}: report.normalize: dataset {:?} has no reference returns (a `scenario/kind` \
-                 dataset whose datasets.json has `random_return` and an Expert checkpoint has them)",
+                 dataset whose datasets.json has `references`, which `macflow dataset make` evaluates \
+                 once the Expert exists: run it again on the recipe)",
                 ds.name
             );
         }
@@ -291,6 +302,10 @@ impl Grid {
         ensure!(
             b.online.is_none() || file.report.metrics.is_empty(),
             "{at}: report.metrics: the cells of an offline-to-online sweep write no metrics.csv"
+        );
+        ensure!(
+            b.online.is_none() || file.report.final_episodes == 0,
+            "{at}: report.final_episodes: offline-to-online cells are evaluated in their graphs only"
         );
         if let Some(online) = &b.online {
             ensure!(online.steps > 0, "{at}: budget.online.steps must be positive");
@@ -402,10 +417,8 @@ fn resolve_dataset(name: &str, data_dir: &Path) -> Result<DatasetCell> {
                 index.kinds.keys().collect::<Vec<_>>()
             )
         })?;
-        let expert =
-            index.kinds.get("expert").and_then(|e| e.checkpoint.as_ref()).map(|c| c.eval.mean_return);
-        if let (Some(random), Some(expert)) = (index.random_return, expert) {
-            reference = Some(Reference { random, expert });
+        if let Some(r) = &index.references {
+            reference = Some(Reference { random: r.random, expert: r.expert, episodes: r.episodes });
         }
         if entry.file.is_absolute() || entry.file.exists() {
             entry.file.clone()
@@ -526,11 +539,54 @@ mod tests {
 
     #[test]
     fn normalized_scores_put_random_at_0_and_expert_at_100() {
-        let r = Reference { random: -21.1, expert: -13.3 };
+        let r = Reference { random: -21.1, expert: -13.3, episodes: 10 };
         assert!(r.normalize(-21.1).abs() < 1e-12);
         assert!((r.normalize(-13.3) - 100.0).abs() < 1e-12);
         // (−17.2 + 21.1) / (−13.3 + 21.1) = 3.9 / 7.8.
         assert!((r.normalize(-17.2) - 50.0).abs() < 1e-9);
         assert!((r.normalize(-25.0) + 50.0).abs() < 1e-9, "below random is negative");
+    }
+
+    /// A `scenario/kind` dataset takes its normalization references from `datasets.json`'s
+    /// `references` (not from the behaviour run's 10-episode `random_return`), and without
+    /// them has none.
+    #[test]
+    fn a_scenario_dataset_takes_the_references_of_its_index() {
+        let dir = tempfile::tempdir().unwrap();
+        let scenario = dir.path().join("spread");
+        std::fs::create_dir_all(&scenario).unwrap();
+        let mut env = crate::env::make_env("mpe-spread", &Default::default()).unwrap();
+        let ds = crate::data::collect::collect_until(
+            env.as_mut(),
+            &mut crate::env::RandomPolicy,
+            crate::data::collect::Until::Episodes(2),
+            0,
+            1,
+            |_, _, _| {},
+        )
+        .unwrap();
+        let file = scenario.join("medium.safetensors");
+        ds.save(&file).unwrap();
+        let entry = serde_json::json!({
+            "file": file, "sha256": "", "data_sha256": "", "transitions": 50, "episodes": 2,
+            "return_mean": 0.0, "return_std": 0.0, "return_min": 0.0, "return_max": 0.0,
+            "checkpoint": null, "collect_noise": null, "seed": null
+        });
+        let mut index = serde_json::json!({
+            "scenario": "spread", "env": "mpe-spread", "recipe": null, "behaviour_run": null,
+            "random_return": -21.1, "kinds": { "medium": entry }, "program": "test"
+        });
+        let write = |index: &serde_json::Value| {
+            std::fs::write(scenario.join("datasets.json"), index.to_string()).unwrap();
+        };
+        write(&index);
+        assert_eq!(resolve_dataset("spread/medium", dir.path()).unwrap().reference, None);
+        index["references"] = serde_json::json!({
+            "random": -25.1, "random_std": 8.1, "expert": -13.0, "expert_std": 4.0, "episodes": 1000,
+            "seed": 7, "expert_checkpoint_sha256": "ab"
+        });
+        write(&index);
+        let cell = resolve_dataset("spread/medium", dir.path()).unwrap();
+        assert_eq!(cell.reference, Some(Reference { random: -25.1, expert: -13.0, episodes: 1000 }));
     }
 }

@@ -6,7 +6,7 @@ use crate::eval::{EvalLog, EvalRow, PhaseEnds};
 use crate::fsutil::atomic_write;
 use anyhow::{Context, Result, ensure};
 use serde::Serialize;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 /// The machine a finished cell trained on, its bf16 engine and its wall time in seconds, as
@@ -57,6 +57,10 @@ pub struct Entry {
     /// With `[report] normalize`: each seed's final score normalized by the dataset's
     /// [`Reference`](super::Reference), with their mean and two standard deviations.
     pub normalized: Option<Scores>,
+    /// With `[report] final_episodes`: each seed's final checkpoint's mean return over those
+    /// episodes ([`super::final_eval`]), and with `normalize` its normalized score.
+    pub final_eval: Option<Scores>,
+    pub final_eval_normalized: Option<Scores>,
     /// Offline-to-online sweeps only: each seed's return at the end of the offline phase,
     /// at the end of the online phase, and the online one minus the offline one.
     pub o2o: Option<O2oEntry>,
@@ -123,6 +127,8 @@ pub struct Results {
     /// machine time the table cost, whatever `--jobs` ran them side by side.
     pub cell_seconds: f64,
     pub cells_done: usize,
+    /// `[report] final_episodes` (0: off).
+    pub final_episodes: usize,
     /// The sweep file's `[report.paper]`, if any.
     pub paper: Option<PaperTable>,
 }
@@ -136,7 +142,7 @@ pub fn report(out: &Path) -> Result<Results> {
     let grid: Grid = serde_json::from_str(&text).with_context(|| format!("{}", grid_path.display()))?;
     let cells = grid.cells(out);
     let mut entries = Vec::new();
-    let mut machines = std::collections::BTreeSet::new();
+    let mut machines = BTreeSet::new();
     let (mut cell_seconds, mut cells_done) = (0.0, 0);
     let mut curves: BTreeMap<usize, Vec<crate::plot::Curve>> = BTreeMap::new();
     for (d, ds) in grid.datasets.iter().enumerate() {
@@ -146,6 +152,7 @@ pub fn report(out: &Path) -> Result<Results> {
             let mut ends: BTreeMap<u64, Option<PhaseEnds>> = BTreeMap::new();
             let mut runs: Vec<Vec<EvalRow>> = Vec::new();
             let mut f32_fallback_seeds = 0;
+            let mut final_evals = BTreeMap::new();
             for c in &mine {
                 let st = c.status();
                 let rows = if c.dir.join("evals.csv").exists() {
@@ -162,6 +169,12 @@ pub fn report(out: &Path) -> Result<Results> {
                 );
                 ends.insert(c.seed, done.then(|| PhaseEnds::of(&rows)));
                 status.insert(c.seed, st);
+                final_evals.insert(
+                    c.seed,
+                    done.then(|| super::final_eval::load(&c.dir, grid.report.final_episodes))
+                        .flatten()
+                        .map(|e| e.mean_return),
+                );
                 if done {
                     runs.push(rows);
                     let (machine, engine, seconds) = cell_machine(&c.dir, ds)?;
@@ -192,13 +205,23 @@ pub fn report(out: &Path) -> Result<Results> {
                     .collect();
                 curves.entry(d).or_default().push((algo.name.clone(), seed_band(&runs)));
             }
-            let normalized = grid.report.normalize.then(|| {
-                let reference = ds.reference.expect("checked when the grid was loaded");
-                Scores::of(scores.iter().map(|(&k, s)| (k, s.map(|s| reference.normalize(s)))).collect())
-            });
+            let normalize = |scores: &BTreeMap<u64, Option<f64>>| {
+                grid.report.normalize.then(|| {
+                    let reference = ds.reference.expect("checked when the grid was loaded");
+                    Scores::of(scores.iter().map(|(&k, s)| (k, s.map(|s| reference.normalize(s)))).collect())
+                })
+            };
+            let normalized = normalize(&scores);
+            let (final_eval, final_eval_normalized) = if grid.report.final_episodes > 0 {
+                (Some(Scores::of(final_evals.clone())), normalize(&final_evals))
+            } else {
+                (None, None)
+            };
             entries.push(Entry {
                 f32_fallback_seeds,
                 normalized,
+                final_eval,
+                final_eval_normalized,
                 dataset: ds.name.clone(),
                 algo: algo.name.clone(),
                 scores,
@@ -221,6 +244,7 @@ pub fn report(out: &Path) -> Result<Results> {
         machines: machines.into_iter().collect(),
         cell_seconds,
         cells_done,
+        final_episodes: grid.report.final_episodes,
         paper: grid.report.paper.clone(),
     };
     atomic_write(&out.join("results.json"), serde_json::to_string_pretty(&results)?.as_bytes())?;
@@ -297,6 +321,10 @@ fn results_csv(r: &Results) -> Result<String> {
         "improvement_two_std",
         "normalized_mean",
         "normalized_two_std",
+        "final_eval_mean",
+        "final_eval_two_std",
+        "final_eval_normalized_mean",
+        "final_eval_normalized_two_std",
     ])?;
     let f = |x: Option<f64>| x.map(|v| format!("{v}")).unwrap_or_default();
     for e in &r.entries {
@@ -327,6 +355,10 @@ fn results_csv(r: &Results) -> Result<String> {
             d_s,
             f(e.normalized.as_ref().and_then(|n| n.mean)),
             f(e.normalized.as_ref().and_then(|n| n.two_std)),
+            f(e.final_eval.as_ref().and_then(|n| n.mean)),
+            f(e.final_eval.as_ref().and_then(|n| n.two_std)),
+            f(e.final_eval_normalized.as_ref().and_then(|n| n.mean)),
+            f(e.final_eval_normalized.as_ref().and_then(|n| n.two_std)),
         ])?;
     }
     Ok(String::from_utf8(w.into_inner()?)?)
@@ -365,6 +397,8 @@ fn score_cell(e: &Entry, scores: (Option<f64>, Option<f64>), among: &[Option<f64
             let done = e.status.values().filter(|s| **s == CellStatus::Done).count();
             if failed > 0 {
                 format!("failed ({failed} of {})", e.status.len())
+            } else if done == e.status.len() {
+                "not evaluated".into()
             } else {
                 format!("running ({done} of {} done)", e.status.len())
             }
@@ -420,41 +454,67 @@ fn results_md(r: &Results) -> String {
         r.budget.steps,
         budget_line(r)
     );
-    s.push_str(&format!("| dataset | dataset return | {} |\n", r.algos.join(" | ")));
-    s.push_str(&format!("| --- | --- |{}\n", " --- |".repeat(r.algos.len())));
-    for ds in &r.datasets {
-        let row = row(r, ds);
-        let means: Vec<Option<f64>> = row.iter().map(|e| e.mean).collect();
-        let cells: Vec<String> = row.iter().map(|e| score_cell(e, (e.mean, e.two_std), &means)).collect();
-        s.push_str(&format!("| {} | {:.1} | {} |\n", ds.name, ds.mean_return, cells.join(" | ")));
-    }
+    s.push_str(&table(r, false, |e| (e.mean, e.two_std)));
+    let normalized_text = |of: &str| {
+        let episodes: BTreeSet<usize> =
+            r.datasets.iter().filter_map(|d| d.reference.map(|r| r.episodes)).collect();
+        let over = match episodes.iter().collect::<Vec<_>>()[..] {
+            [&0] => "on the behaviour run's evaluation episodes".to_string(),
+            [&n] => format!("over {n} evaluation episodes"),
+            _ => format!("over {episodes:?} evaluation episodes (by dataset; 0: the behaviour run's)"),
+        };
+        format!(
+            "\nNormalized score 100 × (S − S_random) / (S_expert − S_random) of {of}, mean ± two standard \
+             deviations over seeds; S_random is the uniform random policy's mean return and S_expert the \
+             Expert checkpoint's (exploration off), {over} (`references` in datasets.json).\n\n"
+        )
+    };
+    let scores = |x: &Option<Scores>| x.as_ref().map_or((None, None), |n| (n.mean, n.two_std));
     if r.entries.iter().any(|e| e.normalized.is_some()) {
-        s.push_str(
-            "\nNormalized score 100 × (S − S_random) / (S_expert − S_random), mean ± two standard deviations \
-             over seeds; S_random is the uniform random policy's evaluation return and S_expert the Expert \
-             checkpoint's (datasets.json).\n\n",
-        );
-        s.push_str(&format!("| dataset | S_random | S_expert | {} |\n", r.algos.join(" | ")));
-        s.push_str(&format!("| --- | --- | --- |{}\n", " --- |".repeat(r.algos.len())));
-        for ds in &r.datasets {
-            let row = row(r, ds);
-            let pick = |e: &Entry| e.normalized.as_ref().map_or((None, None), |n| (n.mean, n.two_std));
-            let means: Vec<Option<f64>> = row.iter().map(|e| pick(e).0).collect();
-            let cells: Vec<String> = row.iter().map(|e| score_cell(e, pick(e), &means)).collect();
-            let reference = ds.reference.expect("normalized entries have references");
-            s.push_str(&format!(
-                "| {} | {:.1} | {:.1} | {} |\n",
-                ds.name,
-                reference.random,
-                reference.expert,
-                cells.join(" | ")
-            ));
+        s.push_str(&normalized_text("the final evaluation"));
+        s.push_str(&table(r, true, |e| scores(&e.normalized)));
+    }
+    if r.final_episodes > 0 {
+        s.push_str(&format!(
+            "\nThe final checkpoints evaluated again over {} episodes, the same for every cell \
+             (`final_eval.json`): mean return, mean ± two standard deviations over seeds.\n\n",
+            r.final_episodes
+        ));
+        s.push_str(&table(r, false, |e| scores(&e.final_eval)));
+        if r.entries.iter().any(|e| e.final_eval_normalized.is_some()) {
+            s.push_str(&normalized_text(&format!(
+                "the final checkpoints over {} episodes",
+                r.final_episodes
+            )));
+            s.push_str(&table(r, true, |e| scores(&e.final_eval_normalized)));
         }
     }
     if let Some(paper) = &r.paper {
         s.push_str(&paper_md(r, paper));
     }
     s + &machines_line(r)
+}
+
+/// A row per dataset (its mean return, or with `references` its S_random and S_expert), a
+/// column per algorithm with `pick`'s mean ± 2std, best in bold, second underlined.
+fn table(r: &Results, references: bool, pick: impl Fn(&Entry) -> (Option<f64>, Option<f64>)) -> String {
+    let mut s = if references {
+        format!("| dataset | S_random | S_expert | {} |\n| --- | --- | --- |", r.algos.join(" | "))
+    } else {
+        format!("| dataset | dataset return | {} |\n| --- | --- |", r.algos.join(" | "))
+    };
+    s.push_str(&format!("{}\n", " --- |".repeat(r.algos.len())));
+    for ds in &r.datasets {
+        let row = row(r, ds);
+        let means: Vec<Option<f64>> = row.iter().map(|e| pick(e).0).collect();
+        let cells: Vec<String> = row.iter().map(|e| score_cell(e, pick(e), &means)).collect();
+        let lead = match (references, ds.reference) {
+            (true, Some(reference)) => format!("{:.1} | {:.1}", reference.random, reference.expert),
+            _ => format!("{:.1}", ds.mean_return),
+        };
+        s.push_str(&format!("| {} | {lead} | {} |\n", ds.name, cells.join(" | ")));
+    }
+    s
 }
 
 /// `[report.paper]` as a table laid out as the sweep's (– where the paper has no figure),
@@ -527,7 +587,7 @@ mod tests {
 
     #[test]
     fn the_table_ranks_normalized_entries_and_names_the_references() {
-        let reference = Reference { random: -20.0, expert: -10.0 };
+        let reference = Reference { random: -20.0, expert: -10.0, episodes: 100 };
         let ds = DatasetCell {
             name: "mpe-spread/medium".into(),
             file: "m.safetensors".into(),
@@ -553,6 +613,11 @@ mod tests {
                 normalized: Some(Scores::of(
                     scores.iter().map(|(&k, v)| (k, v.map(|v| reference.normalize(v)))).collect(),
                 )),
+                // a: not evaluated again; b and c: 1 below their final evaluations.
+                final_eval: Some(Scores::of(
+                    scores.iter().map(|(&k, v)| (k, v.filter(|_| algo != "a").map(|v| v - 1.0))).collect(),
+                )),
+                final_eval_normalized: None,
                 scores,
                 o2o: None,
             }
@@ -574,6 +639,7 @@ mod tests {
             machines: vec![],
             cell_seconds: 0.0,
             cells_done: 0,
+            final_episodes: 1000,
             paper: Some(PaperTable {
                 source: "Table 9 of a paper".into(),
                 scores: [(
@@ -600,7 +666,15 @@ mod tests {
             "{md}"
         );
         assert!(md.contains("† Some seeds of this bf16 column"), "{md}");
+        assert!(md.contains("(exploration off), over 100 evaluation episodes (`references`"), "{md}");
+        assert!(md.contains("evaluated again over 1000 episodes, the same for every cell"), "{md}");
+        assert!(
+            md.contains(
+                "| mpe-spread/medium | -21.0 | not evaluated | **-13.0 ± 0.0** | <u>-19.0 ± 2.0 †</u> |"
+            ),
+            "{md}"
+        );
         let csv = results_csv(&r).unwrap();
-        assert!(csv.lines().nth(2).unwrap().ends_with(",80,0"), "{csv}");
+        assert!(csv.lines().nth(2).unwrap().ends_with(",80,0,-13,0,,"), "{csv}");
     }
 }

@@ -134,6 +134,7 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
             bar.set_message(format!("{:.0} min so far", started.elapsed().as_secs_f64() / 60.0));
         }
     }
+    super::final_eval::evaluate_cells(grid, &cells, |line| say(&bar, line))?;
     bar.finish_and_clear();
     Ok(failed)
 }
