@@ -340,7 +340,7 @@ pub fn eval_checkpoint(
     let header =
         algo::checkpoint::read_header(&bytes).with_context(|| format!("checkpoint {}", path.display()))?;
     let mut env = make_env(env_id, &EnvOptions { agent_obsk })?;
-    if header.spec != *env.spec() {
+    if header.spec != algo::checkpoint_spec(&header.algo, env.spec()) {
         bail!(
             "checkpoint {} was trained on '{}', not on '{}' (or with another observation layout)",
             path.display(),
@@ -376,7 +376,9 @@ impl CheckpointPolicy {
             std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
         let header = algo::checkpoint::read_header(&bytes)
             .with_context(|| format!("checkpoint {}", path.display()))?;
-        header.check(&header.algo, spec).with_context(|| format!("checkpoint {}", path.display()))?;
+        header
+            .check(&header.algo, &algo::checkpoint_spec(&header.algo, spec))
+            .with_context(|| format!("checkpoint {}", path.display()))?;
         let mut config = header.config.clone();
         if let (Some(c), Some(o)) = (config.as_object_mut(), overrides.and_then(|o| o.as_object())) {
             c.extend(o.clone());

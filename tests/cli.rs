@@ -230,6 +230,59 @@ fn train_eval_and_collect_with_the_checkpoint() {
     assert!(out.contains("behaviour policy  checkpoint run/checkpoint.safetensors (macflow)"), "{out}");
 }
 
+/// MPE Spread's boxes are `[0, 1]`, so its MAC-Flow learner trains in `[-1, 1]` units and
+/// its checkpoint records that spec: `eval` and `collect --policy` still take it for the env.
+#[test]
+fn a_checkpoint_of_an_env_with_other_boxes_evaluates_and_collects() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, _, err) =
+        macflow(&["collect", "--env", "mpe-spread", "--episodes", "2", "--out", "d.safetensors"], dir.path());
+    assert!(ok, "{err}");
+    let (ok, _, err) = macflow(
+        &[
+            "train",
+            "--env",
+            "mpe-spread",
+            "--dataset",
+            "d.safetensors",
+            "--steps",
+            "4",
+            "--eval-every",
+            "4",
+            "--eval-episodes",
+            "1",
+            "--hidden",
+            "8,8",
+            "--out",
+            "run",
+        ],
+        dir.path(),
+    );
+    assert!(ok, "{err}");
+    let (ok, out, err) = macflow(
+        &["eval", "--checkpoint", "run/checkpoint.safetensors", "--env", "mpe-spread", "--episodes", "1"],
+        dir.path(),
+    );
+    assert!(ok, "{err}");
+    let r: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(r["mean_return"].as_f64().is_some_and(f64::is_finite), "{out}");
+    let (ok, _, err) = macflow(
+        &[
+            "collect",
+            "--env",
+            "mpe-spread",
+            "--policy",
+            "run/checkpoint.safetensors",
+            "--episodes",
+            "1",
+            "--out",
+            "p.safetensors",
+        ],
+        dir.path(),
+    );
+    assert!(ok, "{err}");
+}
+
 #[test]
 fn experiments_payoff_and_landmark_write_their_reports_and_unknown_names_are_refused() {
     let dir = tempfile::tempdir().unwrap();

@@ -169,14 +169,26 @@ pub fn make(
     seed: u64,
     overrides: Option<&serde_json::Value>,
 ) -> Result<Box<dyn Algorithm>> {
-    let in_unit_box =
-        name.starts_with("macflow") || ["bc", "flow-bc", "diffusion-bc", "ma-fql"].contains(&name);
-    match unit_box::unit_spec(spec) {
-        Some(unit) if in_unit_box => {
+    match unit_box_spec(name, spec) {
+        Some(unit) => {
             Ok(Box::new(unit_box::UnitBox::new(build(name, &unit, device, seed, overrides)?, spec)?))
         }
-        _ => build(name, spec, device, seed, overrides),
+        None => build(name, spec, device, seed, overrides),
     }
+}
+
+/// The `[-1, 1]` spec [`make`] builds `name` on for `spec`, where it wraps it in a
+/// [`unit_box::UnitBox`].
+fn unit_box_spec(name: &str, spec: &EnvSpec) -> Option<EnvSpec> {
+    let in_unit_box =
+        name.starts_with("macflow") || ["bc", "flow-bc", "diffusion-bc", "ma-fql"].contains(&name);
+    unit_box::unit_spec(spec).filter(|_| in_unit_box)
+}
+
+/// The spec a checkpoint of `name` trained on `spec` records in its header: `spec`, or its
+/// `[-1, 1]` form for a learner in a [`unit_box::UnitBox`] (MPE Spread's `[0, 1]` boxes).
+pub fn checkpoint_spec(name: &str, spec: &EnvSpec) -> EnvSpec {
+    unit_box_spec(name, spec).unwrap_or_else(|| spec.clone())
 }
 
 /// [`make`] without the unit-box map.
