@@ -133,7 +133,8 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
-    /// Evaluate a checkpoint in its environment.
+    /// Evaluate a checkpoint in its environment, on the episodes a training run with the
+    /// same `--seed` evaluates on (so the run's seed repeats its last evaluation).
     Eval {
         #[arg(long)]
         checkpoint: PathBuf,
@@ -601,7 +602,7 @@ fn main() -> Result<()> {
                 &checkpoint,
                 &env.env,
                 episodes,
-                run.seed,
+                macflow::seeds::seed_of(run.seed, macflow::seeds::Stream::Evaluation, 0),
                 run.device,
                 env.agent_obsk,
             )?;

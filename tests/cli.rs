@@ -259,13 +259,16 @@ fn a_checkpoint_of_an_env_with_other_boxes_evaluates_and_collects() {
         dir.path(),
     );
     assert!(ok, "{err}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("run/report.json")).unwrap()).unwrap();
     let (ok, out, err) = macflow(
         &["eval", "--checkpoint", "run/checkpoint.safetensors", "--env", "mpe-spread", "--episodes", "1"],
         dir.path(),
     );
     assert!(ok, "{err}");
     let r: serde_json::Value = serde_json::from_str(&out).unwrap();
-    assert!(r["mean_return"].as_f64().is_some_and(f64::is_finite), "{out}");
+    // The run's seed (0, both defaults) gives the episode of the run's own last evaluation.
+    assert_eq!(r["mean_return"], report["final_eval"]["mean_return"], "{out}");
     let (ok, _, err) = macflow(
         &[
             "collect",
