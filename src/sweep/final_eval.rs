@@ -45,18 +45,17 @@ pub fn load(dir: &Path, episodes: usize) -> Option<FinalEval> {
 /// how many it evaluated.
 pub fn evaluate_cells(grid: &Grid, cells: &[Cell], mut say: impl FnMut(String)) -> Result<usize> {
     let episodes = grid.report.final_episodes;
-    let mut evaluated = 0;
     if episodes == 0 {
         return Ok(0);
     }
+    let mut evaluated = 0;
     for cell in cells.iter().filter(|c| !c.graph && c.status() == CellStatus::Done) {
         let checkpoint = cell.dir.join("checkpoint.safetensors");
-        let current = load(&cell.dir, episodes);
         if !checkpoint.exists() {
             continue;
         }
         let sha = crate::datasets::sha256_file(&checkpoint)?;
-        if current.is_some_and(|e| e.checkpoint_sha256 == sha) {
+        if load(&cell.dir, episodes).is_some_and(|e| e.checkpoint_sha256 == sha) {
             continue;
         }
         let ds = &grid.datasets[cell.dataset];
