@@ -89,6 +89,11 @@ impl Scores {
         let (mean, two_std) = all.map(|v| mean_two_std(&v)).unzip();
         Scores { seeds, mean, two_std }
     }
+
+    /// No figure at all (an entry without this statistic).
+    fn none() -> Scores {
+        Scores { seeds: BTreeMap::new(), mean: None, two_std: None }
+    }
 }
 
 /// Seeds' runs of `(x, value)` points as one curve: at each point they all have (the
@@ -385,9 +390,10 @@ fn row<'a>(r: &'a Results, ds: &DatasetCell) -> Vec<&'a Entry> {
 }
 
 /// `mean ± 2std` of `scores`, in bold if it is the best of `among` and underlined if the
-/// second; an unfinished entry says how far its seeds are.
-fn score_cell(e: &Entry, scores: (Option<f64>, Option<f64>), among: &[Option<f64>]) -> String {
-    match scores {
+/// second; an unfinished entry says how far its seeds are, with the figures of those done
+/// (so a sweep that is still running shows what it has).
+fn score_cell(e: &Entry, scores: &Scores, among: &[Option<f64>]) -> String {
+    match (scores.mean, scores.two_std) {
         (Some(m), Some(t)) => {
             let dagger = if e.f32_fallback_seeds > 0 { " †" } else { "" };
             emphasize(format!("{m:.1} ± {t:.1}{dagger}"), m, among)
@@ -395,12 +401,14 @@ fn score_cell(e: &Entry, scores: (Option<f64>, Option<f64>), among: &[Option<f64
         _ => {
             let failed = e.status.values().filter(|s| matches!(s, CellStatus::Failed { .. })).count();
             let done = e.status.values().filter(|s| **s == CellStatus::Done).count();
+            let so_far: Vec<String> = scores.seeds.values().flatten().map(|v| format!("{v:.1}")).collect();
+            let so_far = if so_far.is_empty() { String::new() } else { format!(": {}", so_far.join(", ")) };
             if failed > 0 {
-                format!("failed ({failed} of {})", e.status.len())
+                format!("failed ({failed} of {}{so_far})", e.status.len())
             } else if done == e.status.len() {
                 "not evaluated".into()
             } else {
-                format!("running ({done} of {} done)", e.status.len())
+                format!("running ({done} of {} done{so_far})", e.status.len())
             }
         }
     }
@@ -454,7 +462,7 @@ fn results_md(r: &Results) -> String {
         r.budget.steps,
         budget_line(r)
     );
-    s.push_str(&table(r, false, |e| (e.mean, e.two_std)));
+    s.push_str(&table(r, false, |e| Scores { seeds: e.scores.clone(), mean: e.mean, two_std: e.two_std }));
     let normalized_text = |of: &str| {
         let episodes: BTreeSet<usize> =
             r.datasets.iter().filter_map(|d| d.reference.map(|r| r.episodes)).collect();
@@ -469,7 +477,7 @@ fn results_md(r: &Results) -> String {
              Expert checkpoint's (exploration off), {over} (`references` in datasets.json).\n\n"
         )
     };
-    let scores = |x: &Option<Scores>| x.as_ref().map_or((None, None), |n| (n.mean, n.two_std));
+    let scores = |x: &Option<Scores>| x.clone().unwrap_or_else(Scores::none);
     if r.entries.iter().any(|e| e.normalized.is_some()) {
         s.push_str(&normalized_text("the final evaluation"));
         s.push_str(&table(r, true, |e| scores(&e.normalized)));
@@ -497,7 +505,7 @@ fn results_md(r: &Results) -> String {
 
 /// A row per dataset (its mean return, or with `references` its S_random and S_expert), a
 /// column per algorithm with `pick`'s mean ± 2std, best in bold, second underlined.
-fn table(r: &Results, references: bool, pick: impl Fn(&Entry) -> (Option<f64>, Option<f64>)) -> String {
+fn table(r: &Results, references: bool, pick: impl Fn(&Entry) -> Scores) -> String {
     let mut s = if references {
         format!("| dataset | S_random | S_expert | {} |\n| --- | --- | --- |", r.algos.join(" | "))
     } else {
@@ -506,8 +514,8 @@ fn table(r: &Results, references: bool, pick: impl Fn(&Entry) -> (Option<f64>, O
     s.push_str(&format!("{}\n", " --- |".repeat(r.algos.len())));
     for ds in &r.datasets {
         let row = row(r, ds);
-        let means: Vec<Option<f64>> = row.iter().map(|e| pick(e).0).collect();
-        let cells: Vec<String> = row.iter().map(|e| score_cell(e, pick(e), &means)).collect();
+        let means: Vec<Option<f64>> = row.iter().map(|e| pick(e).mean).collect();
+        let cells: Vec<String> = row.iter().map(|e| score_cell(e, &pick(e), &means)).collect();
         let lead = match (references, ds.reference) {
             (true, Some(reference)) => format!("{:.1} | {:.1}", reference.random, reference.expert),
             _ => format!("{:.1}", ds.mean_return),
@@ -563,14 +571,14 @@ fn o2o_md(r: &Results) -> String {
     for ds in &r.datasets {
         let row = row(r, ds);
         let scores = |e: &Entry, pick: fn(&O2oEntry) -> &Scores| {
-            e.o2o.as_ref().map(pick).map_or((None, None), |s| (s.mean, s.two_std))
+            e.o2o.as_ref().map(pick).cloned().unwrap_or_else(Scores::none)
         };
-        let online_ends: Vec<Option<f64>> = row.iter().map(|e| scores(e, |o| &o.online_end).0).collect();
-        let gains: Vec<Option<f64>> = row.iter().map(|e| scores(e, |o| &o.improvement).0).collect();
+        let online_ends: Vec<Option<f64>> = row.iter().map(|e| scores(e, |o| &o.online_end).mean).collect();
+        let gains: Vec<Option<f64>> = row.iter().map(|e| scores(e, |o| &o.improvement).mean).collect();
         for e in &row {
-            let offline = score_cell(e, scores(e, |o| &o.offline_end), &[]);
-            let online = score_cell(e, scores(e, |o| &o.online_end), &online_ends);
-            let gain = score_cell(e, scores(e, |o| &o.improvement), &gains);
+            let offline = score_cell(e, &scores(e, |o| &o.offline_end), &[]);
+            let online = score_cell(e, &scores(e, |o| &o.online_end), &online_ends);
+            let gain = score_cell(e, &scores(e, |o| &o.improvement), &gains);
             s.push_str(&format!(
                 "| {} | {:.1} | {} | {offline} | {online} | {gain} |\n",
                 ds.name, ds.mean_return, e.algo
@@ -676,5 +684,32 @@ mod tests {
         );
         let csv = results_csv(&r).unwrap();
         assert!(csv.lines().nth(2).unwrap().ends_with(",80,0,-13,0,,"), "{csv}");
+    }
+
+    #[test]
+    fn an_unfinished_entry_shows_the_seeds_done_so_far() {
+        let scores: BTreeMap<u64, Option<f64>> = [(0, Some(-15.04)), (1, None), (2, Some(-13.0))].into();
+        let s = Scores::of(scores.clone());
+        assert_eq!((s.mean, s.two_std), (None, None));
+        let mut e = Entry {
+            dataset: "d".into(),
+            algo: "a".into(),
+            scores: scores.clone(),
+            scores_last3: scores,
+            status: [(0, CellStatus::Done), (1, CellStatus::Running), (2, CellStatus::Done)].into(),
+            mean: None,
+            two_std: None,
+            mean_last3: None,
+            two_std_last3: None,
+            f32_fallback_seeds: 0,
+            normalized: None,
+            final_eval: None,
+            final_eval_normalized: None,
+            o2o: None,
+        };
+        assert_eq!(score_cell(&e, &s, &[]), "running (2 of 3 done: -15.0, -13.0)");
+        assert_eq!(score_cell(&e, &Scores::none(), &[]), "running (2 of 3 done)");
+        e.status.insert(1, CellStatus::Failed { error: "diverged".into() });
+        assert_eq!(score_cell(&e, &s, &[]), "failed (1 of 3: -15.0, -13.0)");
     }
 }
