@@ -12,7 +12,10 @@
 //!    policy's return on the same evaluation episodes (D4RL's normalized score: a Medium
 //!    policy scores `100 × medium_fraction`). Each collects at least `transitions`
 //!    transitions (whole episodes) with Gaussian noise of std `collect_noise` on its
-//!    actions, as the behaviour policy explored.
+//!    actions, as the behaviour policy explored. The evaluations picked on are the
+//!    behaviour run's own, exploration off (`select_by = "greedy"`), or each checkpoint
+//!    evaluated again as it will collect, with that noise (`"collection"`,
+//!    [`SelectBy`]).
 //! 3. **Medium-Replay** = the behaviour run's own rollouts up to the Medium checkpoint:
 //!    every episode that ended within the env steps that checkpoint had seen.
 //! 4. **Medium-Expert** = Medium's rows followed by Expert's.
@@ -72,8 +75,28 @@ pub struct Recipe {
     /// Episodes of each evaluation behind the normalization references ([`References`]).
     #[serde(default = "reference_episodes")]
     pub reference_episodes: usize,
+    /// Which evaluations of the pool Expert and Medium are picked on.
+    #[serde(default)]
+    pub select_by: SelectBy,
+    /// Episodes of each pool checkpoint's evaluation with `select_by = "collection"`.
+    #[serde(default = "select_episodes")]
+    pub select_episodes: usize,
     /// The behaviour run: a process graph's algorithm and phases (`offline_steps` is 0).
     pub behaviour: BehaviourRun,
+}
+
+/// Which evaluations of the policy pool Expert and Medium are picked on.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SelectBy {
+    /// The behaviour run's evaluations, exploration off (its `eval_episodes`).
+    #[default]
+    Greedy,
+    /// Each checkpoint evaluated again with `collect_noise` on its actions, over
+    /// `select_episodes` episodes: the return its data will have. Where episodes end when
+    /// the robot falls (Hopper, Ant), a checkpoint can be the best without noise and fall
+    /// early with it, and its "Expert" data then returns a fraction of its evaluation.
+    Collection,
 }
 
 /// The behaviour run's part of a process graph (see `runtime::graph`).
@@ -111,6 +134,9 @@ fn collect_noise() -> f64 {
 fn reference_episodes() -> usize {
     100
 }
+fn select_episodes() -> usize {
+    30
+}
 fn matd3() -> String {
     "matd3".into()
 }
@@ -146,6 +172,7 @@ impl Recipe {
         );
         ensure!(self.collect_noise >= 0.0, "{f}: collect_noise must be ≥ 0");
         ensure!(self.reference_episodes > 0, "{f}: reference_episodes must be positive");
+        ensure!(self.select_episodes > 0, "{f}: select_episodes must be positive");
         let ph = &self.behaviour.phases;
         ensure!(
             !ph.contains_key("offline_steps"),
@@ -175,6 +202,7 @@ impl Recipe {
         self.scenario = format!("{}-tiny", self.scenario);
         self.transitions = 2_000;
         self.reference_episodes = 3;
+        self.select_episodes = 2;
         self.behaviour.algo_config.insert("hidden".into(), toml::Value::Array(vec![32.into(), 32.into()]));
         for (k, v) in [
             ("online_steps", 3_000),
@@ -297,6 +325,19 @@ impl References {
     }
 }
 
+/// The evaluations of the policy pool that Expert and Medium are picked on
+/// ([`Recipe::select_by`]): a row per pool checkpoint.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Selection {
+    pub by: SelectBy,
+    pub episodes: usize,
+    /// The episodes' seed: every checkpoint and the random policy meet the same episodes.
+    pub seed: u64,
+    /// The uniform random policy's return on those episodes (without noise).
+    pub random_return: f64,
+    pub rows: Vec<EvalRow>,
+}
+
 /// `<data_dir>/<scenario>/datasets.json`.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct Index {
@@ -312,6 +353,9 @@ pub struct Index {
     /// The normalization references, once the Expert exists.
     #[serde(default)]
     pub references: Option<References>,
+    /// The evaluations Expert and Medium were picked on.
+    #[serde(default)]
+    pub selection: Option<Selection>,
     pub kinds: BTreeMap<String, DatasetEntry>,
     pub program: String,
 }
@@ -399,6 +443,17 @@ pub fn make(
     let out = recipe.out_dir();
     std::fs::create_dir_all(&out).with_context(|| format!("create {}", out.display()))?;
     let mut index = Index::load(&out)?.unwrap_or_default();
+    if let (Some(before), false) = (&index.recipe, index.kinds.is_empty()) {
+        let changed = recipe_changes(before, recipe)?;
+        ensure!(
+            changed.is_empty(),
+            "{}: its datasets were made by another recipe (keys that differ in {}: {}); move that folder \
+             away (or set another data_dir) to make them by this one",
+            out.display(),
+            recipe_file.display(),
+            changed.join(", ")
+        );
+    }
     index.scenario = recipe.scenario.clone();
     index.env = recipe.env.clone();
     index.recipe = Some(recipe.clone());
@@ -437,7 +492,8 @@ pub fn make(
                 }
                 let pool = pool.as_ref().expect("just made");
                 index.behaviour_run = Some(pool.run_dir.clone());
-                index.random_return = Some(pool.random_return);
+                index.random_return = Some(pool.selection.random_return);
+                index.selection = Some(pool.selection.clone());
                 match kind {
                     "expert" | "medium" => {
                         let row = if kind == "expert" { &pool.expert } else { &pool.medium };
@@ -542,6 +598,25 @@ pub fn make(
     Ok(report)
 }
 
+/// The recipe keys whose values differ between `before` (as a data folder's datasets were
+/// made) and `now`. `kinds` and `reference_episodes` may change: a kind is added or left out,
+/// and the references are evaluated again for a new episode count; `data_dir` and
+/// `run_dir` say where the folders are, which may have moved.
+fn recipe_changes(before: &Recipe, now: &Recipe) -> Result<Vec<String>> {
+    let (before, now) = (serde_json::to_value(before)?, serde_json::to_value(now)?);
+    let (Some(before), Some(now)) = (before.as_object(), now.as_object()) else {
+        bail!("a recipe serializes to an object")
+    };
+    Ok(now
+        .iter()
+        .filter(|(k, v)| {
+            !matches!(k.as_str(), "kinds" | "reference_episodes" | "data_dir" | "run_dir")
+                && before.get(*k) != Some(v)
+        })
+        .map(|(k, _)| k.clone())
+        .collect())
+}
+
 /// Collects one kind with a progress bar.
 fn collect_kind(
     recipe: &Recipe,
@@ -581,7 +656,7 @@ struct Pool {
     run_dir: PathBuf,
     expert: EvalRow,
     medium: EvalRow,
-    random_return: f64,
+    selection: Selection,
 }
 
 impl Pool {
@@ -605,16 +680,66 @@ impl Pool {
             );
         }
         let rows = EvalLog::read(&EvalLog::path(&run_dir))?;
-        let info = crate::runtime::graph::RunInfo::load(&run_dir)?;
-        let random_return = {
-            let mut env = make_env(&recipe.env, &EnvOptions { agent_obsk: recipe.agent_obsk })?;
-            let seed = seeds::seed_of(info.graph.seed, Stream::Evaluation, 0);
-            evaluate_policy(&mut RandomPolicy, env.as_mut(), info.graph.phases.eval_episodes, seed)?
-                .mean_return
+        let selection = match recipe.select_by {
+            SelectBy::Greedy => {
+                let info = crate::runtime::graph::RunInfo::load(&run_dir)?;
+                let (episodes, seed) =
+                    (info.graph.phases.eval_episodes, seeds::seed_of(info.graph.seed, Stream::Evaluation, 0));
+                let mut env = make_env(&recipe.env, &EnvOptions { agent_obsk: recipe.agent_obsk })?;
+                let random_return =
+                    evaluate_policy(&mut RandomPolicy, env.as_mut(), episodes, seed)?.mean_return;
+                Selection { by: SelectBy::Greedy, episodes, seed, random_return, rows }
+            }
+            SelectBy::Collection => Self::evaluate_as_collecting(recipe, &run_dir, &rows, progress)?,
         };
-        let expert = pick_expert(&rows)?.clone();
-        let medium = pick_medium(&rows, &expert, random_return, recipe.medium_fraction).clone();
-        Ok(Pool { run_dir, expert, medium, random_return })
+        let expert = pick_expert(&selection.rows)?.clone();
+        let medium =
+            pick_medium(&selection.rows, &expert, selection.random_return, recipe.medium_fraction).clone();
+        Ok(Pool { run_dir, expert, medium, selection })
+    }
+
+    /// `select_by = "collection"`: every pool checkpoint of `rows` evaluated again with the
+    /// collection noise, all on the same `select_episodes` episodes.
+    fn evaluate_as_collecting(
+        recipe: &Recipe,
+        run_dir: &Path,
+        rows: &[EvalRow],
+        progress: bool,
+    ) -> Result<Selection> {
+        let seed = seeds::seed_of(recipe.seed, Stream::Evaluation, 3);
+        let episodes = recipe.select_episodes;
+        let spec = make_env(&recipe.env, &EnvOptions { agent_obsk: recipe.agent_obsk })?.spec().clone();
+        let mut env = make_env(&recipe.env, &EnvOptions { agent_obsk: recipe.agent_obsk })?;
+        let random_return = evaluate_policy(&mut RandomPolicy, env.as_mut(), episodes, seed)?.mean_return;
+        let overrides = serde_json::json!({ "exploration_noise": recipe.collect_noise });
+        let bar = if progress {
+            indicatif::ProgressBar::new(rows.len() as u64).with_style(
+                indicatif::ProgressStyle::with_template(
+                    "select  {bar:30} {pos}/{len} pool checkpoints with noise  {msg}",
+                )
+                .expect("template"),
+            )
+        } else {
+            indicatif::ProgressBar::hidden()
+        };
+        let mut noisy = Vec::with_capacity(rows.len());
+        for row in rows {
+            let path = pool_checkpoint(run_dir, row.updates);
+            let mut policy = crate::train::CheckpointPolicy::load_with(
+                &path,
+                &spec,
+                crate::nn::DeviceKind::Flex,
+                Some(&overrides),
+            )?;
+            let r = evaluate_policy(&mut policy, env.as_mut(), episodes, seed).with_context(|| {
+                format!("evaluating {} with noise {}", path.display(), recipe.collect_noise)
+            })?;
+            bar.inc(1);
+            bar.set_message(format!("update {}: {:.1}", row.updates, r.mean_return));
+            noisy.push(EvalRow::new(row.phase, row.updates, row.env_steps, &r));
+        }
+        bar.finish_and_clear();
+        Ok(Selection { by: SelectBy::Collection, episodes, seed, random_return, rows: noisy })
     }
 
     fn checkpoint(&self, row: &EvalRow) -> Result<CheckpointRef> {

@@ -6,7 +6,7 @@
 mod common;
 use common::pids;
 use macflow::data::Dataset;
-use macflow::datasets::{Index, pick_expert, pick_medium};
+use macflow::datasets::{Index, SelectBy, pick_expert, pick_medium};
 use macflow::eval::EvalLog;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -22,6 +22,11 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 
 /// A Hopper recipe in `dir` (run with `--tiny`), writing under `dir`.
 fn recipe(dir: &Path) -> PathBuf {
+    recipe_as(dir, "hopper.toml", "data", "")
+}
+
+/// The same recipe as `dir/<file>`, with its datasets in `dir/<data>` and `keys` added.
+fn recipe_as(dir: &Path, file: &str, data: &str, keys: &str) -> PathBuf {
     let text = format!(
         r#"scenario = "hopper"
 env = "hopper-3x1"
@@ -29,16 +34,17 @@ seed = 5
 data_dir = "{data}"
 run_dir = "{runs}"
 kinds = ["random", "expert", "medium", "medium-replay", "medium-expert"]
+{keys}
 [behaviour]
 algo = "matd3"
 [behaviour.phases]
 online_steps = 100000
 eval_every = 10000
 "#,
-        data = dir.join("data").display(),
+        data = dir.join(data).display(),
         runs = dir.join("runs").display(),
     );
-    let path = dir.join("hopper.toml");
+    let path = dir.join(file);
     std::fs::write(&path, text).unwrap();
     path
 }
@@ -153,6 +159,61 @@ fn the_pipeline_makes_every_kind_by_the_recipe() {
         .map(|k| std::fs::metadata(out.join(format!("{k}.safetensors"))).unwrap().modified().unwrap())
         .collect();
     assert_eq!(before, after);
+
+    // Picking on the evaluations as the checkpoints collect (with their noise) is another
+    // recipe: the folder made by this one refuses it, and another folder gets it from the
+    // same behaviour run.
+    let by_collection = recipe_as(dir.path(), "collection.toml", "data", r#"select_by = "collection""#);
+    let out2 = make(&by_collection, &[]);
+    let err = String::from_utf8_lossy(&out2.stderr);
+    assert!(
+        !out2.status.success()
+            && err.contains("made by another recipe (keys that differ in")
+            && err.contains(".toml: select_by)"),
+        "{err}"
+    );
+    let by_collection = recipe_as(dir.path(), "collection.toml", "data2", r#"select_by = "collection""#);
+    make_ok(&by_collection);
+    let out2 = dir.path().join("data2").join("hopper-tiny");
+    let index2 = Index::load(&out2).unwrap().expect("datasets.json");
+    let sel = index2.selection.clone().expect("the selection's evaluations");
+    let seed = macflow::seeds::seed_of(5, macflow::seeds::Stream::Evaluation, 3);
+    assert_eq!((sel.by, sel.episodes, sel.seed), (SelectBy::Collection, 2, seed));
+    assert_eq!(
+        sel.rows.iter().map(|r| r.updates).collect::<Vec<_>>(),
+        rows.iter().map(|r| r.updates).collect::<Vec<_>>()
+    );
+    // Each row is its checkpoint acting with noise 0.1 on the selection's episodes.
+    let spec = env.spec().clone();
+    let mut noisy = |updates: u64| {
+        let path = macflow::runtime::learner_node::pool_checkpoint(&run, updates);
+        let overrides = serde_json::json!({ "exploration_noise": 0.1 });
+        let mut policy = macflow::train::CheckpointPolicy::load_with(
+            &path,
+            &spec,
+            macflow::nn::DeviceKind::Flex,
+            Some(&overrides),
+        )
+        .unwrap();
+        macflow::eval::evaluate_policy(&mut policy, env.as_mut(), 2, seed).unwrap().mean_return
+    };
+    let last = sel.rows.last().unwrap();
+    assert_eq!(last.mean_return, noisy(last.updates));
+    let greedy = macflow::train::eval_checkpoint(
+        &macflow::runtime::learner_node::pool_checkpoint(&run, last.updates),
+        "hopper-3x1",
+        2,
+        seed,
+        macflow::nn::DeviceKind::Flex,
+        1,
+    )
+    .unwrap();
+    assert_ne!(last.mean_return, greedy.mean_return, "the same episodes without noise return otherwise");
+    let expert2 = pick_expert(&sel.rows).unwrap();
+    let medium2 = pick_medium(&sel.rows, expert2, sel.random_return, 0.4);
+    assert_eq!(index2.kinds["expert"].checkpoint.as_ref().unwrap().eval, *expert2);
+    assert_eq!(index2.kinds["medium"].checkpoint.as_ref().unwrap().eval, *medium2);
+    assert_eq!(index2.random_return, Some(sel.random_return));
 }
 
 #[test]
