@@ -708,8 +708,8 @@ impl Pool {
     ) -> Result<Selection> {
         let seed = seeds::seed_of(recipe.seed, Stream::Evaluation, 3);
         let episodes = recipe.select_episodes;
-        let spec = make_env(&recipe.env, &EnvOptions { agent_obsk: recipe.agent_obsk })?.spec().clone();
         let mut env = make_env(&recipe.env, &EnvOptions { agent_obsk: recipe.agent_obsk })?;
+        let spec = env.spec().clone();
         let random_return = evaluate_policy(&mut RandomPolicy, env.as_mut(), episodes, seed)?.mean_return;
         let overrides = serde_json::json!({ "exploration_noise": recipe.collect_noise });
         let bar = if progress {
