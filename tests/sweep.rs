@@ -235,6 +235,11 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
         assert!((mean - (again[0] + again[1]) / 2.0).abs() < 1e-9, "{}", r["entries"][i]);
     }
     assert!(!whole.join("d/bc-diverging/seed0/final_eval.json").exists(), "a failed cell is not evaluated");
+    // Each cell is evaluated as it finishes (a sweep stopped halfway has its finished cells'
+    // final evaluations), not all at the end: with one job, the first cell's evaluation
+    // comes before the next cell ends.
+    let at = |line: &str| out.find(line).unwrap_or_else(|| panic!("no '{line}' in {out}"));
+    assert!(at("final  d.safetensors bc seed0") < at("done   d.safetensors bc seed1"), "{out}");
     assert!((r["cell_seconds"].as_f64().unwrap() - seconds).abs() < 1e-9, "{}", r["cell_seconds"]);
     let failed = &r["entries"][2];
     assert!(failed["mean"].is_null() && failed["status"]["0"]["status"] == "failed", "{failed}");

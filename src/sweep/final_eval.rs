@@ -39,48 +39,55 @@ pub fn load(dir: &Path, episodes: usize) -> Option<FinalEval> {
     (e.episodes == episodes && e.seed == episodes_seed()).then_some(e)
 }
 
-/// Evaluates every finished training cell that has no current `final_eval.json`: none, or
-/// one of another episode count, or of another checkpoint than the one in the folder (a
-/// fresh clone has the records but not the checkpoints, and keeps the records). Returns
-/// how many it evaluated.
+/// Evaluates every finished training cell that has no current `final_eval.json` (see
+/// [`evaluate_cell`]); the sweep evaluates each cell as it finishes, and this catches the
+/// cells finished before (by an earlier sweep, or one killed between a cell's end and its
+/// evaluation). Returns how many it evaluated.
 pub fn evaluate_cells(grid: &Grid, cells: &[Cell], mut say: impl FnMut(String)) -> Result<usize> {
-    let episodes = grid.report.final_episodes;
-    if episodes == 0 {
-        return Ok(0);
-    }
     let mut evaluated = 0;
-    for cell in cells.iter().filter(|c| !c.graph && c.status() == CellStatus::Done) {
-        let checkpoint = cell.dir.join("checkpoint.safetensors");
-        if !checkpoint.exists() {
-            continue;
+    for cell in cells {
+        if let Some(line) = evaluate_cell(grid, cell)? {
+            say(line);
+            evaluated += 1;
         }
-        let sha = crate::datasets::sha256_file(&checkpoint)?;
-        if load(&cell.dir, episodes).is_some_and(|e| e.checkpoint_sha256 == sha) {
-            continue;
-        }
-        let ds = &grid.datasets[cell.dataset];
-        let r = crate::train::eval_checkpoint(
-            &checkpoint,
-            &ds.env,
-            episodes,
-            episodes_seed(),
-            crate::nn::DeviceKind::Flex,
-            ds.agent_obsk,
-        )
-        .with_context(|| format!("the final evaluation of {}", cell.dir.display()))?;
-        let e = FinalEval {
-            episodes,
-            seed: episodes_seed(),
-            mean_return: r.mean_return,
-            std_return: r.std_return,
-            checkpoint_sha256: sha,
-        };
-        atomic_write(&cell.dir.join(FILE), serde_json::to_string_pretty(&e)?.as_bytes())?;
-        say(format!(
-            "final  {} {} seed{}: {:.2} over {episodes} episodes",
-            ds.name, grid.algos[cell.algo].name, cell.seed, e.mean_return
-        ));
-        evaluated += 1;
     }
     Ok(evaluated)
+}
+
+/// Writes the final evaluation of a finished training cell that has no current
+/// `final_eval.json`: none, or one of another episode count, or of another checkpoint than
+/// the one in the folder (a fresh clone has the records but not the checkpoints, and keeps
+/// the records). Returns the line to show, or `None` where there was nothing to evaluate.
+pub fn evaluate_cell(grid: &Grid, cell: &Cell) -> Result<Option<String>> {
+    let episodes = grid.report.final_episodes;
+    let checkpoint = cell.dir.join("checkpoint.safetensors");
+    if episodes == 0 || cell.graph || cell.status() != CellStatus::Done || !checkpoint.exists() {
+        return Ok(None);
+    }
+    let sha = crate::datasets::sha256_file(&checkpoint)?;
+    if load(&cell.dir, episodes).is_some_and(|e| e.checkpoint_sha256 == sha) {
+        return Ok(None);
+    }
+    let ds = &grid.datasets[cell.dataset];
+    let r = crate::train::eval_checkpoint(
+        &checkpoint,
+        &ds.env,
+        episodes,
+        episodes_seed(),
+        crate::nn::DeviceKind::Flex,
+        ds.agent_obsk,
+    )
+    .with_context(|| format!("the final evaluation of {}", cell.dir.display()))?;
+    let e = FinalEval {
+        episodes,
+        seed: episodes_seed(),
+        mean_return: r.mean_return,
+        std_return: r.std_return,
+        checkpoint_sha256: sha,
+    };
+    atomic_write(&cell.dir.join(FILE), serde_json::to_string_pretty(&e)?.as_bytes())?;
+    Ok(Some(format!(
+        "final  {} {} seed{}: {:.2} over {episodes} episodes",
+        ds.name, grid.algos[cell.algo].name, cell.seed, e.mean_return
+    )))
 }

@@ -61,82 +61,130 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
     // The ETA counts only the cells this call trains, not the ones found done.
     bar.reset_eta();
     let started = std::time::Instant::now();
-    let mut running: Vec<(&Cell, std::process::Child, std::time::Instant)> = Vec::new();
     let (mut queue, mut failed) = (todo.into_iter(), 0usize);
-    loop {
-        while running.len() < jobs {
-            let Some(cell) = queue.next() else { break };
-            std::fs::create_dir_all(&cell.dir)?;
-            let _ = std::fs::remove_file(cell.dir.join(FAILED));
-            let log = std::fs::File::create(cell.log())?;
-            let mut cmd = std::process::Command::new(exe);
-            // The error line, not a backtrace, is what failed.json keeps.
-            cmd.args(cell.args(grid)?).env("RUST_LIB_BACKTRACE", "0").stdout(log.try_clone()?).stderr(log);
-            if let Some(t) = threads {
-                cmd.env("RAYON_NUM_THREADS", t.to_string());
+    // A finished cell's final evaluation (`[report] final_episodes`) takes a job slot as soon
+    // as the cell ends, before the next cell starts, so a sweep stopped halfway has it for
+    // every cell it finished.
+    let mut to_evaluate: std::collections::VecDeque<&Cell> = std::collections::VecDeque::new();
+    std::thread::scope(|scope| -> Result<()> {
+        let mut running: Vec<Job> = Vec::new();
+        loop {
+            while running.len() < jobs {
+                if let Some(cell) = to_evaluate.pop_front() {
+                    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads.unwrap_or(0)).build()?;
+                    let eval =
+                        scope.spawn(move || pool.install(|| super::final_eval::evaluate_cell(grid, cell)));
+                    running.push(Job::Evaluate(cell, eval));
+                    continue;
+                }
+                let Some(cell) = queue.next() else { break };
+                running.push(Job::Train(
+                    cell,
+                    spawn_cell(grid, cell, exe, threads)?,
+                    std::time::Instant::now(),
+                ));
             }
-            die_with_parent(&mut cmd);
-            running.push((
-                cell,
-                cmd.spawn().with_context(|| format!("cannot start {}", exe.display()))?,
-                std::time::Instant::now(),
-            ));
-        }
-        if running.is_empty() {
-            break;
-        }
-        std::thread::sleep(std::time::Duration::from_millis(50));
-        let mut i = 0;
-        while i < running.len() {
-            let Some(status) = running[i].1.try_wait()? else {
-                i += 1;
-                continue;
-            };
-            let (cell, _, t0) = running.swap_remove(i);
-            let label = format!(
-                "{} {} seed{}",
-                grid.datasets[cell.dataset].name, grid.algos[cell.algo].name, cell.seed
-            );
-            let minutes = t0.elapsed().as_secs_f64() / 60.0;
-            if status.success() {
-                let rows = EvalLog::open(&cell.dir).map(|l| l.rows().to_vec()).unwrap_or_default();
-                let f = |x: Option<f64>| x.map(|s| format!("{s:.2}")).unwrap_or_else(|| "?".into());
-                let score = if cell.graph {
-                    let e = PhaseEnds::of(&rows);
-                    format!(
-                        "return {} at the end of offline, {} at the end of online",
-                        f(e.offline_end),
-                        f(e.online_end)
-                    )
-                } else {
-                    format!("final return {}", f(rows.last().map(|r| r.mean_return)))
+            if running.is_empty() {
+                return Ok(());
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+            let mut i = 0;
+            while i < running.len() {
+                let finished = match &mut running[i] {
+                    Job::Train(_, child, _) => child.try_wait()?.is_some(),
+                    Job::Evaluate(_, eval) => eval.is_finished(),
                 };
-                say(&bar, format!("done   {label}: {score} ({minutes:.1} min)"));
-            } else {
-                failed += 1;
-                let log = std::fs::read_to_string(cell.log()).unwrap_or_default();
-                let error = log
-                    .lines()
-                    .find_map(|l| l.strip_prefix("Error: "))
-                    .or_else(|| log.lines().rev().find(|l| !l.trim().is_empty()))
-                    .unwrap_or("exited without a message")
-                    .to_string();
-                atomic_write(
-                    &cell.dir.join(FAILED),
-                    serde_json::to_string_pretty(
-                        &serde_json::json!({ "error": error, "exit": status.to_string() }),
-                    )?
-                    .as_bytes(),
-                )?;
-                say(&bar, format!("failed {label}: {error}"));
+                if !finished {
+                    i += 1;
+                    continue;
+                }
+                match running.swap_remove(i) {
+                    Job::Evaluate(cell, eval) => {
+                        let outcome =
+                            eval.join().unwrap_or_else(|_| Err(anyhow::anyhow!("the evaluation panicked")));
+                        match outcome {
+                            Ok(Some(line)) => say(&bar, line),
+                            Ok(None) => {}
+                            // The pass after the grid retries it, and stops the sweep there.
+                            Err(e) => say(&bar, format!("final  {}: {e:#}", label(grid, cell))),
+                        }
+                    }
+                    Job::Train(cell, mut child, t0) => {
+                        let status = child.wait()?;
+                        if status.success() {
+                            say(&bar, done_line(grid, cell, t0));
+                            to_evaluate.push_back(cell);
+                        } else {
+                            failed += 1;
+                            say(&bar, record_failure(cell, status, &label(grid, cell))?);
+                        }
+                        bar.inc(1);
+                        bar.set_message(format!("{:.0} min so far", started.elapsed().as_secs_f64() / 60.0));
+                    }
+                }
             }
-            bar.inc(1);
-            bar.set_message(format!("{:.0} min so far", started.elapsed().as_secs_f64() / 60.0));
         }
-    }
+    })?;
     super::final_eval::evaluate_cells(grid, &cells, |line| say(&bar, line))?;
     bar.finish_and_clear();
     Ok(failed)
+}
+
+/// A job slot's occupant: a cell being trained, or a finished cell's final evaluation.
+enum Job<'s, 'c> {
+    Train(&'c Cell, std::process::Child, std::time::Instant),
+    Evaluate(&'c Cell, std::thread::ScopedJoinHandle<'s, Result<Option<String>>>),
+}
+
+fn label(grid: &Grid, cell: &Cell) -> String {
+    format!("{} {} seed{}", grid.datasets[cell.dataset].name, grid.algos[cell.algo].name, cell.seed)
+}
+
+/// Starts the cell's `macflow train` (or `macflow run`) child, its output in the cell's log.
+fn spawn_cell(grid: &Grid, cell: &Cell, exe: &Path, threads: Option<usize>) -> Result<std::process::Child> {
+    std::fs::create_dir_all(&cell.dir)?;
+    let _ = std::fs::remove_file(cell.dir.join(FAILED));
+    let log = std::fs::File::create(cell.log())?;
+    let mut cmd = std::process::Command::new(exe);
+    // The error line, not a backtrace, is what failed.json keeps.
+    cmd.args(cell.args(grid)?).env("RUST_LIB_BACKTRACE", "0").stdout(log.try_clone()?).stderr(log);
+    if let Some(t) = threads {
+        cmd.env("RAYON_NUM_THREADS", t.to_string());
+    }
+    die_with_parent(&mut cmd);
+    cmd.spawn().with_context(|| format!("cannot start {}", exe.display()))
+}
+
+/// The line for a cell that finished: its final return (a graph's: at the end of each phase).
+fn done_line(grid: &Grid, cell: &Cell, t0: std::time::Instant) -> String {
+    let rows = EvalLog::open(&cell.dir).map(|l| l.rows().to_vec()).unwrap_or_default();
+    let f = |x: Option<f64>| x.map(|s| format!("{s:.2}")).unwrap_or_else(|| "?".into());
+    let score = if cell.graph {
+        let e = PhaseEnds::of(&rows);
+        format!("return {} at the end of offline, {} at the end of online", f(e.offline_end), f(e.online_end))
+    } else {
+        format!("final return {}", f(rows.last().map(|r| r.mean_return)))
+    };
+    let minutes = t0.elapsed().as_secs_f64() / 60.0;
+    format!("done   {}: {score} ({minutes:.1} min)", label(grid, cell))
+}
+
+/// Writes the failed cell's `failed.json` (its error line and exit status) and returns the
+/// line to show.
+fn record_failure(cell: &Cell, status: std::process::ExitStatus, label: &str) -> Result<String> {
+    let log = std::fs::read_to_string(cell.log()).unwrap_or_default();
+    let error = log
+        .lines()
+        .find_map(|l| l.strip_prefix("Error: "))
+        .or_else(|| log.lines().rev().find(|l| !l.trim().is_empty()))
+        .unwrap_or("exited without a message")
+        .to_string();
+    atomic_write(
+        &cell.dir.join(FAILED),
+        serde_json::to_string_pretty(&serde_json::json!({ "error": error, "exit": status.to_string() }))?
+            .as_bytes(),
+    )?;
+    Ok(format!("failed {label}: {error}"))
 }
 
 /// A line above the bar, or on stdout when there is no terminal (and so no bar).
