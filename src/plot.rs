@@ -118,9 +118,12 @@ fn draw_curves(
                 .map(|p| (p.0, p.1 + p.2))
                 .chain(points.iter().rev().map(|p| (p.0, p.1 - p.2)))
                 .collect();
-            chart
-                .draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2))))
-                .map_err(|e| anyhow!("plot: {e}"))?;
+            // A series without points keeps its legend entry (e.g. one left off the scale).
+            if !band.is_empty() {
+                chart
+                    .draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2))))
+                    .map_err(|e| anyhow!("plot: {e}"))?;
+            }
             let line = chart
                 .draw_series(LineSeries::new(points.iter().map(|p| (p.0, p.1)), colour.stroke_width(2)))
                 .map_err(|e| anyhow!("plot: {e}"))?;

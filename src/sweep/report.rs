@@ -293,6 +293,7 @@ fn metric_figures(grid: &Grid, cells: &[Cell], out: &Path, metric: &str) -> Resu
             }
         }
         if !series.is_empty() {
+            leave_off_scale(&mut series);
             let name = folder(&ds.name).display().to_string().replace('/', "-");
             crate::plot::curves(
                 &out.join(format!("metric-{name}-{metric}.png")),
@@ -304,6 +305,31 @@ fn metric_figures(grid: &Grid, cells: &[Cell], out: &Path, metric: &str) -> Resu
         }
     }
     Ok(())
+}
+
+/// How far above the other series' peaks (the median of their largest |mean|) a series
+/// must reach to be left off a metric figure's scale.
+const OFF_SCALE: f64 = 100.0;
+
+/// Empties the series of a metric figure that would flatten the others (a diverging
+/// critic's Q, 10^7 beside 10^2) and says so in its legend label, with how far it went:
+/// the figure is for comparing the others, and the numbers are in the cells' metrics.csv.
+fn leave_off_scale(series: &mut [crate::plot::Curve]) {
+    let peak = |c: &crate::plot::Curve| c.1.iter().map(|p| p.1.abs()).fold(0.0, f64::max);
+    let peaks: Vec<f64> = series.iter().map(peak).collect();
+    for (i, c) in series.iter_mut().enumerate() {
+        let mut others: Vec<f64> =
+            peaks.iter().enumerate().filter(|&(j, _)| j != i).map(|(_, &p)| p).collect();
+        if others.is_empty() {
+            return;
+        }
+        others.sort_by(f64::total_cmp);
+        let median = others[others.len() / 2];
+        if peaks[i] > OFF_SCALE * median && median > 0.0 {
+            c.0 = format!("{} (off the scale: up to {:.1e})", c.0, peaks[i]);
+            c.1.clear();
+        }
+    }
 }
 
 fn results_csv(r: &Results) -> Result<String> {
@@ -592,6 +618,26 @@ fn o2o_md(r: &Results) -> String {
 mod tests {
     use super::*;
     use crate::sweep::Reference;
+
+    #[test]
+    fn a_diverging_series_is_left_off_a_metric_figure_by_name() {
+        let curve = |name: &str, ys: &[f64]| -> crate::plot::Curve {
+            (name.into(), ys.iter().enumerate().map(|(i, &y)| (i as f64, y, 1.0)).collect())
+        };
+        let mut series = vec![
+            curve("macflow", &[150.0, 282.0]),
+            curve("matd3bc", &[80.0, -154.0]),
+            curve("icq", &[200.0, 6.2e7]),
+        ];
+        leave_off_scale(&mut series);
+        assert_eq!(series[2].0, "icq (off the scale: up to 6.2e7)");
+        assert!(series[2].1.is_empty());
+        assert_eq!((series[0].1.len(), series[1].1.len()), (2, 2), "the others stay");
+        // 100 times the others' median peak (282) is the line: 28,000 stays.
+        let mut close = vec![curve("a", &[282.0]), curve("b", &[154.0]), curve("c", &[28_000.0])];
+        leave_off_scale(&mut close);
+        assert!(close.iter().all(|c| c.1.len() == 1 && !c.0.contains("off the scale")));
+    }
 
     #[test]
     fn the_table_ranks_normalized_entries_and_names_the_references() {
