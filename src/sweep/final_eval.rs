@@ -39,21 +39,6 @@ pub fn load(dir: &Path, episodes: usize) -> Option<FinalEval> {
     (e.episodes == episodes && e.seed == episodes_seed()).then_some(e)
 }
 
-/// Evaluates every finished training cell that has no current `final_eval.json` (see
-/// [`evaluate_cell`]); the sweep evaluates each cell as it finishes, and this catches the
-/// cells finished before (by an earlier sweep, or one killed between a cell's end and its
-/// evaluation). Returns how many it evaluated.
-pub fn evaluate_cells(grid: &Grid, cells: &[Cell], mut say: impl FnMut(String)) -> Result<usize> {
-    let mut evaluated = 0;
-    for cell in cells {
-        if let Some(line) = evaluate_cell(grid, cell)? {
-            say(line);
-            evaluated += 1;
-        }
-    }
-    Ok(evaluated)
-}
-
 /// Writes the final evaluation of a finished training cell that has no current
 /// `final_eval.json`: none, or one of another episode count, or of another checkpoint than
 /// the one in the folder (a fresh clone has the records but not the checkpoints, and keeps

@@ -64,8 +64,13 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
     let (mut queue, mut failed) = (todo.into_iter(), 0usize);
     // A finished cell's final evaluation (`[report] final_episodes`) takes a job slot as soon
     // as the cell ends, before the next cell starts, so a sweep stopped halfway has it for
-    // every cell it finished.
-    let mut to_evaluate: std::collections::VecDeque<&Cell> = std::collections::VecDeque::new();
+    // every cell it finished; the cells found done start the queue (one evaluated by an
+    // earlier run is skipped by `evaluate_cell`). An evaluation that fails stops the sweep
+    // once the grid is through.
+    let evaluating = grid.report.final_episodes > 0;
+    let mut to_evaluate: std::collections::VecDeque<&Cell> =
+        cells.iter().filter(|c| evaluating && c.status() == CellStatus::Done).collect();
+    let mut eval_error = None;
     std::thread::scope(|scope| -> Result<()> {
         let mut running: Vec<Job> = Vec::new();
         loop {
@@ -105,15 +110,19 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
                         match outcome {
                             Ok(Some(line)) => say(&bar, line),
                             Ok(None) => {}
-                            // The pass after the grid retries it, and stops the sweep there.
-                            Err(e) => say(&bar, format!("final  {}: {e:#}", label(grid, cell))),
+                            Err(e) => {
+                                say(&bar, format!("final  {}: {e:#}", label(grid, cell)));
+                                eval_error.get_or_insert(e);
+                            }
                         }
                     }
                     Job::Train(cell, mut child, t0) => {
                         let status = child.wait()?;
                         if status.success() {
                             say(&bar, done_line(grid, cell, t0));
-                            to_evaluate.push_back(cell);
+                            if evaluating {
+                                to_evaluate.push_back(cell);
+                            }
                         } else {
                             failed += 1;
                             say(&bar, record_failure(cell, status, &label(grid, cell))?);
@@ -125,9 +134,8 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
             }
         }
     })?;
-    super::final_eval::evaluate_cells(grid, &cells, |line| say(&bar, line))?;
     bar.finish_and_clear();
-    Ok(failed)
+    eval_error.map_or(Ok(failed), Err)
 }
 
 /// A job slot's occupant: a cell being trained, or a finished cell's final evaluation.
