@@ -447,6 +447,8 @@ fn run_collect(
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
+    macflow::nn::kernels_pinned_to_avx2()?; // an unknown value is an error before anything runs
+    let kernels_chosen = std::env::var_os(macflow::nn::KERNELS_VAR).is_some();
     macflow::nn::flush_subnormals();
     match cli.command {
         None => {
@@ -463,6 +465,16 @@ fn main() -> Result<()> {
             let ds = Dataset::load(&file)?;
             println!("{}\n{}\ndata sha256: {}", file.display(), ds.summary(), Dataset::data_sha256(&file)?);
             Ok(())
+        }
+        Some(Command::Dataset { command: DatasetCommand::Make { .. } }) if !kernels_chosen => {
+            // A making runs on the AVX2 kernels unless MACFLOW_KERNELS says otherwise, so
+            // that any x86-64 CPU makes the same datasets. The variable must be set before
+            // the first kernel runs (so in a new process), and the graph's processes
+            // inherit it.
+            let mut making = std::process::Command::new(std::env::current_exe()?);
+            making.args(std::env::args_os().skip(1)).env(macflow::nn::KERNELS_VAR, "avx2");
+            macflow::runtime::supervisor::die_with_parent(&mut making);
+            std::process::exit(making.status()?.code().unwrap_or(1));
         }
         Some(Command::Dataset { command: DatasetCommand::Make { recipe: path, kinds, tiny } }) => {
             let mut recipe = macflow::datasets::Recipe::load(&path)?;

@@ -542,6 +542,7 @@ pub fn make(
             "checkpoint": checkpoint,
             "collect_noise": noise,
             "seed": seed,
+            "kernels": crate::nn::kernels(),
             "parts": ds.meta.provenance.take(),
         }));
         ds.save(&file)?;

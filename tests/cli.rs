@@ -345,3 +345,20 @@ fn a_bare_macflow_prints_help_and_writes_nothing() {
     }
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "nothing written");
 }
+
+#[test]
+fn an_unknown_kernels_value_is_refused_before_anything_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_macflow"))
+        .args(["collect", "--env", "hopper-3x1", "--episodes", "1", "--out", "d.safetensors"])
+        .env("MACFLOW_KERNELS", "avx3")
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains(r#"MACFLOW_KERNELS="avx3": expected "avx2" or "native""#),
+        "{err}"
+    );
+    assert!(!dir.path().join("d.safetensors").exists());
+}

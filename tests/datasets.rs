@@ -76,6 +76,26 @@ fn behaviour(dir: &Path) -> PathBuf {
 #[test]
 fn the_pipeline_makes_every_kind_by_the_recipe() {
     let _g = serial();
+    // `macflow dataset make` runs on the AVX2 kernels (MACFLOW_KERNELS=avx2), and this
+    // test evaluates its checkpoints again in-process, so it runs itself in a child with
+    // the same kernels (they read the variable once per process).
+    if std::env::var_os(macflow::nn::KERNELS_VAR).is_none() {
+        let out = Command::new(std::env::current_exe().unwrap())
+            .args([
+                "--exact",
+                "the_pipeline_makes_every_kind_by_the_recipe",
+                "--nocapture",
+                "--test-threads",
+                "1",
+            ])
+            .env(macflow::nn::KERNELS_VAR, "avx2")
+            .output()
+            .unwrap();
+        let text =
+            format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        assert!(out.status.success() && text.contains("1 passed"), "{text}");
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let recipe = recipe(dir.path());
     make_ok(&recipe);

@@ -184,6 +184,51 @@ pub fn join_on_own_cores<A: Send, B: Send>(
     )
 }
 
+/// The environment variable that pins the CPU backend's kernels: `avx2` (the same bits on
+/// every x86-64 CPU with AVX2 and FMA) or `native` (the default: AVX-512 where the CPU has
+/// it).
+pub const KERNELS_VAR: &str = "MACFLOW_KERNELS";
+
+/// Whether [`KERNELS_VAR`] pins the AVX2 kernels in this process. An unknown value is an
+/// error naming the variable.
+///
+/// gemm's matrix products and burn-flex's element-wise and reduction kernels (macerator)
+/// pick their vector width at run time, and a sum of 16 lanes rounds otherwise than a sum
+/// of 8, so a run on an AVX-512 CPU leaves an AVX2 CPU's after one update. The copies of
+/// both crates that scripts/setup patches read this variable once, at their first use,
+/// and stop at AVX2 when it is `avx2`. (gemm also split its sums over k at a depth taken
+/// from the CPU's L1 cache; the patched copy takes it from a fixed L1 on every CPU.) This
+/// project's own kernels ([`crate::nn::fused`], [`crate::nn::infer`]) add in 16 fixed lanes
+/// at every width, so they do not enter into it.
+pub fn kernels_pinned_to_avx2() -> anyhow::Result<bool> {
+    match std::env::var(KERNELS_VAR) {
+        Err(std::env::VarError::NotPresent) => Ok(false),
+        Ok(v) if v == "native" => Ok(false),
+        Ok(v) if v == "avx2" => Ok(true),
+        Ok(v) => anyhow::bail!("{KERNELS_VAR}={v:?}: expected \"avx2\" or \"native\""),
+        Err(e) => anyhow::bail!("{KERNELS_VAR}: {e}"),
+    }
+}
+
+/// The vector width of the CPU backend's kernels in this process: `"avx512"`, `"avx2"`,
+/// `"sse2"` (an x86-64 CPU without AVX2 and FMA), or the architecture's name elsewhere
+/// (`"aarch64"`: NEON). Results repeat bit for bit between CPUs where this is the same
+/// ([`kernels_pinned_to_avx2`]). Recorded in every dataset's provenance.
+pub fn kernels() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx512f") && !kernels_pinned_to_avx2().unwrap_or(false) {
+            return "avx512";
+        }
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            return "avx2";
+        }
+        return "sse2";
+    }
+    #[allow(unreachable_code)]
+    std::env::consts::ARCH
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -26,8 +26,8 @@ pub mod train;
 
 pub use bench::{ForwardBench, Latency, bench_forward};
 pub use device::{
-    DeviceKind, UnknownDevice, flush_subnormals, flushes_subnormals, join_on_own_cores, keep_subnormals,
-    on_compute_pool,
+    DeviceKind, KERNELS_VAR, UnknownDevice, flush_subnormals, flushes_subnormals, join_on_own_cores,
+    keep_subnormals, kernels, kernels_pinned_to_avx2, on_compute_pool,
 };
 pub use gelu::GeluKind;
 pub use infer::{InferenceMlp, LayerShape, MatVec, MlpLayout, Precision, to_f16_bits};

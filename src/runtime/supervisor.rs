@@ -792,3 +792,21 @@ fn latency_figure(prof: &latency::Profile, title: String) -> crate::plot::Latenc
         evaluations_s: t.evaluations_s.clone(),
     }
 }
+
+/// The child dies with its parent (kill -9 included): SIGKILL on the parent's death, so a
+/// rerun never finds the work still being done by an orphan.
+pub fn die_with_parent(cmd: &mut Command) {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::process::CommandExt;
+        // SAFETY: prctl is async-signal-safe and touches only the child's own state.
+        unsafe {
+            cmd.pre_exec(|| {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+    }
+}

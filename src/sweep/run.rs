@@ -159,7 +159,7 @@ fn spawn_cell(grid: &Grid, cell: &Cell, exe: &Path, threads: Option<usize>) -> R
     if let Some(t) = threads {
         cmd.env("RAYON_NUM_THREADS", t.to_string());
     }
-    die_with_parent(&mut cmd);
+    crate::runtime::supervisor::die_with_parent(&mut cmd);
     cmd.spawn().with_context(|| format!("cannot start {}", exe.display()))
 }
 
@@ -198,24 +198,6 @@ fn record_failure(cell: &Cell, status: std::process::ExitStatus, label: &str) ->
 /// A line above the bar, or on stdout when there is no terminal (and so no bar).
 fn say(bar: &indicatif::ProgressBar, line: String) {
     if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
-}
-
-/// The child dies with the sweep (kill -9 included), so a rerun never finds a cell still
-/// being trained by an orphan.
-fn die_with_parent(cmd: &mut std::process::Command) {
-    #[cfg(target_os = "linux")]
-    {
-        use std::os::unix::process::CommandExt;
-        // SAFETY: prctl is async-signal-safe and touches only the child's own state.
-        unsafe {
-            cmd.pre_exec(|| {
-                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                Ok(())
-            });
-        }
-    }
 }
 
 #[cfg(test)]
