@@ -466,13 +466,14 @@ fn main() -> Result<()> {
             println!("{}\n{}\ndata sha256: {}", file.display(), ds.summary(), Dataset::data_sha256(&file)?);
             Ok(())
         }
-        Some(Command::Dataset { command: DatasetCommand::Make { .. } }) if !kernels_chosen => {
-            // A making runs on the AVX2 kernels unless MACFLOW_KERNELS says otherwise, so
-            // that any x86-64 CPU makes the same datasets. The variable must be set before
-            // the first kernel runs (so in a new process), and the graph's processes
+        Some(Command::Dataset { command: DatasetCommand::Make { recipe, .. } }) if !kernels_chosen => {
+            // A making runs on the kernels its recipe names (AVX2 unless it says otherwise),
+            // so that every CPU with them makes the same datasets. The variable must be set
+            // before the first kernel runs (so in a new process), and the graph's processes
             // inherit it.
+            let kernels = macflow::datasets::Recipe::load(&recipe)?.kernels;
             let mut making = std::process::Command::new(std::env::current_exe()?);
-            making.args(std::env::args_os().skip(1)).env(macflow::nn::KERNELS_VAR, "avx2");
+            making.args(std::env::args_os().skip(1)).env(macflow::nn::KERNELS_VAR, kernels.var_value());
             macflow::runtime::supervisor::die_with_parent(&mut making);
             std::process::exit(making.status()?.code().unwrap_or(1));
         }

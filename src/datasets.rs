@@ -81,6 +81,11 @@ pub struct Recipe {
     /// Episodes of each pool checkpoint's evaluation with `select_by = "collection"`.
     #[serde(default = "select_episodes")]
     pub select_episodes: usize,
+    /// The CPU kernels the making runs on. The same recipe gives the same datasets on every
+    /// CPU with these kernels and other datasets on other kernels, so the recipe names them
+    /// and `macflow dataset make` refuses to run on others.
+    #[serde(default)]
+    pub kernels: Kernels,
     /// The behaviour run: a process graph's algorithm and phases (`offline_steps` is 0).
     pub behaviour: BehaviourRun,
 }
@@ -97,6 +102,35 @@ pub enum SelectBy {
     /// the robot falls (Hopper, Ant), a checkpoint can be the best without noise and fall
     /// early with it, and its "Expert" data then returns a fraction of its evaluation.
     Collection,
+}
+
+/// The kernels a making runs on ([`crate::nn::kernels`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kernels {
+    /// AVX2 and FMA: every x86-64 CPU of the last decade makes the same bits.
+    #[default]
+    Avx2,
+    /// AVX-512: only CPUs with it; what MPE Spread's published tables were made on.
+    Avx512,
+}
+
+impl Kernels {
+    /// Their name in a recipe and in a dataset's provenance.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernels::Avx2 => "avx2",
+            Kernels::Avx512 => "avx512",
+        }
+    }
+
+    /// The value of [`crate::nn::KERNELS_VAR`] that selects them.
+    pub fn var_value(self) -> &'static str {
+        match self {
+            Kernels::Avx2 => "avx2",
+            Kernels::Avx512 => "native",
+        }
+    }
 }
 
 /// The behaviour run's part of a process graph (see `runtime::graph`).
@@ -440,6 +474,17 @@ pub fn make(
         }
         None => recipe.kinds.clone(),
     };
+    let running = crate::nn::kernels();
+    ensure!(
+        running == recipe.kernels.name(),
+        "{}: kernels = \"{}\", but this process runs the {running} kernels ({}={}); on these the \
+         recipe makes other datasets. `macflow dataset make` sets the variable from the recipe when it \
+         is unset; a CPU without them cannot make this recipe's datasets",
+        recipe_file.display(),
+        recipe.kernels.name(),
+        crate::nn::KERNELS_VAR,
+        std::env::var(crate::nn::KERNELS_VAR).unwrap_or_else(|_| "unset".into()),
+    );
     let out = recipe.out_dir();
     std::fs::create_dir_all(&out).with_context(|| format!("create {}", out.display()))?;
     let mut index = Index::load(&out)?.unwrap_or_default();

@@ -337,6 +337,7 @@ fn bad_recipes_and_concatenations_are_one_clear_error() {
         (base.replace("\"random\", ", "\"randomish\", "), "unknown kind 'randomish'"),
         (base.replace("eval_every = 10000", "eval_every = 10000\nlockstep = false"), "lockstep must be true"),
         (base.replace("eval_every = 10000", "eval_every = 10000\noffline_steps = 5"), "offline_steps"),
+        (base.replace("seed = 5", "seed = 5\nkernels = \"avx3\""), "unknown variant `avx3`"),
     ];
     for (text, want) in cases {
         let path = dir.path().join("bad.toml");
@@ -347,6 +348,26 @@ fn bad_recipes_and_concatenations_are_one_clear_error() {
         assert!(err.contains("bad.toml") && err.contains(want), "{want}: {err}");
         assert!(!dir.path().join("data").exists(), "{want}: a refused recipe writes nothing");
     }
+
+    // A recipe made on kernels this process does not run is refused before anything is
+    // written: on them it would make other datasets.
+    let path = dir.path().join("bad.toml");
+    std::fs::write(&path, base.replace("seed = 5", "seed = 5\nkernels = \"avx512\"")).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_macflow"))
+        .args(["dataset", "make", "--tiny"])
+        .arg(&path)
+        .env(macflow::nn::KERNELS_VAR, "avx2")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "kernels: accepted");
+    assert!(
+        err.contains(
+            "bad.toml: kernels = \"avx512\", but this process runs the avx2 kernels (MACFLOW_KERNELS=avx2)"
+        ),
+        "{err}"
+    );
+    assert!(!dir.path().join("data").exists(), "kernels: a refused recipe writes nothing");
 
     // concat of two envs' datasets names the field; nothing is written.
     let collect = |env: &str, name: &str| {
