@@ -191,6 +191,13 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
             && out.contains("failed d.safetensors bc-diverging seed1"),
         "{out}"
     );
+    // Without a terminal there is no bar: each cell's start has a line, and each finished
+    // cell's line counts the grid (seed-major order: bc-diverging seed1 is the sixth).
+    let line = |prefix: &str| out.lines().find(|l| l.starts_with(prefix)).unwrap_or_else(|| panic!("{out}"));
+    let at = |l: &str| out.find(l).unwrap_or_else(|| panic!("no '{l}' in {out}"));
+    assert!(at("start  d.safetensors bc seed0") < at("done   d.safetensors bc seed0"), "{out}");
+    assert!(line("done   d.safetensors bc seed0").contains("; 1/6 cells, eta "), "{out}");
+    assert!(line("failed d.safetensors bc-diverging seed1").ends_with("; 6/6 cells"), "{out}");
     let whole = dir.path().join("whole");
     let r = results(&whole.join("results.json"));
     for (i, algo) in ["bc", "flow-bc"].iter().enumerate() {
@@ -238,7 +245,6 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
     // Each cell is evaluated as it finishes (a sweep stopped halfway has its finished cells'
     // final evaluations), not all at the end: with one job, the first cell's evaluation
     // comes before the next cell ends.
-    let at = |line: &str| out.find(line).unwrap_or_else(|| panic!("no '{line}' in {out}"));
     assert!(at("final  d.safetensors bc seed0") < at("done   d.safetensors bc seed1"), "{out}");
     assert!((r["cell_seconds"].as_f64().unwrap() - seconds).abs() < 1e-9, "{}", r["cell_seconds"]);
     let failed = &r["entries"][2];

@@ -1,5 +1,7 @@
 //! Training a grid's cells: each a `macflow train` (or `macflow run`) child process,
-//! `jobs` at a time, with a progress bar over the grid and a line per finished cell.
+//! `jobs` at a time, with a progress bar over the grid and a line per finished cell. Without
+//! a terminal (a sweep logging to a file) there is no bar: a line says when each cell
+//! starts, and each finished cell's line carries the grid's count and ETA.
 use super::{Cell, CellStatus, FAILED, Grid};
 use crate::eval::{EvalLog, PhaseEnds};
 use crate::fsutil::atomic_write;
@@ -61,6 +63,7 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
     // The ETA counts only the cells this call trains, not the ones found done.
     bar.reset_eta();
     let started = std::time::Instant::now();
+    let mut progress = Progress { total: cells.len(), done: cells.len() - todo.len(), trained: 0, started };
     let (mut queue, mut failed) = (todo.into_iter(), 0usize);
     // A finished cell's final evaluation (`[report] final_episodes`) takes a job slot as soon
     // as the cell ends, before the next cell starts, so a sweep stopped halfway has it for
@@ -83,6 +86,9 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
                     continue;
                 }
                 let Some(cell) = queue.next() else { break };
+                if bar.is_hidden() {
+                    say(&bar, format!("start  {}", label(grid, cell)));
+                }
                 running.push(Job::Train(
                     cell,
                     spawn_cell(grid, cell, exe, threads)?,
@@ -118,14 +124,19 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
                     }
                     Job::Train(cell, mut child, t0) => {
                         let status = child.wait()?;
+                        progress.trained += 1;
+                        progress.done += 1;
                         if status.success() {
-                            say(&bar, done_line(grid, cell, t0));
+                            say(&bar, format!("{}; {progress}", done_line(grid, cell, t0)));
                             if evaluating {
                                 to_evaluate.push_back(cell);
                             }
                         } else {
                             failed += 1;
-                            say(&bar, record_failure(cell, status, &label(grid, cell))?);
+                            say(
+                                &bar,
+                                format!("{}; {progress}", record_failure(cell, status, &label(grid, cell))?),
+                            );
                         }
                         bar.inc(1);
                         bar.set_message(format!("{:.0} min so far", started.elapsed().as_secs_f64() / 60.0));
@@ -136,6 +147,27 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
     })?;
     bar.finish_and_clear();
     eval_error.map_or(Ok(failed), Err)
+}
+
+/// Where the grid stands, for the finished cells' lines: `k/N cells, eta …`, the ETA from
+/// the mean wall time of the cells this call has trained (jobs side by side included).
+struct Progress {
+    total: usize,
+    done: usize,
+    trained: usize,
+    started: std::time::Instant,
+}
+
+impl std::fmt::Display for Progress {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{} cells", self.done, self.total)?;
+        let left = self.total - self.done;
+        if left > 0 && self.trained > 0 {
+            let eta = self.started.elapsed().as_secs_f64() / self.trained as f64 * left as f64;
+            write!(f, ", eta {}", indicatif::HumanDuration(std::time::Duration::from_secs_f64(eta)))?;
+        }
+        Ok(())
+    }
 }
 
 /// A job slot's occupant: a cell being trained, or a finished cell's final evaluation.
