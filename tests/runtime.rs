@@ -646,6 +646,52 @@ fn ctrl_c_stops_the_graph_cleanly() {
 }
 
 #[test]
+fn ctrl_c_in_the_offline_phase_stops_the_graph_cleanly() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let g = graph(dir.path(), "ctrl-c-offline", 100, "");
+    let text = std::fs::read_to_string(&g).unwrap().replace("offline_steps = 20", "offline_steps = 10000000");
+    std::fs::write(&g, text).unwrap();
+    let child = launch(&g);
+    let run = run_dir(dir.path());
+    // The supervisor's first status line: its processes are launched.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while std::fs::read_to_string(run.join("status.log")).map_or(true, |s| s.is_empty()) {
+        assert!(Instant::now() < deadline, "no status line");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report = json(&run.join("report.json"));
+    assert_eq!(report["interrupted"], true, "{report}");
+    assert!(report["eval_return_after"].is_null(), "{report}");
+    assert!(pids(&[&run.display().to_string()]).is_empty(), "no orphan processes");
+}
+
+/// SIGSTOP and SIGCONT (a paused job, `kill -STOP`), and SIGUSR1, interrupt every
+/// process's sleep through iceoryx2's signal handlers; none of them is a stop request.
+#[test]
+fn a_run_paused_and_continued_goes_on_to_its_end() {
+    let _g = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let (child, run) = launch_online(dir.path(), "stop-cont");
+    let mut graph = pids(&[&run.display().to_string()]);
+    graph.push(child.id() as i32);
+    for signal in [libc::SIGSTOP, libc::SIGCONT, libc::SIGUSR1] {
+        for &pid in &graph {
+            assert_eq!(unsafe { libc::kill(pid, signal) }, 0, "signal {signal} to {pid}");
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    finish(child);
+    let report = json(&run.join("report.json"));
+    assert_eq!(report["interrupted"], false, "{report}");
+    assert!(report["restarts"].as_array().unwrap().is_empty(), "{report}");
+    assert_transitions(&run, 600);
+}
+
+#[test]
 fn two_graphs_on_one_machine_never_cross() {
     let _g = serial();
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());

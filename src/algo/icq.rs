@@ -5,7 +5,7 @@
 //! normalizer `Z(s) = E_μ exp(Q / α)`, estimated by the sampled transitions themselves.
 //!
 //! One [`Icq::update`] (actor, then critic, as the continuous reference code does):
-//! * **actor**: `−E_b Σ_i B softmax_b(w_i(s) A_i / β) log π_i(a_i | o_i)`, with
+//! * **actor**: `−E_b mean_i B softmax_b(w_i(s) A_i / β) log π_i(a_i | o_i)`, with
 //!   `A_i = Q_i(o_i, a_i) − Q_i(o_i, tanh μ_i(o_i))` (the minimum of the twin heads; the
 //!   policy's mean action as the baseline), weights detached;
 //! * **critic**: `y = mean_i r_i + γ (1 − d) ω Q̄_tot(s', a')` with `a'` the data's *next*

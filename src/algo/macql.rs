@@ -13,7 +13,8 @@
 //!    importance-sampled `min_q_version = 3`);
 //! 2. **actor** (SAC): `E[α Σ_i log π_i(ã_i|o_i) − min_k Q_tot,k(o, ã)]`, `ã ~ π(·|o)`,
 //!    and the **temperature** `log α` by SAC's `−log α · E[Σ_i log π_i + H̄]` with the
-//!    target entropy `H̄ = −Σ_i dim A_i`;
+//!    target entropy `H̄ = −Σ_i dim A_i` (every agent has one action width: [`MaCql::new`]
+//!    refuses others);
 //! 3. Polyak (τ = 0.005) of the target critics, every update (appendix F).
 //!
 //! Choices where the paper is silent: the joint samples' density is the product of the
@@ -189,6 +190,14 @@ impl MaCql {
         cfg.validate()?;
         let policy = TanhPolicy::new(spec, "MACQL", cfg.exploration_noise, device_kind.device())?;
         let (n, o, a) = (spec.n_agents(), spec.max_obs_dim(), spec.max_action_width());
+        // The joint log densities (entropy term, target entropy −N·A, the penalty's
+        // importance weights) run over the padded width: exact only where no agent is padded.
+        ensure!(
+            spec.agents.iter().all(|ag| ag.action.width() == a),
+            "MACQL needs every agent's action of one width; {} has widths {:?}",
+            spec.id,
+            spec.agents.iter().map(|ag| ag.action.width()).collect::<Vec<_>>()
+        );
         let train_device = device_kind.autodiff_device();
         let nets = build_nets(&cfg, n, o, a, seed, &train_device)?;
         Ok(MaCql {

@@ -13,8 +13,9 @@
 //!    `samples` candidates scored by `Q_1,i`, the `elites` best of the candidates and the
 //!    previous elites refitting the mean and std; `â_i` = the best action found, or
 //!    `μ_i(o_i)` where that scores higher;
-//! 3. **actor**: `c · E‖μ_i(o_i) − â_i‖² − (1 − c) E Q_1,i(o_i, μ_i(o_i)) + 10⁻³ E f_i(o_i)²`,
-//!    c the mixing coefficient;
+//! 3. **actor**: `c · E (μ_i(o_i) − â_i)² − (1 − c) E Q_1,i(o_i, μ_i(o_i)) + 10⁻³ E f_i(o_i)²`,
+//!    c the mixing coefficient, the squares averaged over rows and action dimensions (as
+//!    OMAR's code's `mse_loss` and `mean()`), `f_i` the actor's pre-tanh output;
 //! 4. Polyak (τ = 0.005) of the target actor and critics.
 //!
 //! Appendix F's settings: α_cql 3.0 with 10 samples, 3 search rounds of 10 candidates with

@@ -477,6 +477,12 @@ pub struct EnvThroughput {
     pub steps_per_second: f64,
 }
 
+/// Whether any process of run `run_dir` has written a histogram (none has before the
+/// online phase: a run stopped in its offline phase has no profile).
+pub fn has_histograms(run_dir: &Path) -> bool {
+    load_dir(&run_dir.join("latency")).is_ok_and(|h| !h.is_empty())
+}
+
 /// Builds the profile of run `run_dir` from its histograms and timelines. Names follow
 /// `<process>.<measure>`: the env writes `env.agent_<i>_round_trip`,
 /// `env.agent_<i>_ipc` (round trip minus inference), `env.agent_<i>_action_hop`; actor i

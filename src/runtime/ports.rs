@@ -5,7 +5,7 @@ use super::messages::{
     ActionMsg, EnvStatus, LearnerStatus, Observation, Topics, TransitionHeader, WeightsHeader,
 };
 use anyhow::{Context, Result};
-use iceoryx2::node::NodeView;
+use iceoryx2::node::{NodeView, NodeWaitFailure};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
@@ -44,9 +44,15 @@ static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(
 /// iceoryx2 hands a signal to the first `Node::wait` that sees it, so the answer is
 /// latched here for every thread of the process (the learner's receiver thread must not
 /// swallow its trainer's stop).
+///
+/// Only `TerminationRequest` stops. iceoryx2 installs handlers for SIGCONT, SIGTSTP,
+/// SIGUSR1 and the other non-fatal signals, so any of them cuts the sleep short with
+/// `Interrupt`: a run paused with SIGSTOP and continued, or a process sent SIGUSR1, goes
+/// on. A SIGINT or SIGTERM that arrives during the sleep is reported as `Interrupt` too,
+/// and as `TerminationRequest` by the next call, which checks before it sleeps.
 pub fn stop_requested(node: &Node<Ipc>, d: std::time::Duration) -> bool {
     use std::sync::atomic::Ordering;
-    if STOP.load(Ordering::Relaxed) || node.wait(d).is_err() {
+    if !STOP.load(Ordering::Relaxed) && matches!(node.wait(d), Err(NodeWaitFailure::TerminationRequest)) {
         STOP.store(true, Ordering::Relaxed);
     }
     STOP.load(Ordering::Relaxed)

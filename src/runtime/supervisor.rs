@@ -696,7 +696,10 @@ fn summarize(
         EnvFiles::all(run_dir, &info.graph).iter().map(|f| read_json(&f.report)).collect();
     let env_report = env_reports[0].clone();
     let learner_report = read_json(&run_dir.join("learner_report.json"));
-    let prof = write_profile(run_dir)?;
+    // A run stopped in its offline phase (Ctrl-C, or a learner sent SIGTERM) has no
+    // histograms yet: its report has empty latency tables and no profile.json.
+    let prof =
+        if !latency::has_histograms(run_dir) { latency::Profile::default() } else { write_profile(run_dir)? };
     let eval = |k: &str| learner_report.get(k).and_then(|e| e.get("mean_return")).and_then(|v| v.as_f64());
     let report = RunReport {
         run_id: format!("{:016x}", info.run_id),
