@@ -675,20 +675,29 @@ fn ctrl_c_in_the_offline_phase_stops_the_graph_cleanly() {
 fn a_run_paused_and_continued_goes_on_to_its_end() {
     let _g = serial();
     let dir = tempfile::tempdir().unwrap();
-    let (child, run) = launch_online(dir.path(), "stop-cont");
+    // Five times the online steps of the kill tests: the signals must land before the end.
+    let child = launch(&graph(dir.path(), "stop-cont", 3000, ""));
+    let run = run_dir(dir.path());
+    wait_online(&run);
     let mut graph = pids(&[&run.display().to_string()]);
     graph.push(child.id() as i32);
-    for signal in [libc::SIGSTOP, libc::SIGCONT, libc::SIGUSR1] {
-        for &pid in &graph {
+    // SIGUSR1 only where iceoryx2's handlers are surely installed (without them it
+    // terminates): the supervisor and the learner, which is online.
+    let learner = pids(&["macflow-learner", &run.display().to_string()]);
+    let send = |signal: i32, pids: &[i32]| {
+        for &pid in pids {
             assert_eq!(unsafe { libc::kill(pid, signal) }, 0, "signal {signal} to {pid}");
         }
-        std::thread::sleep(Duration::from_millis(300));
-    }
+    };
+    send(libc::SIGSTOP, &graph);
+    std::thread::sleep(Duration::from_millis(200)); // stopped: nothing advances meanwhile
+    send(libc::SIGCONT, &graph);
+    send(libc::SIGUSR1, &[&learner[..], &[child.id() as i32]].concat());
     finish(child);
     let report = json(&run.join("report.json"));
     assert_eq!(report["interrupted"], false, "{report}");
     assert!(report["restarts"].as_array().unwrap().is_empty(), "{report}");
-    assert_transitions(&run, 600);
+    assert_transitions(&run, 3000);
 }
 
 #[test]
