@@ -63,7 +63,7 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
     // The ETA counts only the cells this call trains, not the ones found done.
     bar.reset_eta();
     let started = std::time::Instant::now();
-    let mut progress = Progress { total: cells.len(), done: cells.len() - todo.len(), trained: 0, started };
+    let mut trained = 0usize;
     let (mut queue, mut failed) = (todo.into_iter(), 0usize);
     // A finished cell's final evaluation (`[report] final_episodes`) takes a job slot as soon
     // as the cell ends, before the next cell starts, so a sweep stopped halfway has it for
@@ -124,10 +124,11 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
                     }
                     Job::Train(cell, mut child, t0) => {
                         let status = child.wait()?;
-                        progress.trained += 1;
-                        progress.done += 1;
+                        trained += 1;
+                        bar.inc(1);
+                        let count = progress(&bar, trained, started);
                         if status.success() {
-                            say(&bar, format!("{}; {progress}", done_line(grid, cell, t0)));
+                            say(&bar, format!("{}; {count}", done_line(grid, cell, t0)));
                             if evaluating {
                                 to_evaluate.push_back(cell);
                             }
@@ -135,10 +136,9 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
                             failed += 1;
                             say(
                                 &bar,
-                                format!("{}; {progress}", record_failure(cell, status, &label(grid, cell))?),
+                                format!("{}; {count}", record_failure(cell, status, &label(grid, cell))?),
                             );
                         }
-                        bar.inc(1);
                         bar.set_message(format!("{:.0} min so far", started.elapsed().as_secs_f64() / 60.0));
                     }
                 }
@@ -149,25 +149,17 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
     eval_error.map_or(Ok(failed), Err)
 }
 
-/// Where the grid stands, for the finished cells' lines: `k/N cells, eta …`, the ETA from
-/// the mean wall time of the cells this call has trained (jobs side by side included).
-struct Progress {
-    total: usize,
-    done: usize,
-    trained: usize,
-    started: std::time::Instant,
-}
-
-impl std::fmt::Display for Progress {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}/{} cells", self.done, self.total)?;
-        let left = self.total - self.done;
-        if left > 0 && self.trained > 0 {
-            let eta = self.started.elapsed().as_secs_f64() / self.trained as f64 * left as f64;
-            write!(f, ", eta {}", indicatif::HumanDuration(std::time::Duration::from_secs_f64(eta)))?;
-        }
-        Ok(())
+/// Where the grid stands, for the finished cells' lines: `k/N cells, eta …` from the bar's
+/// count, the ETA from the mean wall time of the `trained` cells this call has finished
+/// since `started` (jobs side by side included).
+fn progress(bar: &indicatif::ProgressBar, trained: usize, started: std::time::Instant) -> String {
+    let (done, total) = (bar.position(), bar.length().unwrap_or(0));
+    let mut line = format!("{done}/{total} cells");
+    if done < total {
+        let eta = started.elapsed().as_secs_f64() / trained as f64 * (total - done) as f64;
+        line += &format!(", eta {}", indicatif::HumanDuration(std::time::Duration::from_secs_f64(eta)));
     }
+    line
 }
 
 /// A job slot's occupant: a cell being trained, or a finished cell's final evaluation.
