@@ -96,35 +96,65 @@ fn save_resume_point(out: &Path, algo: &dyn Algorithm, state: &TrainState) -> Re
     Ok(())
 }
 
-/// The rows of `metrics.csv` up to `step` (a resumed run rewrites the file from them).
-fn read_metrics(out: &Path, step: usize) -> Result<(Vec<Metrics>, Vec<usize>)> {
-    let path = out.join("metrics.csv");
-    let (mut rows, mut steps) = (Vec::new(), Vec::new());
-    if !path.exists() {
-        return Ok((rows, steps));
-    }
-    let mut reader = csv::Reader::from_path(&path).with_context(|| format!("{}", path.display()))?;
-    let headers = reader.headers()?.clone();
-    for record in reader.records() {
-        let record = record.with_context(|| format!("{}", path.display()))?;
-        let at: usize =
-            record[0].parse().with_context(|| format!("{}: step {:?}", path.display(), &record[0]))?;
-        if at > step {
-            break;
+/// `<run>/metrics.csv`: the algorithm's statistics (losses, Q means) every `log_every`
+/// updates, a row per logged update; what `macflow train` and a graph's learner both write.
+/// Rewritten whole and atomically at each row, so a kill leaves the previous file.
+pub(crate) struct MetricsLog {
+    path: PathBuf,
+    rows: Vec<Metrics>,
+    steps: Vec<usize>,
+}
+
+impl MetricsLog {
+    /// The log of `run_dir` with its rows up to update `step` (a run resumed at `step`
+    /// continues from them; 0 starts a new log).
+    pub(crate) fn open(run_dir: &Path, step: usize) -> Result<Self> {
+        let path = run_dir.join("metrics.csv");
+        let mut log = MetricsLog { path, rows: Vec::new(), steps: Vec::new() };
+        if step == 0 || !log.path.exists() {
+            return Ok(log);
         }
-        let mut row = Metrics::new();
-        for (key, value) in headers.iter().zip(record.iter()).skip(1) {
-            if !value.is_empty() {
-                row.insert(
-                    key.to_string(),
-                    value.parse().with_context(|| format!("{}: {key}", path.display()))?,
-                );
+        let mut reader =
+            csv::Reader::from_path(&log.path).with_context(|| format!("{}", log.path.display()))?;
+        let headers = reader.headers()?.clone();
+        for record in reader.records() {
+            let record = record.with_context(|| format!("{}", log.path.display()))?;
+            let at: usize = record[0]
+                .parse()
+                .with_context(|| format!("{}: step {:?}", log.path.display(), &record[0]))?;
+            if at > step {
+                break;
             }
+            let mut row = Metrics::new();
+            for (key, value) in headers.iter().zip(record.iter()).skip(1) {
+                if !value.is_empty() {
+                    row.insert(
+                        key.to_string(),
+                        value.parse().with_context(|| format!("{}: {key}", log.path.display()))?,
+                    );
+                }
+            }
+            log.rows.push(row);
+            log.steps.push(at);
         }
-        rows.push(row);
-        steps.push(at);
+        Ok(log)
     }
-    Ok((rows, steps))
+
+    /// Appends the statistics of update `step` and rewrites the file.
+    pub(crate) fn push(&mut self, step: usize, metrics: Metrics) -> Result<()> {
+        self.rows.push(metrics);
+        self.steps.push(step);
+        let mut keys: Vec<&String> = self.rows.iter().flat_map(|r| r.keys()).collect();
+        keys.sort();
+        keys.dedup();
+        let mut s = format!("step,{}\n", keys.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(","));
+        for (row, step) in self.rows.iter().zip(&self.steps) {
+            let vals: Vec<String> =
+                keys.iter().map(|k| row.get(*k).map(|v| format!("{v}")).unwrap_or_default()).collect();
+            s.push_str(&format!("{step},{}\n", vals.join(",")));
+        }
+        atomic_write(&self.path, s.as_bytes())
+    }
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -180,19 +210,6 @@ pub fn metric_series(run_dir: &Path, metric: &str) -> Result<Option<Vec<(f64, f6
         }
     }
     Ok(Some(out))
-}
-
-fn csv(rows: &[Metrics], step_of: &[usize]) -> String {
-    let mut keys: Vec<&String> = rows.iter().flat_map(|r| r.keys()).collect();
-    keys.sort();
-    keys.dedup();
-    let mut s = format!("step,{}\n", keys.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(","));
-    for (row, step) in rows.iter().zip(step_of) {
-        let vals: Vec<String> =
-            keys.iter().map(|k| row.get(*k).map(|v| format!("{v}")).unwrap_or_default()).collect();
-        s.push_str(&format!("{step},{}\n", vals.join(",")));
-    }
-    s
 }
 
 pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
@@ -254,7 +271,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
     } else {
         indicatif::ProgressBar::hidden()
     };
-    let (mut rows, mut row_steps) = read_metrics(&opts.out, first)?;
+    let mut metrics = MetricsLog::open(&opts.out, first)?;
     let mut evals = EvalLog::open(&opts.out)?;
     evals.keep_until(first as u64)?;
     let mut last = Metrics::new();
@@ -270,9 +287,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
         update_seconds += t0.elapsed().as_secs_f64();
         crate::algo::ensure_finite(&last, "training", step as u64)?;
         if step % log_every == 0 || step == opts.steps {
-            rows.push(last.clone());
-            row_steps.push(step);
-            atomic_write(&opts.out.join("metrics.csv"), csv(&rows, &row_steps).as_bytes())?;
+            metrics.push(step, last.clone())?;
         }
         if step % eval_every == 0 || step == opts.steps {
             let r = evaluate_greedy(

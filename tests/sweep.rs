@@ -307,6 +307,7 @@ eval_every = 20
 eval_episodes = 1
 batch_size = 8
 hidden = [16, 16]
+log_every = 10
 
 [budget.online]
 steps = 60
@@ -317,6 +318,9 @@ algo = "macflow"
 
 [[algos]]
 algo = "matd3bc"
+
+[report]
+metrics = ["critic_loss"]
 "#;
 
 /// An offline-to-online sweep runs its cells as process graphs; the report's returns at
@@ -368,8 +372,16 @@ fn an_o2o_sweep_reports_each_phase_end_from_its_graphs_and_resumes_after_kill_9(
         assert_eq!(o2o["online_end"]["mean"].as_f64().unwrap(), online_end, "{algo}: {o2o}");
         assert_eq!(o2o["improvement"]["seeds"]["0"].as_f64().unwrap(), online_end - offline_end);
         assert_eq!(o2o["improvement"]["two_std"].as_f64().unwrap(), 0.0, "one seed");
+        // The learner's statistics every 10 updates over both phases (40 offline, 50 online).
+        let steps: Vec<u64> = std::fs::read_to_string(cell.join("metrics.csv"))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').next().unwrap().parse().unwrap())
+            .collect();
+        assert_eq!(steps, (1..=9).map(|k| 10 * k).collect::<Vec<u64>>(), "{algo}");
     }
-    assert!(whole.join("curves-d.png").is_file());
+    assert!(whole.join("curves-d.png").is_file() && whole.join("metric-d-critic_loss.png").is_file());
 
     // Killed -9 once the first cell's learner has checkpointed, then run again.
     std::fs::write(dir.path().join("cut.toml"), O2O_SWEEP.replace("OUT", "cut")).unwrap();
@@ -382,6 +394,9 @@ fn an_o2o_sweep_reports_each_phase_end_from_its_graphs_and_resumes_after_kill_9(
     assert_eq!(cut["entries"], r["entries"], "the resumed sweep's results differ");
     let report = results(&first.join("report.json"));
     assert_eq!(report["resumed"], true, "{report}");
+    // The resumed learner kept the rows up to its checkpoint and made the rest again.
+    let metrics = |run: &Path| std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    assert_eq!(metrics(&first), metrics(&whole.join("d/macflow/seed0")));
 }
 
 #[test]

@@ -139,6 +139,10 @@ pub struct Phases {
     /// Checkpoint (atomically) every this many updates.
     #[serde(default = "ckpt")]
     pub checkpoint_every: usize,
+    /// Log the algorithm's statistics (losses, Q means) every this many updates, counted
+    /// over both phases, as rows of `<run>/metrics.csv` (0: none).
+    #[serde(default = "log")]
+    pub log_every: usize,
     #[serde(default = "capacity")]
     pub replay_capacity: usize,
     /// Share of each online batch drawn from the offline dataset.
@@ -244,6 +248,9 @@ fn eval_eps() -> usize {
     5
 }
 fn ckpt() -> usize {
+    1000
+}
+fn log() -> usize {
     1000
 }
 fn capacity() -> usize {

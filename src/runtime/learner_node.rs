@@ -23,7 +23,7 @@ use super::messages::{EnvStatus, LearnerStatus, Topics, TransitionHeader, Transi
 use super::ports::{self, CONNECT_EVERY, Ipc, ix};
 use super::replay::ReplayBuffer;
 use super::weights::{Published, WeightsPublisher};
-use crate::algo::{self, Algorithm, checkpoint};
+use crate::algo::{self, Algorithm, Metrics, checkpoint};
 use crate::data::Dataset;
 use crate::data::batch::{Batch, DatasetSampler};
 use crate::data::collect::{journal_rows, read_journal};
@@ -31,6 +31,7 @@ use crate::env::{EnvOptions, MultiAgentEnv, make_env};
 use crate::eval::{EvalLog, EvalPhase, EvalResult, EvalRow, evaluate_greedy};
 use crate::fsutil::atomic_write;
 use crate::seeds::{self, Stream};
+use crate::train::MetricsLog;
 use anyhow::{Context, Result, bail, ensure};
 use crossbeam::channel::{Receiver, RecvTimeoutError, bounded};
 use iceoryx2::port::publisher::Publisher;
@@ -133,6 +134,10 @@ struct Learner<'a> {
     events: LearnerEvents,
     /// The latest evaluation's mean return (for the status line).
     last_eval: Option<f64>,
+    /// `<run>/metrics.csv`, a row every `phases.log_every` updates.
+    metrics: MetricsLog,
+    /// The statistics of the latest update, logged by [`Learner::after_update`].
+    last_metrics: Metrics,
     /// The learning curve's title: the graph's algorithm and env.
     title: String,
 }
@@ -148,7 +153,9 @@ impl Learner<'_> {
         let (algo, rng) = (&mut self.algo, &mut self.rng);
         let m = crate::nn::on_compute_pool(|| algo.update(batch, rng))?;
         self.lat.record_ns(what, t0.elapsed().as_nanos() as u64);
-        algo::ensure_finite(&m, what, self.updates() + 1)
+        algo::ensure_finite(&m, what, self.updates() + 1)?;
+        self.last_metrics = m;
+        Ok(())
     }
 
     /// Networks, optimizers and published weights into files named by the update count
@@ -216,8 +223,12 @@ impl Learner<'_> {
         Ok(r)
     }
 
-    /// After each update: the periodic evaluation, if one is due.
+    /// After each update: its statistics and the periodic evaluation, if they are due.
     fn after_update(&mut self, phase: EvalPhase) -> Result<()> {
+        let updates = self.updates();
+        if self.p.log_every > 0 && updates.is_multiple_of(self.p.log_every as u64) {
+            self.metrics.push(updates as usize, std::mem::take(&mut self.last_metrics))?;
+        }
         if self.p.eval_every > 0 && self.updates().is_multiple_of(self.p.eval_every as u64) {
             self.evaluate_and_log(phase)?;
         }
@@ -407,6 +418,8 @@ pub fn run(run_dir: &Path, resume: bool) -> Result<LearnerReport> {
         lat: Latency::open(run_dir, "learner")?,
         events: LearnerEvents::open(run_dir)?,
         last_eval: None,
+        metrics: MetricsLog::open(run_dir, 0)?,
+        last_metrics: Metrics::new(),
         title: format!("{} on {}", g.algo, g.env),
     };
     let (resumed, optimizer_restored) = if resume { restore(&mut l)? } else { (false, false) };
@@ -651,6 +664,7 @@ fn restore(l: &mut Learner) -> Result<(bool, bool)> {
     l.state = state;
     l.rng = seeds::rng(l.seed, Stream::Learner, updates);
     l.evals.keep_until(updates)?;
+    l.metrics = MetricsLog::open(l.run_dir, updates as usize)?;
     Ok((true, restored))
 }
 

@@ -56,8 +56,8 @@ pub struct SweepFile {
 pub struct ReportOptions {
     /// Columns of the cells' `metrics.csv` (e.g. `q_mean`, `critic_loss`) drawn per dataset
     /// over updates, each algorithm's mean over seeds with a band of ± one standard
-    /// deviation: `metric-<dataset>-<metric>.png` (training cells only; an algorithm that
-    /// does not log the statistic is left out).
+    /// deviation: `metric-<dataset>-<metric>.png` (an algorithm that does not log the
+    /// statistic is left out).
     #[serde(default)]
     pub metrics: Vec<String>,
     /// Also report normalized scores `100 × (S − S_random) / (S_expert − S_random)`, with
@@ -127,8 +127,8 @@ pub struct Online {
 }
 
 /// The graph's `[phases]` keys an offline-to-online sweep sets from `[budget]`.
-const BUDGET_PHASES: [&str; 5] =
-    ["offline_steps", "online_steps", "batch_size", "eval_every", "eval_episodes"];
+const BUDGET_PHASES: [&str; 6] =
+    ["offline_steps", "online_steps", "batch_size", "eval_every", "eval_episodes", "log_every"];
 
 fn default_log_every() -> usize {
     1000
@@ -300,10 +300,6 @@ impl Grid {
         }
         file.check_paper(&at.to_string())?;
         ensure!(
-            b.online.is_none() || file.report.metrics.is_empty(),
-            "{at}: report.metrics: the cells of an offline-to-online sweep write no metrics.csv"
-        );
-        ensure!(
             b.online.is_none() || file.report.final_episodes == 0,
             "{at}: report.final_episodes: offline-to-online cells are evaluated in their graphs only"
         );
@@ -352,9 +348,14 @@ impl Grid {
         let online = b.online.as_ref().context("not an offline-to-online sweep")?;
         let int = |v: usize| toml::Value::Integer(v as i64);
         let mut phases = online.phases.clone();
-        for (k, v) in
-            BUDGET_PHASES.iter().zip([b.steps, online.steps, b.batch_size, b.eval_every, b.eval_episodes])
-        {
+        for (k, v) in BUDGET_PHASES.iter().zip([
+            b.steps,
+            online.steps,
+            b.batch_size,
+            b.eval_every,
+            b.eval_episodes,
+            b.log_every,
+        ]) {
             phases.insert(k.to_string(), int(v));
         }
         // Each evaluation is also a resume point, as in a training cell.

@@ -295,12 +295,17 @@ fn metric_figures(grid: &Grid, cells: &[Cell], out: &Path, metric: &str) -> Resu
         if !series.is_empty() {
             leave_off_scale(&mut series);
             let name = folder(&ds.name).display().to_string().replace('/', "-");
+            let switch = grid
+                .budget
+                .online
+                .is_some()
+                .then_some((grid.budget.steps as f64, "online fine-tuning starts"));
             crate::plot::curves(
                 &out.join(format!("metric-{name}-{metric}.png")),
                 &format!("{} on {} (mean ± std over seeds)", metric, ds.name),
                 ["gradient step", metric],
                 &series,
-                None,
+                switch,
             )?;
         }
     }
