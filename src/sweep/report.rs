@@ -285,6 +285,9 @@ fn metric_figures(grid: &Grid, cells: &[Cell], out: &Path, metric: &str) -> Resu
             let runs: Vec<Vec<(f64, f64)>> = cells
                 .iter()
                 .filter(|c| c.dataset == d && c.algo == a && c.status() == CellStatus::Done)
+                // A graph cell run with `log_every = 0`, or by a build whose learner logged
+                // nothing, has no metrics.csv: left out, like an algorithm without the metric.
+                .filter(|c| c.dir.join("metrics.csv").exists())
                 .filter_map(|c| crate::train::metric_series(&c.dir, metric).transpose())
                 .collect::<Result<_>>()?;
             let points = seed_band(&runs);
