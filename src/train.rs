@@ -96,6 +96,9 @@ fn save_resume_point(out: &Path, algo: &dyn Algorithm, state: &TrainState) -> Re
     Ok(())
 }
 
+/// The file name of [`MetricsLog`] in a run directory.
+pub(crate) const METRICS_FILE: &str = "metrics.csv";
+
 /// `<run>/metrics.csv`: the algorithm's statistics (losses, Q means) every `log_every`
 /// updates, a row per logged update; what `macflow train` and a graph's learner both write.
 /// Rewritten whole and atomically at each row, so a kill leaves the previous file.
@@ -109,7 +112,7 @@ impl MetricsLog {
     /// The log of `run_dir` with its rows up to update `step` (a run resumed at `step`
     /// continues from them; 0 starts a new log).
     pub(crate) fn open(run_dir: &Path, step: usize) -> Result<Self> {
-        let path = run_dir.join("metrics.csv");
+        let path = run_dir.join(METRICS_FILE);
         let mut log = MetricsLog { path, rows: Vec::new(), steps: Vec::new() };
         if step == 0 || !log.path.exists() {
             return Ok(log);
@@ -198,7 +201,7 @@ fn prepare_out(out: &Path) -> Result<()> {
 /// The column `metric` of the run's `metrics.csv` as `(step, value)` rows (rows without
 /// it left out), or `None` if the algorithm logs no such statistic.
 pub fn metric_series(run_dir: &Path, metric: &str) -> Result<Option<Vec<(f64, f64)>>> {
-    let path = run_dir.join("metrics.csv");
+    let path = run_dir.join(METRICS_FILE);
     let mut reader =
         ::csv::Reader::from_path(&path).with_context(|| format!("cannot read {}", path.display()))?;
     let Some(col) = reader.headers()?.iter().position(|h| h == metric) else { return Ok(None) };

@@ -229,7 +229,7 @@ impl Learner<'_> {
         if self.p.log_every > 0 && updates.is_multiple_of(self.p.log_every as u64) {
             self.metrics.push(updates as usize, std::mem::take(&mut self.last_metrics))?;
         }
-        if self.p.eval_every > 0 && self.updates().is_multiple_of(self.p.eval_every as u64) {
+        if self.p.eval_every > 0 && updates.is_multiple_of(self.p.eval_every as u64) {
             self.evaluate_and_log(phase)?;
         }
         Ok(())

@@ -287,7 +287,7 @@ fn metric_figures(grid: &Grid, cells: &[Cell], out: &Path, metric: &str) -> Resu
                 .filter(|c| c.dataset == d && c.algo == a && c.status() == CellStatus::Done)
                 // A graph cell run with `log_every = 0`, or by a build whose learner logged
                 // nothing, has no metrics.csv: left out, like an algorithm without the metric.
-                .filter(|c| c.dir.join("metrics.csv").exists())
+                .filter(|c| c.dir.join(crate::train::METRICS_FILE).exists())
                 .filter_map(|c| crate::train::metric_series(&c.dir, metric).transpose())
                 .collect::<Result<_>>()?;
             let points = seed_band(&runs);
