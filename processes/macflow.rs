@@ -265,7 +265,16 @@ enum EnvCommand {
 enum SweepCommand {
     /// Aggregate a sweep's cells (done, running or failed) into results.md, results.csv,
     /// results.json and a learning-curve figure per dataset.
-    Report { out: PathBuf },
+    Report {
+        out: PathBuf,
+        /// Further sweep folders over the same data, seeds and budget, whose columns join
+        /// the table after `out`'s (with `--to`).
+        #[arg(long = "with", value_name = "OUT")]
+        with: Vec<PathBuf>,
+        /// Where the merged report goes (not a sweep's own folder).
+        #[arg(long, requires = "with")]
+        to: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -584,9 +593,16 @@ fn main() -> Result<()> {
             );
             Ok(())
         }
-        Some(Command::Sweep { command: Some(SweepCommand::Report { out }), .. }) => {
-            macflow::sweep::report(&out)?;
-            println!("{}", std::fs::read_to_string(out.join("results.md"))?);
+        Some(Command::Sweep { command: Some(SweepCommand::Report { out, with, to }), .. }) => {
+            let written = if with.is_empty() {
+                macflow::sweep::report(&out)?;
+                out
+            } else {
+                let to = to.context("--with needs --to: the folder the merged report goes to")?;
+                macflow::sweep::report_merged(&[vec![out], with].concat(), &to)?;
+                to
+            };
+            println!("{}", std::fs::read_to_string(written.join("results.md"))?);
             Ok(())
         }
         Some(Command::Sweep { command: None, file, jobs, out }) => {

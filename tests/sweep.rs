@@ -481,3 +481,83 @@ fn every_shipped_sweep_file_parses() {
     }
     assert!(checked >= 5, "{checked} sweep files in {}", dir.display());
 }
+
+/// A sweep of one column, `algo`, over `d.safetensors` at a tiny budget, writing to `out`.
+fn one_column_sweep(out: &str, algo: &str) -> String {
+    format!(
+        "out = \"{out}\"\nseeds = [0, 1]\ndatasets = [\"d.safetensors\"]\n\n[budget]\nsteps = 40\neval_every = 20\n\
+         eval_episodes = 1\nbatch_size = 8\nhidden = [16, 16]\nlog_every = 10\n\n[[algos]]\nalgo = \"{algo}\"\n"
+    )
+}
+
+#[test]
+fn sweeps_over_the_same_data_and_budget_report_as_one_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, _, err) =
+        macflow(&["collect", "--env", "hopper-3x1", "--episodes", "2", "--out", "d.safetensors"], dir.path());
+    assert!(ok, "{err}");
+    for (file, out, algo) in [("a.toml", "a", "bc"), ("b.toml", "b", "flow-bc")] {
+        std::fs::write(dir.path().join(file), one_column_sweep(out, algo)).unwrap();
+        let (ok, _, err) = macflow(&["sweep", file], dir.path());
+        assert!(ok, "{file}: {err}");
+    }
+    let a_md = read(&dir.path().join("a/results.md"));
+    let (ok, out, err) = macflow(&["sweep", "report", "a", "--with", "b", "--to", "merged"], dir.path());
+    assert!(ok, "{err}");
+    assert_eq!(read(&dir.path().join("a/results.md")), a_md, "a sweep's own report is left as it was");
+    let (a, b) = (results(&dir.path().join("a/results.json")), results(&dir.path().join("b/results.json")));
+    let m = results(&dir.path().join("merged/results.json"));
+    assert_eq!(m["algos"], serde_json::json!(["bc", "flow-bc"]));
+    assert_eq!(m["entries"][0], a["entries"][0]);
+    assert_eq!(m["entries"][1], b["entries"][0]);
+    assert_eq!(m["cells_done"], 4);
+    let seconds = a["cell_seconds"].as_f64().unwrap() + b["cell_seconds"].as_f64().unwrap();
+    assert!((m["cell_seconds"].as_f64().unwrap() - seconds).abs() < 1e-9, "{m}");
+    assert_eq!(m["sweeps"][1]["out"], "b");
+    assert_eq!(m["sweeps"][1]["columns"], serde_json::json!(["flow-bc"]));
+    // The row holds each column's figure as its own sweep reports it, ranked together.
+    let figure = |r: &serde_json::Value| {
+        let e = &r["entries"][0];
+        format!("{:.1} ± {:.1}", e["mean"].as_f64().unwrap(), e["two_std"].as_f64().unwrap())
+    };
+    let row = out.lines().find(|l| l.starts_with("| d.safetensors |")).unwrap_or_else(|| panic!("{out}"));
+    assert!(row.contains(&figure(&a)) && row.contains(&figure(&b)) && row.contains("**"), "{row}");
+    assert!(
+        out.contains("Merged from 2 sweeps over the same data, seeds and budget: `a` (columns bc;"),
+        "{out}"
+    );
+    assert!(
+        dir.path().join("merged/curves-d.png").is_file() && dir.path().join("merged/results.csv").is_file()
+    );
+
+    // Folders that do not make one table: each refused by name, before anything is written.
+    let grid = results(&dir.path().join("b/sweep.json"));
+    let variant = |name: &str, edit: &dyn Fn(&mut serde_json::Value)| {
+        let mut g = grid.clone();
+        edit(&mut g);
+        std::fs::create_dir_all(dir.path().join(name)).unwrap();
+        std::fs::write(dir.path().join(name).join("sweep.json"), g.to_string()).unwrap();
+    };
+    variant("longer", &|g| g["budget"]["steps"] = 80.into());
+    variant("remade", &|g| g["datasets"][0]["data_sha256"] = "0".repeat(64).into());
+    variant("seeds", &|g| g["seeds"] = serde_json::json!([0, 1, 2]));
+    for (args, needle) in [
+        (
+            vec!["b", "--with", "a", "--with", "a", "--to", "x"],
+            "a: column bc is also one of the columns before it",
+        ),
+        (vec!["a", "--with", "longer", "--to", "x"], "longer: its [budget] is Budget { steps: 80"),
+        (vec!["a", "--with", "remade", "--to", "x"], "remade: its d.safetensors data sha256 is 0000"),
+        (
+            vec!["a", "--with", "seeds", "--to", "x"],
+            "seeds: its seeds is [0, 1, 2], a's is [0, 1]: they are not one table",
+        ),
+        (vec!["a", "--with", "b", "--to", "b"], "--to b: that is the sweep folder b"),
+        (vec!["a", "--with", "b"], "--with needs --to"),
+        (vec!["a", "--with", "nowhere", "--to", "x"], "nowhere is not a sweep (no sweep.json)"),
+    ] {
+        let (ok, _, err) = macflow(&[&["sweep", "report"][..], &args].concat(), dir.path());
+        assert!(!ok && err.contains(needle), "{args:?}: {err}");
+        assert!(!dir.path().join("x").exists(), "{args:?}: wrote x/");
+    }
+}

@@ -21,7 +21,7 @@ pub mod final_eval;
 mod report;
 mod run;
 
-pub use report::{Entry, O2oEntry, Results, Scores, mean_two_std, report};
+pub use report::{Entry, O2oEntry, Results, Scores, SweepSource, mean_two_std, report, report_merged};
 pub use run::{run, threads_per_cell};
 
 use crate::fsutil::atomic_write;

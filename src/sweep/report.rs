@@ -4,10 +4,10 @@
 use super::{Budget, Cell, CellStatus, DatasetCell, Grid, PaperTable, folder};
 use crate::eval::{EvalLog, EvalRow, PhaseEnds};
 use crate::fsutil::atomic_write;
-use anyhow::{Context, Result, ensure};
+use anyhow::{Context, Result, bail, ensure};
 use serde::Serialize;
 use std::collections::{BTreeMap, BTreeSet};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// The machine a finished cell trained on, its bf16 engine and its wall time in seconds, as
 /// its `report.json` records them ("unrecorded", None and 0 for reports written before the
@@ -116,9 +116,20 @@ pub fn mean_two_std(xs: &[f64]) -> (f64, f64) {
     (mean, 2.0 * var.sqrt())
 }
 
+/// A sweep folder a table's columns come from (one, or several merged by
+/// [`report_merged`]), with the machines its finished cells trained on.
+#[derive(Clone, Debug, Serialize)]
+pub struct SweepSource {
+    pub out: PathBuf,
+    pub columns: Vec<String>,
+    pub machines: Vec<String>,
+}
+
 /// The aggregated sweep: `results.json`.
 #[derive(Clone, Debug, Serialize)]
 pub struct Results {
+    /// The sweep folders of the columns, in the columns' order.
+    pub sweeps: Vec<SweepSource>,
     pub budget: Budget,
     pub seeds: Vec<u64>,
     pub datasets: Vec<DatasetCell>,
@@ -141,11 +152,99 @@ pub struct Results {
 /// `macflow sweep report <out>`: writes `results.md`, `results.csv`, `results.json` and
 /// `curves-<dataset>.png` into `out`, from whatever the cells hold now.
 pub fn report(out: &Path) -> Result<Results> {
+    let (grid, cells) = load(out)?;
+    let sweeps = vec![SweepSource { out: out.to_path_buf(), columns: column_names(&grid), machines: vec![] }];
+    write(&grid, &cells, sweeps, out)
+}
+
+/// `macflow sweep report <out> --with <other>... --to <dir>`: several sweeps over the same
+/// datasets (the same transitions), seeds, budget and `[report]` scores, as one table with
+/// the columns of each in turn, written into `to` (never into a sweep's own folder). The
+/// paper's columns are split over sweeps only because some learners cost several times the
+/// others' time per update; this is how their tables are read side by side. Every check
+/// comes before anything is written.
+pub fn report_merged(outs: &[PathBuf], to: &Path) -> Result<Results> {
+    ensure!(!outs.is_empty(), "no sweep folder to report");
+    let canonical = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
+    if let Some(own) = outs.iter().find(|o| canonical(o) == canonical(to)) {
+        bail!(
+            "--to {}: that is the sweep folder {}, whose own report it would overwrite",
+            to.display(),
+            own.display()
+        );
+    }
+    let (mut grid, mut cells) = load(&outs[0])?;
+    let mut sweeps =
+        vec![SweepSource { out: outs[0].clone(), columns: column_names(&grid), machines: vec![] }];
+    for out in &outs[1..] {
+        let (other, other_cells) = load(out)?;
+        let (a, b) = (outs[0].display(), out.display());
+        let same = |what: &str, theirs: String, ours: String| -> Result<()> {
+            ensure!(theirs == ours, "{b}: its {what} is {theirs}, {a}'s is {ours}: they are not one table");
+            Ok(())
+        };
+        let names = |g: &Grid| format!("{:?}", g.datasets.iter().map(|d| &d.name).collect::<Vec<_>>());
+        same("[budget]", format!("{:?}", other.budget), format!("{:?}", grid.budget))?;
+        same("seeds", format!("{:?}", other.seeds), format!("{:?}", grid.seeds))?;
+        same("datasets", names(&other), names(&grid))?;
+        for (x, y) in other.datasets.iter().zip(&grid.datasets) {
+            same(&format!("{} data sha256", x.name), x.data_sha256.clone(), y.data_sha256.clone())?;
+            same(
+                &format!("{} references", x.name),
+                format!("{:?}", x.reference),
+                format!("{:?}", y.reference),
+            )?;
+        }
+        let (r, s) = (&other.report, &grid.report);
+        same("[report] normalize", r.normalize.to_string(), s.normalize.to_string())?;
+        same("[report] final_episodes", r.final_episodes.to_string(), s.final_episodes.to_string())?;
+        if let Some(dup) = other.algos.iter().find(|x| grid.algos.iter().any(|y| y.name == x.name)) {
+            bail!("{b}: column {} is also one of the columns before it (in {a} or another --with)", dup.name);
+        }
+        let offset = grid.algos.len();
+        sweeps.push(SweepSource { out: out.clone(), columns: column_names(&other), machines: vec![] });
+        grid.algos.extend(other.algos);
+        cells.extend(other_cells.into_iter().map(|c| Cell { algo: c.algo + offset, ..c }));
+        for m in other.report.metrics {
+            if !grid.report.metrics.contains(&m) {
+                grid.report.metrics.push(m);
+            }
+        }
+        grid.report.paper = match (grid.report.paper.take(), other.report.paper) {
+            (Some(mut p), Some(q)) => {
+                if p.source != q.source {
+                    p.source = format!("{}; and {}", p.source, q.source);
+                }
+                for (ds, columns) in q.scores {
+                    p.scores.entry(ds).or_default().extend(columns);
+                }
+                Some(p)
+            }
+            (p, q) => p.or(q),
+        };
+    }
+    std::fs::create_dir_all(to).with_context(|| format!("create --to {}", to.display()))?;
+    write(&grid, &cells, sweeps, to)
+}
+
+/// A sweep folder's grid (`sweep.json`) and its cells.
+fn load(out: &Path) -> Result<(Grid, Vec<Cell>)> {
     let grid_path = out.join("sweep.json");
     let text = std::fs::read_to_string(&grid_path)
         .with_context(|| format!("{} is not a sweep (no sweep.json)", out.display()))?;
     let grid: Grid = serde_json::from_str(&text).with_context(|| format!("{}", grid_path.display()))?;
     let cells = grid.cells(out);
+    Ok((grid, cells))
+}
+
+fn column_names(grid: &Grid) -> Vec<String> {
+    grid.algos.iter().map(|a| a.name.clone()).collect()
+}
+
+/// The table of `cells` over `grid`, written into `to`; `sweeps` are the folders the
+/// columns come from, in order (their `machines` filled in here).
+fn write(grid: &Grid, cells: &[Cell], mut sweeps: Vec<SweepSource>, to: &Path) -> Result<Results> {
+    let mut column_machines: Vec<BTreeSet<String>> = vec![BTreeSet::new(); grid.algos.len()];
     let mut entries = Vec::new();
     let mut machines = BTreeSet::new();
     let (mut cell_seconds, mut cells_done) = (0.0, 0);
@@ -183,6 +282,7 @@ pub fn report(out: &Path) -> Result<Results> {
                 if done {
                     runs.push(rows);
                     let (machine, engine, seconds) = cell_machine(&c.dir, ds)?;
+                    column_machines[a].insert(machine.clone());
                     machines.insert(machine);
                     cell_seconds += seconds;
                     cells_done += 1;
@@ -240,7 +340,20 @@ pub fn report(out: &Path) -> Result<Results> {
             });
         }
     }
+    let mut first = 0;
+    for sweep in &mut sweeps {
+        let columns = first..first + sweep.columns.len();
+        sweep.machines = column_machines[columns.clone()]
+            .iter()
+            .flatten()
+            .cloned()
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        first = columns.end;
+    }
     let results = Results {
+        sweeps,
         budget: grid.budget.clone(),
         seeds: grid.seeds.clone(),
         datasets: grid.datasets.clone(),
@@ -252,17 +365,17 @@ pub fn report(out: &Path) -> Result<Results> {
         final_episodes: grid.report.final_episodes,
         paper: grid.report.paper.clone(),
     };
-    atomic_write(&out.join("results.json"), serde_json::to_string_pretty(&results)?.as_bytes())?;
-    atomic_write(&out.join("results.csv"), results_csv(&results)?.as_bytes())?;
+    atomic_write(&to.join("results.json"), serde_json::to_string_pretty(&results)?.as_bytes())?;
+    atomic_write(&to.join("results.csv"), results_csv(&results)?.as_bytes())?;
     let md = if results.budget.online.is_some() { o2o_md(&results) } else { results_md(&results) };
-    atomic_write(&out.join("results.md"), md.as_bytes())?;
+    atomic_write(&to.join("results.md"), md.as_bytes())?;
     let switch =
         grid.budget.online.is_some().then_some((grid.budget.steps as f64, "online fine-tuning starts"));
     for (d, series) in curves {
         let name = folder(&grid.datasets[d].name).display().to_string().replace('/', "-");
         let x_label = if switch.is_some() { "gradient step (offline, then online)" } else { "gradient step" };
         crate::plot::curves(
-            &out.join(format!("curves-{name}.png")),
+            &to.join(format!("curves-{name}.png")),
             &format!("{} (mean ± std over seeds)", grid.datasets[d].name),
             [x_label, "evaluation return"],
             &series,
@@ -270,7 +383,7 @@ pub fn report(out: &Path) -> Result<Results> {
         )?;
     }
     for metric in &grid.report.metrics {
-        metric_figures(&grid, &cells, out, metric)?;
+        metric_figures(grid, cells, to, metric)?;
     }
     Ok(results)
 }
@@ -462,7 +575,24 @@ fn emphasize(text: String, m: f64, among: &[Option<f64>]) -> String {
 }
 
 fn machines_line(r: &Results) -> String {
-    let mut s = if r.machines.is_empty() {
+    let mut s = String::new();
+    if r.sweeps.len() > 1 {
+        let parts: Vec<String> = r
+            .sweeps
+            .iter()
+            .map(|w| {
+                let on =
+                    if w.machines.is_empty() { "nothing finished".into() } else { w.machines.join("; ") };
+                format!("`{}` (columns {}; trained on {on})", w.out.display(), w.columns.join(", "))
+            })
+            .collect();
+        s.push_str(&format!(
+            "\nMerged from {} sweeps over the same data, seeds and budget: {}.\n",
+            r.sweeps.len(),
+            parts.join(", ")
+        ));
+    }
+    s += &if r.machines.is_empty() {
         String::new()
     } else {
         let graphs = if r.budget.online.is_some() {
@@ -685,6 +815,7 @@ mod tests {
             }
         };
         let r = Results {
+            sweeps: vec![],
             budget: Budget {
                 steps: 10,
                 eval_every: 5,
