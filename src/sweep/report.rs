@@ -223,7 +223,6 @@ pub fn report_merged(outs: &[PathBuf], to: &Path) -> Result<Results> {
             (p, q) => p.or(q),
         };
     }
-    std::fs::create_dir_all(to).with_context(|| format!("create --to {}", to.display()))?;
     write(&grid, &cells, sweeps, to)
 }
 
@@ -365,6 +364,8 @@ fn write(grid: &Grid, cells: &[Cell], mut sweeps: Vec<SweepSource>, to: &Path) -
         final_episodes: grid.report.final_episodes,
         paper: grid.report.paper.clone(),
     };
+    // Only now, with every cell read: a merged report whose cells do not add up writes nothing.
+    std::fs::create_dir_all(to).with_context(|| format!("create {}", to.display()))?;
     atomic_write(&to.join("results.json"), serde_json::to_string_pretty(&results)?.as_bytes())?;
     atomic_write(&to.join("results.csv"), results_csv(&results)?.as_bytes())?;
     let md = if results.budget.online.is_some() { o2o_md(&results) } else { results_md(&results) };
