@@ -63,7 +63,7 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
     // The ETA counts only the cells this call trains, not the ones found done.
     bar.reset_eta();
     let started = std::time::Instant::now();
-    let mut trained = 0usize;
+    let (mut trained, mut trained_seconds) = (0usize, 0.0);
     let (mut queue, mut failed) = (todo.into_iter(), 0usize);
     // A finished cell's final evaluation (`[report] final_episodes`) takes a job slot as soon
     // as the cell ends, before the next cell starts, so a sweep stopped halfway has it for
@@ -125,8 +125,9 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
                     Job::Train(cell, mut child, t0) => {
                         let status = child.wait()?;
                         trained += 1;
+                        trained_seconds += t0.elapsed().as_secs_f64();
                         bar.inc(1);
-                        let count = progress(&bar, trained, started);
+                        let count = progress(&bar, trained_seconds / trained as f64, jobs);
                         if status.success() {
                             say(&bar, format!("{}; {count}", done_line(grid, cell, t0)));
                             if evaluating {
@@ -150,16 +151,21 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
 }
 
 /// Where the grid stands, for the finished cells' lines: `k/N cells, eta …` from the bar's
-/// count, the ETA from the mean wall time of the `trained` cells this call has finished
-/// since `started` (jobs side by side included).
-fn progress(bar: &indicatif::ProgressBar, trained: usize, started: std::time::Instant) -> String {
+/// count; the ETA is the cells left times `cell_seconds` (the mean wall time of the cells
+/// this call has finished), over the `jobs` that run them side by side.
+fn progress(bar: &indicatif::ProgressBar, cell_seconds: f64, jobs: usize) -> String {
     let (done, total) = (bar.position(), bar.length().unwrap_or(0));
     let mut line = format!("{done}/{total} cells");
     if done < total {
-        let eta = started.elapsed().as_secs_f64() / trained as f64 * (total - done) as f64;
+        let eta = eta_seconds(cell_seconds, (total - done) as usize, jobs);
         line += &format!(", eta {}", indicatif::HumanDuration(std::time::Duration::from_secs_f64(eta)));
     }
     line
+}
+
+/// `left` cells of `cell_seconds` each, `jobs` at a time (fewer once fewer are left).
+fn eta_seconds(cell_seconds: f64, left: usize, jobs: usize) -> f64 {
+    cell_seconds * left as f64 / jobs.min(left).max(1) as f64
 }
 
 /// A job slot's occupant: a cell being trained, or a finished cell's final evaluation.
@@ -235,5 +241,14 @@ mod tests {
         assert_eq!(threads_per_cell(2, 16, false), Some(8));
         assert_eq!(threads_per_cell(3, 2, false), Some(1), "at least one thread");
         assert_eq!(threads_per_cell(2, 2, true), None, "the user's RAYON_NUM_THREADS stands");
+    }
+
+    #[test]
+    fn the_eta_spreads_the_cells_left_over_the_jobs() {
+        // 23 cells of 30 minutes left, two at a time: 5.75 hours (not 11.5, as the time
+        // since the start over one finished cell would say while its twin is nearly done).
+        assert_eq!(eta_seconds(1800.0, 23, 2), 1800.0 * 11.5);
+        assert_eq!(eta_seconds(1800.0, 1, 2), 1800.0, "the last cell runs alone");
+        assert_eq!(eta_seconds(1800.0, 4, 1), 7200.0);
     }
 }
