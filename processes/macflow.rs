@@ -235,6 +235,10 @@ enum DatasetCommand {
         /// The whole pipeline at toy size, into <scenario>-tiny folders.
         #[arg(long)]
         tiny: bool,
+        /// Go on where a kind's data differ from the recipe's `published` digest (the
+        /// datasets docs/datasets.md lists), rather than stop there.
+        #[arg(long)]
+        allow_unpublished: bool,
     },
     /// Write A's rows followed by B's (datasets of one env) as one dataset.
     Concat {
@@ -486,12 +490,14 @@ fn main() -> Result<()> {
             macflow::runtime::supervisor::die_with_parent(&mut making);
             std::process::exit(making.status()?.code().unwrap_or(1));
         }
-        Some(Command::Dataset { command: DatasetCommand::Make { recipe: path, kinds, tiny } }) => {
+        Some(Command::Dataset {
+            command: DatasetCommand::Make { recipe: path, kinds, tiny, allow_unpublished },
+        }) => {
             let mut recipe = macflow::datasets::Recipe::load(&path)?;
             if tiny {
                 recipe = recipe.tiny();
             }
-            let r = macflow::datasets::make(&path, &recipe, kinds.as_deref(), true)?;
+            let r = macflow::datasets::make(&path, &recipe, kinds.as_deref(), allow_unpublished, true)?;
             println!(
                 "{}: made {:?}, already present {:?}; index {}",
                 recipe.scenario,
@@ -499,6 +505,15 @@ fn main() -> Result<()> {
                 r.already_present,
                 macflow::datasets::Index::path(&r.out_dir).display()
             );
+            for (same, what) in
+                [(true, "the published making's data"), (false, "other data than the published making's")]
+            {
+                let kinds: Vec<&str> =
+                    r.published.iter().filter(|(_, s)| **s == same).map(|(k, _)| k.as_str()).collect();
+                if !kinds.is_empty() {
+                    println!("{what}: {kinds:?}");
+                }
+            }
             if let Some(refs) = r.references {
                 println!(
                     "normalization references over {} episodes: random {:.2} ± {:.2}, expert {:.2} ± {:.2}",

@@ -88,6 +88,13 @@ pub struct Recipe {
     pub kernels: Kernels,
     /// The behaviour run: a process graph's algorithm and phases (`offline_steps` is 0).
     pub behaviour: BehaviourRun,
+    /// Per kind, the data sha256 ([`crate::data::Dataset::data_sha256`]) of the published
+    /// making: the datasets docs/datasets.md lists and the committed sweeps trained on.
+    /// `make` checks each kind against it as soon as the kind is made or found, and stops at
+    /// the first that differs, since every sweep beside the committed cells would refuse
+    /// those datasets, hours later ([`make`]'s `allow_unpublished` goes on instead).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub published: BTreeMap<String, String>,
 }
 
 /// Which evaluations of the policy pool Expert and Medium are picked on.
@@ -198,6 +205,18 @@ impl Recipe {
                 KINDS.join(", ")
             );
         }
+        for (k, digest) in &self.published {
+            ensure!(
+                self.kinds.contains(k),
+                "{f}: published.{k}: not one of the recipe's kinds ({})",
+                self.kinds.join(", ")
+            );
+            ensure!(
+                digest.len() == 64
+                    && digest.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b)),
+                "{f}: published.{k}: a data sha256 is 64 lowercase hex digits, got {digest:?}"
+            );
+        }
         ensure!(self.transitions > 0, "{f}: transitions must be positive");
         ensure!(
             self.medium_fraction > 0.0 && self.medium_fraction < 1.0,
@@ -234,6 +253,8 @@ impl Recipe {
     /// `<scenario>-tiny` folders so that it never mixes with full-size files.
     pub fn tiny(mut self) -> Recipe {
         self.scenario = format!("{}-tiny", self.scenario);
+        // Toy-size datasets are other data than the published making's.
+        self.published.clear();
         self.transitions = 2_000;
         self.reference_episodes = 3;
         self.select_episodes = 2;
@@ -451,14 +472,19 @@ pub struct MakeReport {
     pub already_present: Vec<String>,
     /// The normalization references, if evaluated by this call.
     pub references: Option<References>,
+    /// Per kind with a `published` digest: whether its data equal the published making's.
+    pub published: BTreeMap<String, bool>,
 }
 
 /// `macflow dataset make`: makes the recipe's `kinds` (or `only`, a subset), skipping
-/// what is made.
+/// what is made. A kind whose data differ from the recipe's `published` digest stops it
+/// with an error (the file is kept: it is a whole dataset, only not the published one),
+/// unless `allow_unpublished`, where it is reported in [`MakeReport::published`].
 pub fn make(
     recipe_file: &Path,
     recipe: &Recipe,
     only: Option<&[String]>,
+    allow_unpublished: bool,
     progress: bool,
 ) -> Result<MakeReport> {
     let kinds: Vec<String> = match only {
@@ -503,8 +529,17 @@ pub fn make(
     index.env = recipe.env.clone();
     index.recipe = Some(recipe.clone());
     index.program = format!("macflow {}", env!("CARGO_PKG_VERSION"));
-    let mut report =
-        MakeReport { out_dir: out.clone(), made: vec![], already_present: vec![], references: None };
+    let mut report = MakeReport {
+        out_dir: out.clone(),
+        made: vec![],
+        already_present: vec![],
+        references: None,
+        published: BTreeMap::new(),
+    };
+    let check = |kind: &str, entry: &DatasetEntry| {
+        check_published(recipe_file, recipe, kind, entry, allow_unpublished)
+            .map(|same| same.map(|same| (kind.to_string(), same)))
+    };
     // A kind's inputs are made first, in KINDS order.
     let mut wanted: Vec<&str> = KINDS.iter().copied().filter(|k| kinds.iter().any(|w| w == k)).collect();
     if wanted.contains(&"medium-expert") {
@@ -523,6 +558,7 @@ pub fn make(
             && file.exists()
             && sha256_file(&file)? == e.sha256
         {
+            report.published.extend(check(kind, e)?);
             report.already_present.push(kind.to_string());
             continue;
         }
@@ -582,7 +618,8 @@ pub fn make(
             "kind": kind,
             "scenario": recipe.scenario,
             "recipe_file": recipe_file,
-            "recipe": recipe,
+            // What the data should hash to is no part of the data's provenance.
+            "recipe": Recipe { published: BTreeMap::new(), ..recipe.clone() },
             "behaviour_run": index.behaviour_run,
             "checkpoint": checkpoint,
             "collect_noise": noise,
@@ -612,6 +649,7 @@ pub fn make(
             },
         );
         index.save(&out)?;
+        report.published.extend(check(kind, &index.kinds[kind])?);
         if progress {
             eprintln!(
                 "{kind}: {} transitions, {} episodes, return {:.1} ± {:.1} → {}",
@@ -644,10 +682,45 @@ pub fn make(
     Ok(report)
 }
 
+/// Whether `entry`'s data are the published making of `kind` (`None`: the recipe has no
+/// digest for it). Other data are an error unless `allow_unpublished`, where they are
+/// reported on stderr.
+fn check_published(
+    recipe_file: &Path,
+    recipe: &Recipe,
+    kind: &str,
+    entry: &DatasetEntry,
+    allow_unpublished: bool,
+) -> Result<Option<bool>> {
+    let Some(want) = recipe.published.get(kind) else { return Ok(None) };
+    // An index written before `data_sha256` existed has "" there.
+    let got = match entry.data_sha256.as_str() {
+        "" => Dataset::data_sha256(&entry.file)?,
+        d => d.to_string(),
+    };
+    if &got == want {
+        return Ok(Some(true));
+    }
+    let what = format!(
+        "{}: published.{kind}: {} has data sha256 {got}, not the published making's {want}: other \
+         datasets than docs/datasets.md lists, which the sweeps beside the committed cells refuse",
+        recipe_file.display(),
+        entry.file.display()
+    );
+    ensure!(
+        allow_unpublished,
+        "{what}. The file is kept; pass --allow-unpublished to make the other kinds anyway, and sweep \
+         them into a folder of their own (`macflow sweep FILE --out DIR`)"
+    );
+    eprintln!("warning: {what}");
+    Ok(Some(false))
+}
+
 /// The recipe keys whose values differ between `before` (as a data folder's datasets were
 /// made) and `now`. `kinds` and `reference_episodes` may change: a kind is added or left out,
 /// and the references are evaluated again for a new episode count; `data_dir` and
-/// `run_dir` say where the folders are, which may have moved.
+/// `run_dir` say where the folders are, which may have moved; `published` is what the data
+/// should hash to, not how they are made.
 fn recipe_changes(before: &Recipe, now: &Recipe) -> Result<Vec<String>> {
     let (before, now) = (serde_json::to_value(before)?, serde_json::to_value(now)?);
     let (Some(before), Some(now)) = (before.as_object(), now.as_object()) else {
@@ -656,7 +729,7 @@ fn recipe_changes(before: &Recipe, now: &Recipe) -> Result<Vec<String>> {
     Ok(now
         .iter()
         .filter(|(k, v)| {
-            !matches!(k.as_str(), "kinds" | "reference_episodes" | "data_dir" | "run_dir")
+            !matches!(k.as_str(), "kinds" | "reference_episodes" | "data_dir" | "run_dir" | "published")
                 && before.get(*k) != Some(v)
         })
         .map(|(k, _)| k.clone())

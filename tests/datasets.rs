@@ -338,6 +338,14 @@ fn bad_recipes_and_concatenations_are_one_clear_error() {
         (base.replace("eval_every = 10000", "eval_every = 10000\nlockstep = false"), "lockstep must be true"),
         (base.replace("eval_every = 10000", "eval_every = 10000\noffline_steps = 5"), "offline_steps"),
         (base.replace("seed = 5", "seed = 5\nkernels = \"avx3\""), "unknown variant `avx3`"),
+        (
+            format!("{base}[published]\nmedium = \"abc\"\n"),
+            "published.medium: a data sha256 is 64 lowercase hex",
+        ),
+        (
+            format!("{base}[published]\nrandomish = \"{}\"\n", "0".repeat(64)),
+            "published.randomish: not one of the recipe's kinds",
+        ),
     ];
     for (text, want) in cases {
         let path = dir.path().join("bad.toml");
@@ -407,6 +415,75 @@ fn bad_recipes_and_concatenations_are_one_clear_error() {
         Dataset::load(&out).unwrap().meta.transitions,
         2 * Dataset::load(&h).unwrap().meta.transitions
     );
+}
+
+/// A recipe's `published` digests: a kind whose data differ stops the making as soon as it
+/// is made or found, naming the key and both digests and keeping the file;
+/// `--allow-unpublished` goes on and says so; the published making's data pass. Changing the
+/// digests is no change of recipe (the folder is not refused).
+#[test]
+fn a_kind_whose_data_differ_from_the_published_digest_stops_the_making() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let recipe = |data: &str, published: &str| {
+        let text = format!(
+            r#"scenario = "spread"
+env = "mpe-spread"
+data_dir = "{data}"
+run_dir = "{runs}"
+kinds = ["random"]
+transitions = 250
+[behaviour]
+algo = "matd3"
+[behaviour.phases]
+eval_every = 1000
+{published}"#,
+            data = dir.path().join(data).display(),
+            runs = dir.path().join("runs").display(),
+        );
+        let path = dir.path().join("spread.toml");
+        std::fs::write(&path, text).unwrap();
+        path
+    };
+    let run = |path: &Path, extra: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_macflow"))
+            .args(["dataset", "make"])
+            .arg(path)
+            .args(extra)
+            .output()
+            .unwrap();
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stdout).to_string(),
+            String::from_utf8_lossy(&out.stderr).to_string(),
+        )
+    };
+    let file = dir.path().join("data/spread/random.safetensors");
+    let (ok, _, err) = run(&recipe("data", ""), &[]);
+    assert!(ok, "{err}");
+    let digest = Dataset::data_sha256(&file).unwrap();
+    let other = "0".repeat(64);
+    let index_before = std::fs::read(dir.path().join("data/spread/datasets.json")).unwrap();
+
+    let (ok, _, err) = run(&recipe("data", &format!("[published]\nrandom = \"{other}\"\n")), &[]);
+    assert!(!ok, "other data accepted");
+    assert!(
+        err.contains("spread.toml: published.random") && err.contains(&digest) && err.contains(&other),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(dir.path().join("data/spread/datasets.json")).unwrap(), index_before);
+    assert_eq!(Dataset::data_sha256(&file).unwrap(), digest, "the file is kept");
+
+    let (ok, out, err) =
+        run(&recipe("data", &format!("[published]\nrandom = \"{other}\"\n")), &["--allow-unpublished"]);
+    assert!(ok && out.contains("other data than the published making's: [\"random\"]"), "{out}{err}");
+    let (ok, out, err) = run(&recipe("data", &format!("[published]\nrandom = \"{digest}\"\n")), &[]);
+    assert!(ok && out.contains("the published making's data: [\"random\"]"), "{out}{err}");
+
+    // Checked as soon as it is made: a fresh folder stops after its first kind, keeping it.
+    let (ok, _, err) = run(&recipe("fresh", &format!("[published]\nrandom = \"{other}\"\n")), &[]);
+    assert!(!ok && err.contains("published.random"), "{err}");
+    assert_eq!(Dataset::data_sha256(&dir.path().join("fresh/spread/random.safetensors")).unwrap(), digest);
 }
 
 #[test]
