@@ -124,12 +124,13 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
                     }
                     Job::Train(cell, mut child, t0) => {
                         let status = child.wait()?;
+                        let seconds = cell_seconds(cell, t0);
                         trained += 1;
-                        trained_seconds += t0.elapsed().as_secs_f64();
+                        trained_seconds += seconds;
                         bar.inc(1);
                         let count = progress(&bar, trained_seconds / trained as f64, jobs);
                         if status.success() {
-                            say(&bar, format!("{}; {count}", done_line(grid, cell, t0)));
+                            say(&bar, format!("{}; {count}", done_line(grid, cell, seconds)));
                             if evaluating {
                                 to_evaluate.push_back(cell);
                             }
@@ -152,7 +153,8 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
 
 /// Where the grid stands, for the finished cells' lines: `k/N cells, eta …` from the bar's
 /// count; the ETA is the cells left times `cell_seconds` (the mean wall time of the cells
-/// this call has finished), over the `jobs` that run them side by side.
+/// this call has finished, each over all its pieces), over the `jobs` that run them side by
+/// side.
 fn progress(bar: &indicatif::ProgressBar, cell_seconds: f64, jobs: usize) -> String {
     let (done, total) = (bar.position(), bar.length().unwrap_or(0));
     let mut line = format!("{done}/{total} cells");
@@ -193,8 +195,19 @@ fn spawn_cell(grid: &Grid, cell: &Cell, exe: &Path, threads: Option<usize>) -> R
     cmd.spawn().with_context(|| format!("cannot start {}", exe.display()))
 }
 
+/// A finished cell's wall time: its run's own record (`seconds` in `report.json`), which
+/// adds up every piece of a cell resumed after an interruption, or else the time since this
+/// call started it.
+fn cell_seconds(cell: &Cell, t0: std::time::Instant) -> f64 {
+    std::fs::read_to_string(cell.dir.join("report.json"))
+        .ok()
+        .and_then(|text| serde_json::from_str::<serde_json::Value>(&text).ok())
+        .and_then(|v| v["seconds"].as_f64())
+        .unwrap_or_else(|| t0.elapsed().as_secs_f64())
+}
+
 /// The line for a cell that finished: its final return (a graph's: at the end of each phase).
-fn done_line(grid: &Grid, cell: &Cell, t0: std::time::Instant) -> String {
+fn done_line(grid: &Grid, cell: &Cell, seconds: f64) -> String {
     let rows = EvalLog::open(&cell.dir).map(|l| l.rows().to_vec()).unwrap_or_default();
     let f = |x: Option<f64>| x.map(|s| format!("{s:.2}")).unwrap_or_else(|| "?".into());
     let score = if cell.graph {
@@ -203,8 +216,7 @@ fn done_line(grid: &Grid, cell: &Cell, t0: std::time::Instant) -> String {
     } else {
         format!("final return {}", f(rows.last().map(|r| r.mean_return)))
     };
-    let minutes = t0.elapsed().as_secs_f64() / 60.0;
-    format!("done   {}: {score} ({minutes:.1} min)", label(grid, cell))
+    format!("done   {}: {score} ({:.1} min)", label(grid, cell), seconds / 60.0)
 }
 
 /// Writes the failed cell's `failed.json` (its error line and exit status) and returns the
