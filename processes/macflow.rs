@@ -145,6 +145,26 @@ enum Command {
         #[command(flatten)]
         run: RunArgs,
     },
+    /// The statistics an update logs (losses, Q values, penalties) at a checkpoint's
+    /// parameters, averaged over fresh batches of a dataset; trains nothing.
+    Probe {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[command(flatten)]
+        env: EnvArgs,
+        /// The dataset the batches are drawn from (usually the run's).
+        #[arg(long)]
+        dataset: PathBuf,
+        #[arg(long, default_value_t = 20)]
+        batches: usize,
+        #[arg(long, default_value_t = 256)]
+        batch_size: usize,
+        /// Also write the figures as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        #[command(flatten)]
+        run: RunArgs,
+    },
     /// Run one of the paper's didactic experiments and write its report.
     Experiment {
         #[arg(value_parser = clap::builder::PossibleValuesParser::new(macflow::experiment::EXPERIMENTS))]
@@ -651,6 +671,23 @@ fn main() -> Result<()> {
                 env.agent_obsk,
             )?;
             println!("{}", serde_json::to_string_pretty(&r)?);
+            Ok(())
+        }
+        Some(Command::Probe { checkpoint, env, dataset, batches, batch_size, json, run }) => {
+            let report = macflow::probe::probe(&macflow::probe::ProbeOptions {
+                checkpoint,
+                env: env.env,
+                agent_obsk: env.agent_obsk,
+                dataset,
+                batches,
+                batch_size,
+                seed: run.seed,
+                device: run.device,
+            })?;
+            if let Some(path) = json {
+                macflow::probe::write_json(&report, &path)?;
+            }
+            print!("{}", macflow::probe::render(&report));
             Ok(())
         }
         Some(Command::Experiment { name, report, steps, run, hidden, matmul, agents, checkpoint_every }) => {

@@ -15,6 +15,7 @@ pub mod experiment;
 pub mod fsutil;
 pub mod nn;
 pub mod plot;
+pub mod probe;
 pub mod runtime;
 pub mod seeds;
 pub mod sweep;

@@ -203,6 +203,26 @@ fn macql_penalty_holds_unseen_actions_below_the_data() {
 }
 
 #[test]
+fn macql_policy_share_by_hand() {
+    use burn::tensor::{Tensor, TensorData};
+    use macflow::algo::macql::cql_policy_share;
+    let device = DeviceKind::Flex.device();
+    let ln2 = std::f32::consts::LN_2;
+    // Column 0 is the uniform sample. Row 0: equal values, weight 2/3 on columns 1 and 2.
+    // Row 1: exp-weights 2, 1, 2, so 3/5 on columns 1 and 2.
+    let q = |t: f32| {
+        let v = vec![0.0, 0.0, 0.0, t * ln2, 0.0, t * ln2];
+        Tensor::<2>::from_data(TensorData::new(v, [2, 3]), &device)
+    };
+    let want = (2.0 / 3.0 + 3.0 / 5.0) / 2.0;
+    assert!((cql_policy_share(q(1.0), 1, 1.0) - want).abs() < 1e-6);
+    // The temperature divides the values first: T = 2 on doubled values is the same.
+    assert!((cql_policy_share(q(2.0), 1, 2.0) - want).abs() < 1e-6);
+    // Every column a policy column: all the weight.
+    assert!((cql_policy_share(q(1.0), 0, 1.0) - 1.0).abs() < 1e-6);
+}
+
+#[test]
 fn icq_targets_by_hand() {
     // B = 3, N = 2, γ = 0.5. Rows 0 and 1 bootstrap from Q̄' = 2 and 4; row 2 is terminal
     // (its Q̄' of 100 must not enter the softmax). With α = 2 the weights over the two
@@ -355,7 +375,7 @@ fn cli_trains_evaluates_and_resumes_each() {
         String::from_utf8_lossy(&out.stdout).to_string()
     };
     run(&["collect", "--env", "hopper-3x1", "--episodes", "2", "--out", "d.safetensors"]);
-    for (name, _) in ALGOS {
+    for (name, critic_loss) in ALGOS {
         let cfg = small(name).to_string();
         let out_dir = format!("run-{name}");
         let train = [
@@ -394,5 +414,57 @@ fn cli_trains_evaluates_and_resumes_each() {
         ]))
         .unwrap();
         assert_eq!(r["episodes"], 1, "{name}");
+
+        // The probe reads the checkpoint, writes nothing but its JSON, and repeats itself.
+        let before = std::fs::read(dir.path().join(&ckpt)).unwrap();
+        let probe = |json: &str| {
+            run(&[
+                "probe",
+                "--checkpoint",
+                &ckpt,
+                "--env",
+                "hopper-3x1",
+                "--dataset",
+                "d.safetensors",
+                "--batches",
+                "3",
+                "--batch-size",
+                "8",
+                "--json",
+                json,
+            ]);
+            serde_json::from_str::<serde_json::Value>(
+                &std::fs::read_to_string(dir.path().join(json)).unwrap(),
+            )
+            .unwrap()
+        };
+        let (p, again) = (probe("p1.json"), probe("p2.json"));
+        assert_eq!(p["metrics"], again["metrics"], "{name}");
+        assert_eq!(
+            std::fs::read(dir.path().join(&ckpt)).unwrap(),
+            before,
+            "{name}: probe changed the checkpoint"
+        );
+        assert_eq!(p["algo"], name);
+        assert!(p["metrics"][critic_loss]["mean"].as_f64().unwrap().is_finite(), "{name}: {p}");
+        assert!(
+            p["metrics"][critic_loss]["std"].as_f64().unwrap() > 0.0,
+            "{name}: one batch three times? {p}"
+        );
     }
+    // A checkpoint probed in another env: one error naming both, and no JSON written.
+    let out = std::process::Command::new(bin)
+        .args(["probe", "--checkpoint", "run-macql/checkpoint.safetensors", "--env", "mpe-spread"])
+        .args(["--dataset", "d.safetensors", "--json", "wrong.json"])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success()
+            && err.contains("run-macql/checkpoint.safetensors")
+            && err.contains("mpe-spread"),
+        "{err}"
+    );
+    assert!(!dir.path().join("wrong.json").exists());
 }

@@ -17,6 +17,10 @@
 //!    refuses others);
 //! 3. Polyak (τ = 0.005) of the target critics, every update (appendix F).
 //!
+//! Beside the losses it logs where the critics settle: `td_bias`, the mean residual
+//! `Q_tot(o, a) − y` at the data's actions, and `cql_policy_share`, the share of the
+//! penalty's logsumexp on the policy's samples ([`cql_policy_share`]).
+//!
 //! Choices where the paper is silent: the joint samples' density is the product of the
 //! agents' (their log densities add up), as the joint action is what `Q_tot` scores; the
 //! critics carry LayerNorm and the discount is 0.995, as for every method here; the policy
@@ -121,6 +125,17 @@ impl MaCqlConfig {
 /// values (where they are large) and raising the data's.
 pub fn cql_penalty(q: Tensor<2>, q_data: Tensor<2>, temperature: f64) -> Tensor<1> {
     (logsumexp(q / temperature) * temperature).mean() - q_data.mean()
+}
+
+/// The share of [`cql_penalty`]'s logsumexp that falls on the policy's samples: the mean
+/// over states of the softmax weight of the columns from `uniform` on (the first `uniform`
+/// columns of `q` `[B, J]` hold the U(−1, 1) samples). The penalty lowers each sampled
+/// action's value in proportion to its weight, so near 0 it pushes only on uniform
+/// actions, far from the data.
+pub fn cql_policy_share(q: Tensor<2>, uniform: usize, temperature: f64) -> f64 {
+    let [b, j] = q.dims();
+    let w = burn::tensor::activation::softmax(q / temperature, 1);
+    w.slice([0..b, uniform..j]).sum_dim(1).mean().into_scalar::<f32>() as f64
 }
 
 /// `log α` of SAC's entropy term, a module so that it is checkpointed and stepped by Adam.
@@ -326,14 +341,23 @@ impl Algorithm for MaCql {
         let log_density = Tensor::<2>::from_data(log_density.into_data(), &dev);
         let mut td = Vec::new();
         let mut penalty = Vec::new();
+        let (mut td_bias, mut policy_share) = (0.0, 0.0);
         for (q_s, q_d) in q_sampled.into_iter().zip(q_data) {
             // [3S · B, 1] → [B, 3S]: column j holds sample j of every state.
             let q_s = q_s.reshape([3 * s, b]).transpose() - log_density.clone();
+            policy_share += cql_policy_share(q_s.clone(), s, cfg.cql_temperature) / 2.0;
             penalty.push(cql_penalty(q_s, q_d.clone(), cfg.cql_temperature));
-            td.push((q_d - y.clone()).square().mean());
+            let residual = q_d - y.clone();
+            td_bias += residual.clone().mean().into_scalar::<f32>() as f64 / 2.0;
+            td.push(residual.square().mean());
         }
         let sum = |v: Vec<Tensor<1>>| v.into_iter().reduce(|x, z| x + z).expect("twin");
         let (td, penalty) = (sum(td), sum(penalty));
+        // Where the critic settles: the penalty's gradient raises each data value by
+        // α_cql/2 over its TD target unless the policy samples, which sit near the data,
+        // carry the logsumexp's weight and lower it there too.
+        m.insert("td_bias".into(), td_bias);
+        m.insert("cql_policy_share".into(), policy_share);
         m.insert("td_loss".into(), td.clone().into_scalar::<f32>() as f64);
         m.insert("cql_penalty".into(), penalty.clone().into_scalar::<f32>() as f64);
         let critic_loss = td + penalty * cfg.cql_alpha;
