@@ -180,10 +180,11 @@ fn one_step_batch(actions: Vec<f32>, rewards: Vec<f32>) -> Batch {
 #[test]
 fn macql_penalty_holds_unseen_actions_below_the_data() {
     let spec = make_env("xor", &EnvOptions::default()).unwrap().spec().clone();
-    let train = |cql_alpha: f64| {
+    let train = |cql_alpha: f64, importance_sampling: bool| {
         let cfg = macflow::algo::merge_config(
             macflow::algo::macql::MaCqlConfig::default(),
-            &json!({"hidden": [32, 32], "adam": {"lr": 1e-3}, "cql_alpha": cql_alpha, "cql_samples": 4}),
+            &json!({"hidden": [32, 32], "adam": {"lr": 1e-3}, "cql_alpha": cql_alpha, "cql_samples": 4,
+                   "cql_importance_sampling": importance_sampling}),
         )
         .unwrap();
         let mut algo = MaCql::new(&spec, cfg, DeviceKind::Flex, 0).unwrap();
@@ -196,10 +197,13 @@ fn macql_penalty_holds_unseen_actions_below_the_data() {
         let q = algo.q_tot(&[1.0, 1.0, 1.0, 1.0], &[0.2, 0.2, 0.9, 0.9]);
         (q[0], q[1])
     };
-    let (data, unseen) = train(3.0);
+    let (data, unseen) = train(3.0, true);
     assert!(unseen < data - 0.1, "α_cql 3: Q(0.9, 0.9) = {unseen} vs Q(0.2, 0.2) = {data}");
-    let (data, unseen) = train(0.0);
+    let (data, unseen) = train(0.0, true);
     assert!(unseen > data, "α_cql 0: Q(0.9, 0.9) = {unseen} vs Q(0.2, 0.2) = {data}");
+    // CQL's `min_q_version = 2` (raw values, the data's among them) holds it down too.
+    let (data, unseen) = train(3.0, false);
+    assert!(unseen < data - 0.1, "α_cql 3, version 2: Q(0.9, 0.9) = {unseen} vs Q(0.2, 0.2) = {data}");
 }
 
 #[test]
@@ -215,11 +219,12 @@ fn macql_policy_share_by_hand() {
         Tensor::<2>::from_data(TensorData::new(v, [2, 3]), &device)
     };
     let want = (2.0 / 3.0 + 3.0 / 5.0) / 2.0;
-    assert!((cql_policy_share(q(1.0), 1, 1.0) - want).abs() < 1e-6);
+    assert!((cql_policy_share(q(1.0), 1..3, 1.0) - want).abs() < 1e-6);
     // The temperature divides the values first: T = 2 on doubled values is the same.
-    assert!((cql_policy_share(q(2.0), 1, 2.0) - want).abs() < 1e-6);
-    // Every column a policy column: all the weight.
-    assert!((cql_policy_share(q(1.0), 0, 1.0) - 1.0).abs() < 1e-6);
+    assert!((cql_policy_share(q(2.0), 1..3, 2.0) - want).abs() < 1e-6);
+    // Every column a policy column: all the weight; column 1 alone: 1/3 and 1/5.
+    assert!((cql_policy_share(q(1.0), 0..3, 1.0) - 1.0).abs() < 1e-6);
+    assert!((cql_policy_share(q(1.0), 1..2, 1.0) - (1.0 / 3.0 + 1.0 / 5.0) / 2.0).abs() < 1e-6);
 }
 
 #[test]

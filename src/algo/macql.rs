@@ -10,7 +10,8 @@
 //!    `Σ_k mean (Q_tot,k(o, a) − y)² + α_cql Σ_k (E_o[T log Σ_j exp((Q_tot,k(o, a^j) − log ρ(a^j)) / T)] − E Q_tot,k(o, a))`
 //!    over `S` joint actions `a^j` per state from each of U(−1, 1), π(·|o) and π(·|o'),
 //!    all scored at `o`, `ρ` the density each was drawn from ([`cql_penalty`]; CQL's
-//!    importance-sampled `min_q_version = 3`);
+//!    importance-sampled `min_q_version = 3`; `cql_importance_sampling = false` is its
+//!    `min_q_version = 2`: no `log ρ`, and `Q_tot,k(o, a)` itself among the terms);
 //! 2. **actor** (SAC): `E[α Σ_i log π_i(ã_i|o_i) − min_k Q_tot,k(o, ã)]`, `ã ~ π(·|o)`,
 //!    and the **temperature** `log α` by SAC's `−log α · E[Σ_i log π_i + H̄]` with the
 //!    target entropy `H̄ = −Σ_i dim A_i` (every agent has one action width: [`MaCql::new`]
@@ -61,6 +62,10 @@ pub struct MaCqlConfig {
     pub cql_samples: usize,
     /// The logsumexp's temperature T (CQL's `temp`, 1).
     pub cql_temperature: f64,
+    /// Subtract each sampled action's log density `log ρ` inside the logsumexp (CQL's
+    /// importance-sampled `min_q_version = 3`, the default); false takes the samples' raw
+    /// values with the data action's among them (`min_q_version = 2`).
+    pub cql_importance_sampling: bool,
     /// SAC's initial temperature α of the entropy term.
     pub init_temperature: f64,
     /// Tune α toward the target entropy `−Σ_i dim A_i` (SAC's and CQL's default); false
@@ -88,6 +93,7 @@ impl Default for MaCqlConfig {
             cql_alpha: 3.0,
             cql_samples: 10,
             cql_temperature: 1.0,
+            cql_importance_sampling: true,
             init_temperature: 1.0,
             auto_temperature: true,
             exploration_noise: 0.0,
@@ -128,14 +134,13 @@ pub fn cql_penalty(q: Tensor<2>, q_data: Tensor<2>, temperature: f64) -> Tensor<
 }
 
 /// The share of [`cql_penalty`]'s logsumexp that falls on the policy's samples: the mean
-/// over states of the softmax weight of the columns from `uniform` on (the first `uniform`
-/// columns of `q` `[B, J]` hold the U(−1, 1) samples). The penalty lowers each sampled
-/// action's value in proportion to its weight, so near 0 it pushes only on uniform
-/// actions, far from the data.
-pub fn cql_policy_share(q: Tensor<2>, uniform: usize, temperature: f64) -> f64 {
-    let [b, j] = q.dims();
+/// over states of the softmax weight of `q`'s (`[B, J]`) columns `policy`. The penalty
+/// lowers each sampled action's value in proportion to its weight, so near 0 it pushes
+/// only on the uniform actions, mostly far from the data.
+pub fn cql_policy_share(q: Tensor<2>, policy: std::ops::Range<usize>, temperature: f64) -> f64 {
+    let b = q.dims()[0];
     let w = burn::tensor::activation::softmax(q / temperature, 1);
-    w.slice([0..b, uniform..j]).sum_dim(1).mean().into_scalar::<f32>() as f64
+    w.slice([0..b, policy]).sum_dim(1).mean().into_scalar::<f32>() as f64
 }
 
 /// `log α` of SAC's entropy term, a module so that it is checkpointed and stepped by Adam.
@@ -344,8 +349,13 @@ impl Algorithm for MaCql {
         let (mut td_bias, mut policy_share) = (0.0, 0.0);
         for (q_s, q_d) in q_sampled.into_iter().zip(q_data) {
             // [3S · B, 1] → [B, 3S]: column j holds sample j of every state.
-            let q_s = q_s.reshape([3 * s, b]).transpose() - log_density.clone();
-            policy_share += cql_policy_share(q_s.clone(), s, cfg.cql_temperature) / 2.0;
+            let q_s = q_s.reshape([3 * s, b]).transpose();
+            let q_s = if cfg.cql_importance_sampling {
+                q_s - log_density.clone()
+            } else {
+                Tensor::cat(vec![q_s, q_d.clone()], 1)
+            };
+            policy_share += cql_policy_share(q_s.clone(), s..3 * s, cfg.cql_temperature) / 2.0;
             penalty.push(cql_penalty(q_s, q_d.clone(), cfg.cql_temperature));
             let residual = q_d - y.clone();
             td_bias += residual.clone().mean().into_scalar::<f32>() as f64 / 2.0;
