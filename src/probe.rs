@@ -3,8 +3,11 @@
 //! It reads where a finished run's critic stands without training it further: each batch
 //! restores the checkpoint into the algorithm and runs one update on a copy that is then
 //! dropped, so nothing is written. The terms an update computes before its first optimizer
-//! step (every critic term: the critic steps first in every algorithm here) are the
-//! checkpoint's exactly; the later ones (the actor's) see the critic one step on.
+//! step are the checkpoint's exactly; the later ones see the earlier steps. The critic's
+//! terms are the checkpoint's in MACQL, OMAR and MATD3+BC (the critic steps first) and in
+//! ICQ and OMIGA (the actor steps first, but their in-sample critic losses do not involve
+//! it); in MAC-Flow (Algorithm 1's order) the flow steps first, and the critic's target
+//! takes its next actions from the flow one step on.
 use crate::algo::{self, Metrics};
 use crate::data::Dataset;
 use crate::data::batch::DatasetSampler;
