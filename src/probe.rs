@@ -8,7 +8,7 @@
 //! ICQ and OMIGA (the actor steps first, but their in-sample critic losses do not involve
 //! it); in MAC-Flow (Algorithm 1's order) the flow steps first, and the critic's target
 //! takes its next actions from the flow one step on.
-use crate::algo::{self, Metrics};
+use crate::algo::Metrics;
 use crate::data::Dataset;
 use crate::data::batch::DatasetSampler;
 use crate::env::{EnvOptions, make_env};
@@ -53,26 +53,22 @@ pub fn probe(opts: &ProbeOptions) -> Result<ProbeReport> {
     ensure!(opts.batches > 0, "--batches must be at least 1");
     ensure!(opts.batch_size > 0, "--batch-size must be at least 1");
     let path = &opts.checkpoint;
-    let bytes = std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-    let header =
-        algo::checkpoint::read_header(&bytes).with_context(|| format!("checkpoint {}", path.display()))?;
     let env = make_env(&opts.env, &EnvOptions { agent_obsk: opts.agent_obsk })?;
-    header
-        .check(&header.algo, &algo::checkpoint_spec(&header.algo, env.spec()))
-        .with_context(|| format!("checkpoint {} and --env {}", path.display(), opts.env))?;
+    let mut algo = crate::train::load_checkpoint(path, env.spec(), opts.device, None)
+        .with_context(|| format!("--env {}", opts.env))?;
     let ds = Dataset::load_for(&opts.dataset, env.spec())?;
     let sampler = DatasetSampler::new(&ds).with_context(|| format!("dataset {}", opts.dataset.display()))?;
-    let mut algo = algo::make(&header.algo, env.spec(), opts.device, opts.seed, Some(&header.config))
-        .with_context(|| format!("checkpoint {}", path.display()))?;
     let mut rng = crate::seeds::rng(opts.seed, crate::seeds::Stream::Learner, 0);
     let mut rows: Vec<Metrics> = Vec::with_capacity(opts.batches);
-    for _ in 0..opts.batches {
-        algo.load(path)?;
+    for i in 0..opts.batches {
+        if i > 0 {
+            algo.load(path)?; // undo the previous batch's update
+        }
         let batch = sampler.sample_for(opts.batch_size, algo.batch_window(), &mut rng);
         rows.push(crate::nn::on_compute_pool(|| algo.update(&batch, &mut rng))?);
     }
     Ok(ProbeReport {
-        algo: header.algo.clone(),
+        algo: algo.name().to_string(),
         checkpoint: path.display().to_string(),
         dataset: opts.dataset.display().to_string(),
         batches: opts.batches,

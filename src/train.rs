@@ -390,22 +390,34 @@ impl CheckpointPolicy {
         device: DeviceKind,
         overrides: Option<&serde_json::Value>,
     ) -> Result<Self> {
-        let bytes =
-            std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-        let header = algo::checkpoint::read_header(&bytes)
-            .with_context(|| format!("checkpoint {}", path.display()))?;
-        header
-            .check(&header.algo, &algo::checkpoint_spec(&header.algo, spec))
-            .with_context(|| format!("checkpoint {}", path.display()))?;
-        let mut config = header.config.clone();
-        if let (Some(c), Some(o)) = (config.as_object_mut(), overrides.and_then(|o| o.as_object())) {
-            c.extend(o.clone());
-        }
-        let mut algo = algo::make(&header.algo, spec, device, 0, Some(&config))
-            .with_context(|| format!("checkpoint {}", path.display()))?;
-        algo.load(path)?;
-        Ok(CheckpointPolicy { algo, source: format!("checkpoint {} ({})", path.display(), header.algo) })
+        let algo = load_checkpoint(path, spec, device, overrides)?;
+        let source = format!("checkpoint {} ({})", path.display(), algo.name());
+        Ok(CheckpointPolicy { algo, source })
     }
+}
+
+/// The algorithm a checkpoint holds (its header names it and its config), checked against
+/// an env of `spec`, built with the config's fields of `overrides` replaced, and loaded.
+pub fn load_checkpoint(
+    path: &Path,
+    spec: &crate::env::EnvSpec,
+    device: DeviceKind,
+    overrides: Option<&serde_json::Value>,
+) -> Result<Box<dyn Algorithm>> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
+    let header =
+        algo::checkpoint::read_header(&bytes).with_context(|| format!("checkpoint {}", path.display()))?;
+    header
+        .check(&header.algo, &algo::checkpoint_spec(&header.algo, spec))
+        .with_context(|| format!("checkpoint {}", path.display()))?;
+    let mut config = header.config.clone();
+    if let (Some(c), Some(o)) = (config.as_object_mut(), overrides.and_then(|o| o.as_object())) {
+        c.extend(o.clone());
+    }
+    let mut algo = algo::make(&header.algo, spec, device, 0, Some(&config))
+        .with_context(|| format!("checkpoint {}", path.display()))?;
+    algo.load(path)?;
+    Ok(algo)
 }
 
 impl crate::env::BehaviourPolicy for CheckpointPolicy {
