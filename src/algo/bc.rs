@@ -21,9 +21,14 @@ use std::path::Path;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct BcConfig {
+    /// Hidden sizes of every MLP (appendix F: [512, 512, 512, 512]).
     pub hidden: Vec<usize>,
+    /// LayerNorm in the policy's hidden layers (off).
     pub layer_norm: bool,
+    /// Every network's Adam (appendix G.4: lr 3e-4, ε 1e-5).
     pub adam: AdamSettings,
+    /// One network shared by all agents with a one-hot agent id (the default, as the reference
+    /// implementations), or one network per agent.
     pub sharing: Sharing,
     /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's bf16
     /// engine, AMX or AVX-512 BF16 (f32 accumulation and f32 weights; f32 where it has

@@ -52,9 +52,14 @@ use std::path::Path;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DiffusionBcConfig {
+    /// Hidden sizes of every MLP (appendix F: [512, 512, 512, 512]).
     pub hidden: Vec<usize>,
+    /// LayerNorm in the policy's hidden layers (off).
     pub layer_norm: bool,
+    /// Every network's Adam (appendix G.4: lr 3e-4, ε 1e-5).
     pub adam: AdamSettings,
+    /// One network shared by all agents with a one-hot agent id (the default, as the reference
+    /// implementations), or one network per agent.
     pub sharing: Sharing,
     /// Denoising steps K.
     pub diffusion_steps: usize,

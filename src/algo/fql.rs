@@ -40,11 +40,17 @@ use std::path::Path;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MaFqlConfig {
+    /// Hidden sizes of every MLP (appendix F: [512, 512, 512, 512]).
     pub hidden: Vec<usize>,
+    /// LayerNorm in the actor's hidden layers (off: FQL's default, as in MAC-Flow).
     pub actor_layer_norm: bool,
+    /// LayerNorm in every critic's hidden layers (on: appendix G.4, for every method here).
     pub critic_layer_norm: bool,
+    /// Every network's Adam (appendix G.4: lr 3e-4, ε 1e-5).
     pub adam: AdamSettings,
+    /// Discount γ of the TD target (appendix G.4: 0.995).
     pub discount: f64,
+    /// Polyak rate of the target critics (appendix F: 0.005).
     pub tau: f64,
     /// Distillation coefficient α.
     pub alpha: f64,
@@ -52,6 +58,8 @@ pub struct MaFqlConfig {
     pub flow_steps: usize,
     /// Scale each agent's Q term by `1 / mean|Q_i|` (stop-gradient), FQL's `normalize_q_loss`.
     pub normalize_q: bool,
+    /// One network shared by all agents with a one-hot agent id (the default, as the reference
+    /// implementations), or one network per agent.
     pub sharing: Sharing,
     /// Matrix products of the Dense layers in training: `f32`, or `bf16` on the CPU's bf16
     /// engine, AMX or AVX-512 BF16 (f32 accumulation and f32 weights; f32 where it has

@@ -47,10 +47,15 @@ pub struct IcqConfig {
     pub hidden: Vec<usize>,
     /// The mixer's hidden layer (128, as OMIGA's in appendix F).
     pub mixer_hidden: Vec<usize>,
+    /// LayerNorm in the actor's hidden layers (off: FQL's default, as in MAC-Flow).
     pub actor_layer_norm: bool,
+    /// LayerNorm in every critic's hidden layers (on: appendix G.4, for every method here).
     pub critic_layer_norm: bool,
+    /// Every network's Adam (appendix G.4: lr 3e-4, ε 1e-5).
     pub adam: AdamSettings,
+    /// Discount γ of the TD target (appendix G.4: 0.995).
     pub discount: f64,
+    /// Polyak rate of the target critics and their mixer (0.005).
     pub tau: f64,
     /// α of the critic's importance weights `B softmax(Q̄_tot / α)` (1000, ICQ-MA's). It
     /// must be large against the spread of `Q̄_tot` over a batch: the weights reach `B` on
@@ -64,8 +69,12 @@ pub struct IcqConfig {
     pub grad_clip: Option<f64>,
     /// Std of the noise added to `tanh(mean)` when acting online (0 offline).
     pub exploration_noise: f64,
+    /// Matrix products of the Dense layers in training (`f32`, or `bf16` on the CPU's bf16 engine).
     pub matmul: Matmul,
+    /// The critics' products, if they differ from `matmul`.
     pub critic_matmul: Option<Matmul>,
+    /// One network shared by all agents with a one-hot agent id (the default, as the reference
+    /// implementations), or one network per agent.
     pub sharing: Sharing,
 }
 

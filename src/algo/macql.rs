@@ -49,10 +49,13 @@ use std::path::Path;
 pub struct MaCqlConfig {
     /// Actor and critic MLPs (appendix F: [512, 512, 512, 512]).
     pub hidden: Vec<usize>,
+    /// LayerNorm in the actor's hidden layers (off: FQL's default, as in MAC-Flow).
     pub actor_layer_norm: bool,
+    /// LayerNorm in every critic's hidden layers (on: appendix G.4, for every method here).
     pub critic_layer_norm: bool,
     /// Every network's Adam, and the temperature's.
     pub adam: AdamSettings,
+    /// Discount γ of the TD target (appendix G.4: 0.995).
     pub discount: f64,
     /// Polyak rate of the target critics (appendix F: 0.005, every update).
     pub tau: f64,
@@ -78,6 +81,8 @@ pub struct MaCqlConfig {
     pub matmul: Matmul,
     /// The critics' products, if they differ from `matmul`.
     pub critic_matmul: Option<Matmul>,
+    /// One network shared by all agents with a one-hot agent id (the default, as the reference
+    /// implementations), or one network per agent.
     pub sharing: Sharing,
 }
 

@@ -44,11 +44,17 @@ use std::path::Path;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Matd3BcConfig {
+    /// Hidden sizes of every MLP (appendix F: [512, 512, 512, 512]).
     pub hidden: Vec<usize>,
+    /// LayerNorm in the actor's hidden layers (off: FQL's default, as in MAC-Flow).
     pub actor_layer_norm: bool,
+    /// LayerNorm in every critic's hidden layers (on: appendix G.4, for every method here).
     pub critic_layer_norm: bool,
+    /// Every network's Adam (appendix G.4: lr 3e-4, ε 1e-5).
     pub adam: AdamSettings,
+    /// Discount γ of the TD target (appendix G.4: 0.995).
     pub discount: f64,
+    /// Polyak rate of the target actor and critics (appendix F: 0.005).
     pub tau: f64,
     /// TD3+BC's α: the Q term is scaled by `α / mean|Q|`.
     pub alpha: f64,
@@ -56,6 +62,7 @@ pub struct Matd3BcConfig {
     pub bc_weight: f64,
     /// Target policy smoothing: std σ and clip c of the noise on the target action.
     pub policy_noise: f64,
+    /// The clip c of that noise (0.5).
     pub noise_clip: f64,
     /// The actor and the targets update every `policy_delay` critic updates.
     pub policy_delay: u64,
@@ -69,6 +76,8 @@ pub struct Matd3BcConfig {
     /// The critics' products, if they differ from `matmul` (e.g. `f32` critics with `bf16`
     /// policies).
     pub critic_matmul: Option<Matmul>,
+    /// One network shared by all agents with a one-hot agent id (the default, as the reference
+    /// implementations), or one network per agent.
     pub sharing: Sharing,
 }
 

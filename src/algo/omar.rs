@@ -49,9 +49,13 @@ use std::path::Path;
 pub struct OmarConfig {
     /// Actor and critic MLPs (appendix F: [512, 512, 512, 512]).
     pub hidden: Vec<usize>,
+    /// LayerNorm in the actor's hidden layers (off: FQL's default, as in MAC-Flow).
     pub actor_layer_norm: bool,
+    /// LayerNorm in every critic's hidden layers (on: appendix G.4, for every method here).
     pub critic_layer_norm: bool,
+    /// Every network's Adam (appendix G.4: lr 3e-4, ε 1e-5).
     pub adam: AdamSettings,
+    /// Discount γ of the TD target (appendix G.4: 0.995).
     pub discount: f64,
     /// Polyak rate of the target actor and critics (appendix F: 0.005).
     pub tau: f64,
@@ -73,7 +77,9 @@ pub struct OmarConfig {
     pub search_std: f64,
     /// Std of the noise added to the deterministic action when acting online (0 offline).
     pub exploration_noise: f64,
+    /// Matrix products of the Dense layers in training (`f32`, or `bf16` on the CPU's bf16 engine).
     pub matmul: Matmul,
+    /// The critics' products, if they differ from `matmul`.
     pub critic_matmul: Option<Matmul>,
     /// Independent learners have networks of their own (the authors' code); `shared`
     /// gives one network with an agent id.
