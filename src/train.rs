@@ -223,6 +223,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainReport> {
     let ds = Dataset::load_for(&opts.dataset, env.spec())?;
     let mut algo = algo::make(&opts.algo, env.spec(), opts.device, opts.seed, opts.overrides.as_ref())?;
     let sampler = DatasetSampler::new(&ds).with_context(|| format!("dataset {}", opts.dataset.display()))?;
+    let _claim = crate::fsutil::lock_dir(&opts.out, "macflow train")?;
     let state_path = opts.out.join(TRAIN_STATE);
     ensure!(
         !(opts.resume && opts.out.join("report.json").exists()),

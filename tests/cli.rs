@@ -200,6 +200,22 @@ fn train_eval_and_collect_with_the_checkpoint() {
     let (ok, _, err) = macflow(&other, dir.path());
     assert!(!ok && err.contains("does not fit halfcheetah-6x1") && err.contains("d.safetensors"), "{err}");
     assert!(!dir.path().join("run2").exists());
+    // A run directory another process holds (a sweep's cell, a run in another terminal) is
+    // refused with one error naming it and the holder, and nothing is written into it.
+    let held = macflow::fsutil::lock_dir(&dir.path().join("run3"), "test").unwrap();
+    let mut third = train.to_vec();
+    third[last] = "run3";
+    third.insert(1, "--resume");
+    let (ok, _, err) = macflow(&third, dir.path());
+    let holder = format!("pid {}", std::process::id());
+    assert!(
+        !ok && err.contains("run3 is in use by another macflow process") && err.contains(&holder),
+        "{err}"
+    );
+    let names: Vec<_> =
+        std::fs::read_dir(dir.path().join("run3")).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(names, [".lock"], "nothing but the claim");
+    drop(held);
 
     let (ok, out, err) = macflow(
         &["eval", "--checkpoint", "run/checkpoint.safetensors", "--env", "hopper-3x1", "--episodes", "2"],

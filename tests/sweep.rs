@@ -453,6 +453,13 @@ fn bad_sweep_files_are_refused_before_anything_runs() {
         assert!(err.contains("bad.toml") && err.contains(needle), "{what}: {err}");
         assert!(!dir.path().join("out").exists(), "{what}: wrote out/");
     }
+    // A second sweep into a folder a running one holds would train its cells twice.
+    let held = macflow::fsutil::lock_dir(&dir.path().join("out"), "test").unwrap();
+    std::fs::write(dir.path().join("good.toml"), &good).unwrap();
+    let (ok, _, err) = macflow(&["sweep", "good.toml"], dir.path());
+    assert!(!ok && err.contains("out is in use by another macflow process"), "{err}");
+    assert!(!dir.path().join("out/sweep.json").exists(), "no cell or grid written");
+    drop(held);
     let (ok, _, err) = macflow(&["sweep", "report", "nowhere"], dir.path());
     assert!(!ok && err.contains("no sweep.json"), "{err}");
 }

@@ -28,6 +28,8 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
         std::env::var_os("RAYON_NUM_THREADS").is_some(),
     );
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    // Held until the grid is through: a second sweep into `out` would train its cells twice.
+    let _claim = crate::fsutil::lock_dir(out, "macflow sweep")?;
     let grid_path = out.join("sweep.json");
     if let Ok(text) = std::fs::read_to_string(&grid_path) {
         let before: Grid = serde_json::from_str(&text).with_context(|| format!("{}", grid_path.display()))?;
