@@ -512,8 +512,8 @@ pub fn make(
         std::env::var(crate::nn::KERNELS_VAR).unwrap_or_else(|_| "unset".into()),
     );
     let out = recipe.out_dir();
-    std::fs::create_dir_all(&out).with_context(|| format!("create {}", out.display()))?;
-    // Two makings of one recipe would train one behaviour run from two processes.
+    // Made, and held: two makings of one recipe would train one behaviour run from two
+    // processes.
     let _claim = crate::fsutil::lock_dir(&out, "macflow dataset make")?;
     let mut index = Index::load(&out)?.unwrap_or_default();
     if let (Some(before), false) = (&index.recipe, index.kinds.is_empty()) {

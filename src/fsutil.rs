@@ -78,7 +78,7 @@ pub fn lock_dir(dir: &Path, what: &str) -> Result<DirLock> {
             }
         }
     }
-    file.set_len(0)?;
+    file.set_len(0).with_context(|| format!("cannot write {}", path.display()))?;
     writeln!(file, "{}", std::process::id()).with_context(|| format!("cannot write {}", path.display()))?;
     Ok(DirLock { _file: file })
 }

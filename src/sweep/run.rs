@@ -27,8 +27,8 @@ pub fn run(grid: &Grid, out: &Path, exe: &Path, jobs: usize) -> Result<usize> {
         std::thread::available_parallelism().map_or(1, |n| n.get()),
         std::env::var_os("RAYON_NUM_THREADS").is_some(),
     );
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    // Held until the grid is through: a second sweep into `out` would train its cells twice.
+    // Made, and held until the grid is through: a second sweep into `out` would train its
+    // cells twice.
     let _claim = crate::fsutil::lock_dir(out, "macflow sweep")?;
     let grid_path = out.join("sweep.json");
     if let Ok(text) = std::fs::read_to_string(&grid_path) {
