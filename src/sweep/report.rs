@@ -628,6 +628,16 @@ fn results_md(r: &Results) -> String {
         budget_line(r)
     );
     s.push_str(&table(r, false, |e| Scores { seeds: e.scores.clone(), mean: e.mean, two_std: e.two_std }));
+    s.push_str(&format!(
+        "\nThe mean of each seed's last three evaluations ({} episodes over its last three checkpoints), \
+         mean ± two standard deviations over seeds.\n\n",
+        3 * r.budget.eval_episodes
+    ));
+    s.push_str(&table(r, false, |e| Scores {
+        seeds: e.scores_last3.clone(),
+        mean: e.mean_last3,
+        two_std: e.two_std_last3,
+    }));
     let normalized_text = |of: &str| {
         let episodes: BTreeSet<usize> =
             r.datasets.iter().filter_map(|d| d.reference.map(|r| r.episodes)).collect();
@@ -665,7 +675,43 @@ fn results_md(r: &Results) -> String {
     if let Some(paper) = &r.paper {
         s.push_str(&paper_md(r, paper));
     }
+    s.push_str(&seeds_md(r));
     s + &machines_line(r)
+}
+
+/// Each seed's figures behind the tables' means, a row per dataset and algorithm (– for a
+/// seed not done), so a mean can be checked by hand and one seed's outlier seen.
+fn seeds_md(r: &Results) -> String {
+    let seeds = |x: &BTreeMap<u64, Option<f64>>| {
+        let v: Vec<String> =
+            x.values().map(|v| v.map_or_else(|| "–".to_string(), |v| format!("{v:.1}"))).collect();
+        v.join(", ")
+    };
+    let again = r.final_episodes > 0;
+    let mut s = format!(
+        "\nEach seed's return, seeds {:?} in that order.\n\n| dataset | algorithm | final evaluation | last three \
+         evaluations |",
+        r.seeds
+    );
+    s.push_str(&if again { format!(" {} episodes |\n", r.final_episodes) } else { "\n".into() });
+    s.push_str(if again { "| --- | --- | --- | --- | --- |\n" } else { "| --- | --- | --- | --- |\n" });
+    for ds in &r.datasets {
+        for e in row(r, ds) {
+            s.push_str(&format!(
+                "| {} | {} | {} | {} |",
+                ds.name,
+                e.algo,
+                seeds(&e.scores),
+                seeds(&e.scores_last3)
+            ));
+            if again {
+                let none = BTreeMap::new();
+                s.push_str(&format!(" {} |", seeds(e.final_eval.as_ref().map_or(&none, |f| &f.seeds))));
+            }
+            s.push('\n');
+        }
+    }
+    s
 }
 
 /// A row per dataset (its mean return, or with `references` its S_random and S_expert), a
@@ -797,11 +843,12 @@ mod tests {
                 f32_fallback_seeds: usize::from(algo == "c"),
                 dataset: ds.name.clone(),
                 algo: algo.into(),
-                scores_last3: scores.clone(),
+                // The last three evaluations: 0.5 above the final one.
+                scores_last3: scores.iter().map(|(&k, v)| (k, v.map(|v| v + 0.5))).collect(),
                 status: [(0, CellStatus::Done), (1, CellStatus::Done)].into(),
                 mean: s.mean,
                 two_std: s.two_std,
-                mean_last3: s.mean,
+                mean_last3: s.mean.map(|m| m + 0.5),
                 two_std_last3: s.two_std,
                 normalized: Some(Scores::of(
                     scores.iter().map(|(&k, v)| (k, v.map(|v| reference.normalize(v)))).collect(),
@@ -866,6 +913,21 @@ mod tests {
             md.contains(
                 "| mpe-spread/medium | -21.0 | not evaluated | **-13.0 ± 0.0** | <u>-19.0 ± 2.0 †</u> |"
             ),
+            "{md}"
+        );
+        assert!(
+            md.contains(
+                "| mpe-spread/medium | -21.0 | <u>-13.5 ± 2.0</u> | **-11.5 ± 0.0** | -17.5 ± 2.0 † |"
+            ),
+            "the last three evaluations' table: {md}"
+        );
+        assert!(md.contains("Each seed's return, seeds [0, 1] in that order."), "{md}");
+        assert!(
+            md.contains("| mpe-spread/medium | a | -15.0, -13.0 | -14.5, -12.5 | –, – |"),
+            "a's seeds, not evaluated again: {md}"
+        );
+        assert!(
+            md.contains("| mpe-spread/medium | c | -19.0, -17.0 | -18.5, -16.5 | -20.0, -18.0 |"),
             "{md}"
         );
         let csv = results_csv(&r).unwrap();
