@@ -372,6 +372,13 @@ fn an_o2o_sweep_reports_each_phase_end_from_its_graphs_and_resumes_after_kill_9(
         assert_eq!(o2o["online_end"]["mean"].as_f64().unwrap(), online_end, "{algo}: {o2o}");
         assert_eq!(o2o["improvement"]["seeds"]["0"].as_f64().unwrap(), online_end - offline_end);
         assert_eq!(o2o["improvement"]["two_std"].as_f64().unwrap(), 0.0, "one seed");
+        // results.md's table of seeds: each phase end of seed 0, and their difference.
+        let md = std::fs::read_to_string(whole.join("results.md")).unwrap();
+        let seed_row = format!(
+            "| d.safetensors | {algo} | {offline_end:.1} | {online_end:.1} | {:.1} |",
+            online_end - offline_end
+        );
+        assert!(md.contains(&seed_row), "{seed_row} in {md}");
         // The learner's statistics every 10 updates over both phases (40 offline, 50 online).
         let steps: Vec<u64> = std::fs::read_to_string(cell.join("metrics.csv"))
             .unwrap()

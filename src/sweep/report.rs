@@ -675,40 +675,41 @@ fn results_md(r: &Results) -> String {
     if let Some(paper) = &r.paper {
         s.push_str(&paper_md(r, paper));
     }
-    s.push_str(&seeds_md(r));
+    let final_eval = |e: &Entry| e.final_eval.as_ref().map(|f| f.seeds.clone()).unwrap_or_default();
+    let mut columns: Vec<SeedColumn> = vec![
+        ("final evaluation".into(), &|e| e.scores.clone()),
+        ("last three evaluations".into(), &|e| e.scores_last3.clone()),
+    ];
+    if r.final_episodes > 0 {
+        columns.push((format!("{} episodes", r.final_episodes), &final_eval));
+    }
+    s.push_str(&seeds_md(r, &columns));
     s + &machines_line(r)
 }
 
-/// Each seed's figures behind the tables' means, a row per dataset and algorithm (– for a
-/// seed not done), so a mean can be checked by hand and one seed's outlier seen.
-fn seeds_md(r: &Results) -> String {
-    let seeds = |x: &BTreeMap<u64, Option<f64>>| {
+/// A column of [`seeds_md`]: its header, and each seed's figure of an entry.
+type SeedColumn<'a> = (String, &'a dyn Fn(&Entry) -> BTreeMap<u64, Option<f64>>);
+
+/// Each seed's figures behind the tables' means, a row per dataset and algorithm and a
+/// column per `(header, figures)` (– for a seed not done), so a mean can be checked by hand
+/// and one seed's outlier seen.
+fn seeds_md(r: &Results, columns: &[SeedColumn]) -> String {
+    let seeds = |x: BTreeMap<u64, Option<f64>>| {
         let v: Vec<String> =
             x.values().map(|v| v.map_or_else(|| "–".to_string(), |v| format!("{v:.1}"))).collect();
         v.join(", ")
     };
-    let again = r.final_episodes > 0;
+    let headers: Vec<&str> = columns.iter().map(|(h, _)| h.as_str()).collect();
     let mut s = format!(
-        "\nEach seed's return, seeds {:?} in that order.\n\n| dataset | algorithm | final evaluation | last three \
-         evaluations |",
-        r.seeds
+        "\nEach seed's return, seeds {:?} in that order.\n\n| dataset | algorithm | {} |\n| --- | --- |{}\n",
+        r.seeds,
+        headers.join(" | "),
+        " --- |".repeat(columns.len())
     );
-    s.push_str(&if again { format!(" {} episodes |\n", r.final_episodes) } else { "\n".into() });
-    s.push_str(if again { "| --- | --- | --- | --- | --- |\n" } else { "| --- | --- | --- | --- |\n" });
     for ds in &r.datasets {
         for e in row(r, ds) {
-            s.push_str(&format!(
-                "| {} | {} | {} | {} |",
-                ds.name,
-                e.algo,
-                seeds(&e.scores),
-                seeds(&e.scores_last3)
-            ));
-            if again {
-                let none = BTreeMap::new();
-                s.push_str(&format!(" {} |", seeds(e.final_eval.as_ref().map_or(&none, |f| &f.seeds))));
-            }
-            s.push('\n');
+            let cells: Vec<String> = columns.iter().map(|(_, pick)| seeds(pick(e))).collect();
+            s.push_str(&format!("| {} | {} | {} |\n", ds.name, e.algo, cells.join(" | ")));
         }
     }
     s
@@ -796,6 +797,19 @@ fn o2o_md(r: &Results) -> String {
             ));
         }
     }
+    let phase = |pick: fn(&O2oEntry) -> &Scores| {
+        move |e: &Entry| e.o2o.as_ref().map(|o| pick(o).seeds.clone()).unwrap_or_default()
+    };
+    let (offline, online, gain) =
+        (phase(|o| &o.offline_end), phase(|o| &o.online_end), phase(|o| &o.improvement));
+    s.push_str(&seeds_md(
+        r,
+        &[
+            ("offline end".into(), &offline),
+            ("online end".into(), &online),
+            ("online − offline".into(), &gain),
+        ],
+    ));
     s + &machines_line(r)
 }
 
