@@ -254,6 +254,21 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
     assert!(md.contains("failed (2 of 2)") && md.contains("**") && md.contains("<u>"), "{md}");
     assert!(whole.join("results.csv").is_file() && whole.join("curves-d.png").is_file());
     assert!(whole.join("metric-d-bc_loss.png").is_file(), "the [report] metrics figure");
+    // And each seed's bc_loss at the last logged update, least and greatest, as its
+    // metrics.csv has them.
+    for seed in 0..2 {
+        let text = std::fs::read_to_string(whole.join(format!("d/bc/seed{seed}/metrics.csv"))).unwrap();
+        let mut lines = text.lines();
+        let col = lines.next().unwrap().split(',').position(|h| h == "bc_loss").unwrap();
+        let xs: Vec<f64> = lines.map(|l| l.split(',').nth(col).unwrap().parse().unwrap()).collect();
+        let m = &r["entries"][0]["metrics"]["bc_loss"];
+        let k = seed.to_string();
+        assert_eq!(m["last"][&k].as_f64(), xs.last().copied(), "{m}");
+        assert_eq!(m["least"][&k].as_f64(), xs.iter().copied().reduce(f64::min), "{m}");
+        assert_eq!(m["greatest"][&k].as_f64(), xs.iter().copied().reduce(f64::max), "{m}");
+    }
+    assert!(md.contains("Each seed's `bc_loss` from its metrics.csv"), "{md}");
+    assert!(r["entries"][2]["metrics"]["bc_loss"]["last"]["0"].is_null(), "a failed cell has none");
 
     // The same sweep, killed -9 once its first cell is done, then run again.
     write_sweep(dir.path(), "cut.toml", "cut");

@@ -64,6 +64,27 @@ pub struct Entry {
     /// Offline-to-online sweeps only: each seed's return at the end of the offline phase,
     /// at the end of the online phase, and the online one minus the offline one.
     pub o2o: Option<O2oEntry>,
+    /// Each `[report] metrics` statistic of each seed's `metrics.csv`.
+    pub metrics: BTreeMap<String, MetricSeeds>,
+}
+
+/// One statistic of the seeds' `metrics.csv` (e.g. `q_mean`): its value at the last logged
+/// update, and the least and the greatest over training. None for a seed not done, or one
+/// whose algorithm does not log the statistic.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct MetricSeeds {
+    pub last: BTreeMap<u64, Option<f64>>,
+    pub least: BTreeMap<u64, Option<f64>>,
+    pub greatest: BTreeMap<u64, Option<f64>>,
+}
+
+impl MetricSeeds {
+    fn insert(&mut self, seed: u64, series: Option<&[(f64, f64)]>) {
+        let values = || series.into_iter().flatten().map(|p| p.1);
+        self.last.insert(seed, series.and_then(|s| s.last()).map(|p| p.1));
+        self.least.insert(seed, values().reduce(f64::min));
+        self.greatest.insert(seed, values().reduce(f64::max));
+    }
 }
 
 /// An entry's returns either side of the offline/online switch (the paper's RQ3).
@@ -147,6 +168,8 @@ pub struct Results {
     pub final_episodes: usize,
     /// The sweep file's `[report.paper]`, if any.
     pub paper: Option<PaperTable>,
+    /// `[report] metrics`: the statistics of [`Entry::metrics`], in the sweep file's order.
+    pub metrics: Vec<String>,
 }
 
 /// `macflow sweep report <out>`: writes `results.md`, `results.csv`, `results.json` and
@@ -256,6 +279,8 @@ fn write(grid: &Grid, cells: &[Cell], mut sweeps: Vec<SweepSource>, to: &Path) -
             let mut runs: Vec<Vec<EvalRow>> = Vec::new();
             let mut f32_fallback_seeds = 0;
             let mut final_evals = BTreeMap::new();
+            let mut metrics: BTreeMap<String, MetricSeeds> =
+                grid.report.metrics.iter().map(|m| (m.clone(), MetricSeeds::default())).collect();
             for c in &mine {
                 let st = c.status();
                 let rows = if c.dir.join("evals.csv").exists() {
@@ -278,6 +303,11 @@ fn write(grid: &Grid, cells: &[Cell], mut sweeps: Vec<SweepSource>, to: &Path) -
                         .flatten()
                         .map(|e| e.mean_return),
                 );
+                let logged = done && c.dir.join(crate::train::METRICS_FILE).exists();
+                for (metric, seeds) in &mut metrics {
+                    let series = if logged { crate::train::metric_series(&c.dir, metric)? } else { None };
+                    seeds.insert(c.seed, series.as_deref());
+                }
                 if done {
                     runs.push(rows);
                     let (machine, engine, seconds) = cell_machine(&c.dir, ds)?;
@@ -336,6 +366,7 @@ fn write(grid: &Grid, cells: &[Cell], mut sweeps: Vec<SweepSource>, to: &Path) -
                 mean_last3: last3_scores.mean,
                 two_std_last3: last3_scores.two_std,
                 o2o,
+                metrics,
             });
         }
     }
@@ -363,6 +394,7 @@ fn write(grid: &Grid, cells: &[Cell], mut sweeps: Vec<SweepSource>, to: &Path) -
         cells_done,
         final_episodes: grid.report.final_episodes,
         paper: grid.report.paper.clone(),
+        metrics: grid.report.metrics.clone(),
     };
     // Only now, with every cell read: a merged report whose cells do not add up writes nothing.
     std::fs::create_dir_all(to).with_context(|| format!("create {}", to.display()))?;
@@ -683,25 +715,24 @@ fn results_md(r: &Results) -> String {
     if r.final_episodes > 0 {
         columns.push((format!("{} episodes", r.final_episodes), &final_eval));
     }
-    s.push_str(&seeds_md(r, &columns));
-    s + &machines_line(r)
+    s.push_str(&seeds_md(r, "Each seed's return", &columns, |v| format!("{v:.1}")));
+    s + &metrics_md(r) + &machines_line(r)
 }
 
 /// A column of [`seeds_md`]: its header, and each seed's figure of an entry.
 type SeedColumn<'a> = (String, &'a dyn Fn(&Entry) -> BTreeMap<u64, Option<f64>>);
 
-/// Each seed's figures behind the tables' means, a row per dataset and algorithm and a
-/// column per `(header, figures)` (– for a seed not done), so a mean can be checked by hand
-/// and one seed's outlier seen.
-fn seeds_md(r: &Results, columns: &[SeedColumn]) -> String {
+/// Each seed's figures behind the tables' means (`what`, e.g. "Each seed's return"), a row
+/// per dataset and algorithm and a column per `(header, figures)` (– for a seed not done),
+/// so a mean can be checked by hand and one seed's outlier seen.
+fn seeds_md(r: &Results, what: &str, columns: &[SeedColumn], digits: fn(f64) -> String) -> String {
     let seeds = |x: BTreeMap<u64, Option<f64>>| {
-        let v: Vec<String> =
-            x.values().map(|v| v.map_or_else(|| "–".to_string(), |v| format!("{v:.1}"))).collect();
+        let v: Vec<String> = x.values().map(|v| v.map_or_else(|| "–".to_string(), digits)).collect();
         v.join(", ")
     };
     let headers: Vec<&str> = columns.iter().map(|(h, _)| h.as_str()).collect();
     let mut s = format!(
-        "\nEach seed's return, seeds {:?} in that order.\n\n| dataset | algorithm | {} |\n| --- | --- |{}\n",
+        "\n{what}, seeds {:?} in that order.\n\n| dataset | algorithm | {} |\n| --- | --- |{}\n",
         r.seeds,
         headers.join(" | "),
         " --- |".repeat(columns.len())
@@ -713,6 +744,43 @@ fn seeds_md(r: &Results, columns: &[SeedColumn]) -> String {
         }
     }
     s
+}
+
+/// Per `[report] metrics` statistic, each seed's value at the last logged update and its
+/// least and greatest over training: where the critics settle (the figures show the
+/// means over seeds, these the seeds).
+fn metrics_md(r: &Results) -> String {
+    let mut s = String::new();
+    for metric in &r.metrics {
+        let pick = |f: fn(&MetricSeeds) -> &BTreeMap<u64, Option<f64>>| {
+            move |e: &Entry| e.metrics.get(metric).map(|m| f(m).clone()).unwrap_or_default()
+        };
+        let (last, least, greatest) = (pick(|m| &m.last), pick(|m| &m.least), pick(|m| &m.greatest));
+        s.push_str(&seeds_md(
+            r,
+            &format!(
+                "Each seed's `{metric}` from its metrics.csv (–: not done, or not logged by the algorithm): \
+                 at the last logged update, and the least and the greatest over training"
+            ),
+            &[("last".into(), &last), ("least".into(), &least), ("greatest".into(), &greatest)],
+            four_digits,
+        ));
+    }
+    s
+}
+
+/// `v` to four significant digits (a statistic's scale differs by orders of magnitude
+/// between algorithms: a critic loss of 0.03 beside a diverged one of 10^7).
+fn four_digits(v: f64) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return format!("{v}");
+    }
+    let magnitude = v.abs().log10().floor() as i32;
+    if magnitude < -3 {
+        return format!("{v:.3e}");
+    }
+    let decimals = (3 - magnitude).max(0) as usize;
+    format!("{v:.decimals$}")
 }
 
 /// A row per dataset (its mean return, or with `references` its S_random and S_expert), a
@@ -804,13 +872,15 @@ fn o2o_md(r: &Results) -> String {
         (phase(|o| &o.offline_end), phase(|o| &o.online_end), phase(|o| &o.improvement));
     s.push_str(&seeds_md(
         r,
+        "Each seed's return",
         &[
             ("offline end".into(), &offline),
             ("online end".into(), &online),
             ("online − offline".into(), &gain),
         ],
+        |v| format!("{v:.1}"),
     ));
-    s + &machines_line(r)
+    s + &metrics_md(r) + &machines_line(r)
 }
 
 #[cfg(test)]
@@ -874,6 +944,16 @@ mod tests {
                 final_eval_normalized: None,
                 scores,
                 o2o: None,
+                // q_mean: seed 0 ends at 31.94 after rising to 32.5; seed 1 not logged.
+                metrics: [(
+                    "q_mean".into(),
+                    MetricSeeds {
+                        last: [(0, Some(31.94)), (1, None)].into(),
+                        least: [(0, Some(-0.004217)), (1, None)].into(),
+                        greatest: [(0, Some(32.5)), (1, None)].into(),
+                    },
+                )]
+                .into(),
             }
         };
         let r = Results {
@@ -903,6 +983,7 @@ mod tests {
                 )]
                 .into(),
             }),
+            metrics: vec!["q_mean".into()],
         };
         let md = results_md(&r);
         assert!(md.contains("For reference, Table 9 of a paper."), "{md}");
@@ -944,8 +1025,16 @@ mod tests {
             md.contains("| mpe-spread/medium | c | -19.0, -17.0 | -18.5, -16.5 | -20.0, -18.0 |"),
             "{md}"
         );
+        assert!(md.contains("Each seed's `q_mean` from its metrics.csv"), "{md}");
+        assert!(md.contains("| mpe-spread/medium | b | 31.94, – | -0.004217, – | 32.50, – |"), "{md}");
         let csv = results_csv(&r).unwrap();
         assert!(csv.lines().nth(2).unwrap().ends_with(",80,0,-13,0,,"), "{csv}");
+    }
+
+    #[test]
+    fn a_statistic_is_written_to_four_significant_digits() {
+        let f: Vec<String> = [219.347, 2.0346, -0.03125, 1.3e5, 6.2e-5, 0.0].map(four_digits).into();
+        assert_eq!(f, ["219.3", "2.035", "-0.03125", "130000", "6.200e-5", "0"]);
     }
 
     #[test]
@@ -968,6 +1057,7 @@ mod tests {
             final_eval: None,
             final_eval_normalized: None,
             o2o: None,
+            metrics: BTreeMap::new(),
         };
         assert_eq!(score_cell(&e, &s, &[]), "running (2 of 3 done: -15.0, -13.0)");
         assert_eq!(score_cell(&e, &Scores::none(), &[]), "running (2 of 3 done)");
