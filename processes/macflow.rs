@@ -298,6 +298,11 @@ enum SweepCommand {
         /// Where the merged report goes (not a sweep's own folder).
         #[arg(long, requires = "with")]
         to: Option<PathBuf>,
+        /// Further columns of the cells' metrics.csv (e.g. `q_policy,q_mean`) to report
+        /// beside the sweep file's `[report] metrics`: each seed's last, least and greatest
+        /// value, and a figure per dataset.
+        #[arg(long, value_delimiter = ',', value_name = "NAME,...")]
+        metrics: Vec<String>,
     },
 }
 
@@ -628,13 +633,13 @@ fn main() -> Result<()> {
             );
             Ok(())
         }
-        Some(Command::Sweep { command: Some(SweepCommand::Report { out, with, to }), .. }) => {
+        Some(Command::Sweep { command: Some(SweepCommand::Report { out, with, to, metrics }), .. }) => {
             let written = if with.is_empty() {
-                macflow::sweep::report(&out)?;
+                macflow::sweep::report(&out, &metrics)?;
                 out
             } else {
                 let to = to.context("--with needs --to: the folder the merged report goes to")?;
-                macflow::sweep::report_merged(&[vec![out], with].concat(), &to)?;
+                macflow::sweep::report_merged(&[vec![out], with].concat(), &to, &metrics)?;
                 to
             };
             println!("{}", std::fs::read_to_string(written.join("results.md"))?);
@@ -654,7 +659,7 @@ fn main() -> Result<()> {
             let out = grid.out.clone();
             let exe = std::env::current_exe().context("the macflow executable")?;
             let failed = macflow::sweep::run(&grid, &out, &exe, jobs)?;
-            macflow::sweep::report(&out)?;
+            macflow::sweep::report(&out, &[])?;
             println!("{}", std::fs::read_to_string(out.join("results.md"))?);
             if failed > 0 {
                 bail!("{failed} cell(s) failed; see failed.json in their folders (a rerun retries them)");

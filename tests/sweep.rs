@@ -269,6 +269,14 @@ fn a_sweep_trains_its_grid_reports_seed_statistics_and_resumes_after_kill_9() {
     }
     assert!(md.contains("Each seed's `bc_loss` from its metrics.csv"), "{md}");
     assert!(r["entries"][2]["metrics"]["bc_loss"]["last"]["0"].is_null(), "a failed cell has none");
+    // A statistic the sweep file does not name, asked for by the report's --metrics.
+    let (ok, out, err) = macflow(&["sweep", "report", "whole", "--metrics", "flow_loss"], dir.path());
+    assert!(ok && out.contains("Each seed's `flow_loss` from its metrics.csv"), "{out}{err}");
+    assert!(whole.join("metric-d-flow_loss.png").is_file());
+    let with_flow = results(&whole.join("results.json"));
+    assert_eq!(with_flow["metrics"], serde_json::json!(["bc_loss", "flow_loss"]));
+    assert!(with_flow["entries"][1]["metrics"]["flow_loss"]["last"]["1"].is_f64(), "flow-bc logs it");
+    assert!(with_flow["entries"][0]["metrics"]["flow_loss"]["last"]["0"].is_null(), "bc does not");
 
     // The same sweep, killed -9 once its first cell is done, then run again.
     write_sweep(dir.path(), "cut.toml", "cut");

@@ -173,9 +173,11 @@ pub struct Results {
 }
 
 /// `macflow sweep report <out>`: writes `results.md`, `results.csv`, `results.json` and
-/// `curves-<dataset>.png` into `out`, from whatever the cells hold now.
-pub fn report(out: &Path) -> Result<Results> {
-    let (grid, cells) = load(out)?;
+/// `curves-<dataset>.png` into `out`, from whatever the cells hold now; `metrics` are
+/// statistics of the cells' `metrics.csv` reported beside the sweep file's `[report] metrics`.
+pub fn report(out: &Path, metrics: &[String]) -> Result<Results> {
+    let (mut grid, cells) = load(out)?;
+    add_metrics(&mut grid, metrics);
     let sweeps = vec![SweepSource { out: out.to_path_buf(), columns: column_names(&grid), machines: vec![] }];
     write(&grid, &cells, sweeps, out)
 }
@@ -186,7 +188,7 @@ pub fn report(out: &Path) -> Result<Results> {
 /// paper's columns are split over sweeps only because some learners cost several times the
 /// others' time per update; this is how their tables are read side by side. Every check
 /// comes before anything is written.
-pub fn report_merged(outs: &[PathBuf], to: &Path) -> Result<Results> {
+pub fn report_merged(outs: &[PathBuf], to: &Path, metrics: &[String]) -> Result<Results> {
     ensure!(!outs.is_empty(), "no sweep folder to report");
     let canonical = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_path_buf());
     if let Some(own) = outs.iter().find(|o| canonical(o) == canonical(to)) {
@@ -228,11 +230,7 @@ pub fn report_merged(outs: &[PathBuf], to: &Path) -> Result<Results> {
         sweeps.push(SweepSource { out: out.clone(), columns: column_names(&other), machines: vec![] });
         grid.algos.extend(other.algos);
         cells.extend(other_cells.into_iter().map(|c| Cell { algo: c.algo + offset, ..c }));
-        for m in other.report.metrics {
-            if !grid.report.metrics.contains(&m) {
-                grid.report.metrics.push(m);
-            }
-        }
+        add_metrics(&mut grid, &other.report.metrics);
         grid.report.paper = match (grid.report.paper.take(), other.report.paper) {
             (Some(mut p), Some(q)) => {
                 if p.source != q.source {
@@ -246,7 +244,17 @@ pub fn report_merged(outs: &[PathBuf], to: &Path) -> Result<Results> {
             (p, q) => p.or(q),
         };
     }
+    add_metrics(&mut grid, metrics);
     write(&grid, &cells, sweeps, to)
+}
+
+/// `metrics` appended to the grid's `[report] metrics`, each once.
+fn add_metrics(grid: &mut Grid, metrics: &[String]) {
+    for m in metrics {
+        if !grid.report.metrics.contains(m) {
+            grid.report.metrics.push(m.clone());
+        }
+    }
 }
 
 /// A sweep folder's grid (`sweep.json`) and its cells.
